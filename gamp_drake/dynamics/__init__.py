@@ -1,0 +1,12 @@
+"""Batched torch dynamics models, dynamics parameters θ_f and their distributions, rollouts."""
+
+from .double_integrator import DoubleIntegrator, GaussianInitialState
+from .parameters import (DynamicsParameters, FixedParameterSets, UniformParameterDistribution,
+                         distribution_from_dict, stack_parameters)
+from .rollout import (LinearGaussianRollout, RolloutNoise, batch_major, rollout_linear_gaussian,
+                      split_trajectory)
+
+__all__ = ["DoubleIntegrator", "GaussianInitialState", "DynamicsParameters", "FixedParameterSets",
+           "UniformParameterDistribution", "distribution_from_dict", "stack_parameters",
+           "LinearGaussianRollout", "RolloutNoise", "batch_major", "rollout_linear_gaussian",
+           "split_trajectory"]

@@ -1,0 +1,210 @@
+"""Batched reparametrized rollouts of a linear-Gaussian policy through linear dynamics.
+
+The closed loop of a time-dependent feedback policy u_t = −K_t ξ_t + k_t + S_t ε_t on linear
+dynamics ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t) is linear in the state and in the noise,
+
+    ξ_{t+1} = (A − B K_t) ξ_t + B (k_t + S_t ε_t + σ_f η_t),
+
+with the same K_t, k_t, S_t for every sample. It runs as one autograd Function: a compiled
+forward loop and a hand-written adjoint loop that returns the gradients of K_t, k_t, S_t
+directly (the loss reaches the policy through these T small terms only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import torch
+
+
+# Kernels use the (time, coordinate, sample) layout: the innermost loops run over the N
+# independent samples, so they vectorize instead of waiting on one accumulator.
+
+@numba.njit(cache=True)
+def _rollout_forward(K, k, S, A, B, xi0, eps, eta, sigma_f, Z):
+    """X[0] = ξ0; U[t] = k_t − K_t X[t] + S_t ε_t; X[t+1] = A X[t] + B (U[t] + σ_f η_t).
+    Z (T, n + d_u, N) holds [X; U]; eps/eta (T, d_u, N), sigma_f (N,)."""
+    T, du, N = eps.shape
+    n = A.shape[0]
+    # X = Z[:, :n] and U = Z[:, n:], indexed in Z itself: slices would lose the contiguous
+    # layout that lets the sample loops vectorize.
+    applied = np.empty((du, N))
+    Z[0, :n] = xi0
+    for t in range(T):
+        for a in range(du):
+            for i in range(N):
+                Z[t, n + a, i] = k[t, a]
+            for j in range(n):
+                c = K[t, a, j]
+                for i in range(N):
+                    Z[t, n + a, i] -= c * Z[t, j, i]
+            for j in range(du):
+                c = S[t, a, j]
+                if c != 0.0:
+                    for i in range(N):
+                        Z[t, n + a, i] += c * eps[t, j, i]
+        if t + 1 < T:
+            for a in range(du):
+                for i in range(N):
+                    applied[a, i] = Z[t, n + a, i] + sigma_f[i] * eta[t, a, i]
+            for j in range(n):
+                for i in range(N):
+                    Z[t + 1, j, i] = 0.0
+                for m in range(n):
+                    c = A[j, m]
+                    if c != 0.0:
+                        for i in range(N):
+                            Z[t + 1, j, i] += c * Z[t, m, i]
+                for a in range(du):
+                    c = B[j, a]
+                    if c != 0.0:
+                        for i in range(N):
+                            Z[t + 1, j, i] += c * applied[a, i]
+
+
+@numba.njit(cache=True, fastmath=True)
+def _rollout_backward(K, A, B, Z, eps, gZ, gK, gk, gS, gxi0):
+    """Adjoint of _rollout_forward. With λ_t = dL/dξ_t and μ_t = dL/du_t (totals):
+    μ_t = gU_t + Bᵀ λ_{t+1},  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t,
+    dk_t = Σ μ_t,  dK_t = −Σ μ_t ξ_tᵀ,  dS_t = Σ μ_t ε_tᵀ,  dξ0 = λ_0 (sums over samples)."""
+    T, du, n = K.shape
+    N = Z.shape[2]
+    # X = Z[:, :n], gX = gZ[:, :n], gU = gZ[:, n:], indexed in place (see _rollout_forward).
+    lam = np.zeros((n, N))
+    lam_next = np.zeros((n, N))
+    mu = np.empty((du, N))
+    for t in range(T - 1, -1, -1):
+        for a in range(du):
+            for i in range(N):
+                mu[a, i] = gZ[t, n + a, i]
+            if t + 1 < T:
+                for j in range(n):
+                    c = B[j, a]
+                    if c != 0.0:
+                        for i in range(N):
+                            mu[a, i] += c * lam_next[j, i]
+            acc = 0.0
+            for i in range(N):
+                acc += mu[a, i]
+            gk[t, a] = acc
+            for j in range(n):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * Z[t, j, i]
+                gK[t, a, j] = -acc
+            for j in range(du):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * eps[t, j, i]
+                gS[t, a, j] = acc
+        for j in range(n):
+            for i in range(N):
+                lam[j, i] = gZ[t, j, i]
+            if t + 1 < T:
+                for m in range(n):
+                    c = A[m, j]
+                    if c != 0.0:
+                        for i in range(N):
+                            lam[j, i] += c * lam_next[m, i]
+            for a in range(du):
+                c = K[t, a, j]
+                for i in range(N):
+                    lam[j, i] -= c * mu[a, i]
+        lam, lam_next = lam_next, lam
+    gxi0[:] = lam_next
+
+
+def _np(x, dtype=np.float64):
+    return np.ascontiguousarray(x.detach().numpy(), dtype=dtype)
+
+
+class LinearGaussianRollout(torch.autograd.Function):
+    """Closed loop of u_t = −K_t ξ_t + k_t + S_t ε_t on ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t).
+
+    Differentiable in K (T, d_u, n), k (T, d_u), S (T, d_u, d_u) and ξ0 (n, N); A, B, the noise
+    (T, d_u, N) and σ_f (N,) are constants. Returns the trajectory Z (T, n + d_u, N) = [ξ_t; u_t]
+    in one tensor (the discriminator's features [ξ_t, u_t] without a copy).
+    Forward and adjoint are compiled loops (numba): the rollout is sequential in time and a
+    per-step torch graph costs tens of microseconds per op.
+    """
+
+    @staticmethod
+    def forward(ctx, K, k, S, xi0, A, B, eps, eta, sigma_f):
+        K_np, k_np, S_np, xi0_np, A_np, B_np = (_np(x) for x in (K, k, S, xi0, A, B))
+        # Noise keeps its own dtype (float32 draws are exact in float64 arithmetic).
+        eps_np, eta_np = (np.ascontiguousarray(x.numpy()) for x in (eps, eta))
+        T, du, N = eps_np.shape
+        Z = np.empty((T, A_np.shape[0] + du, N))
+        _rollout_forward(K_np, k_np, S_np, A_np, B_np, xi0_np, eps_np, eta_np, _np(sigma_f), Z)
+        ctx.arrays = (K_np, A_np, B_np, Z, eps_np)
+        return torch.from_numpy(Z)
+
+    @staticmethod
+    def backward(ctx, grad_Z):
+        K, A, B, Z, eps = ctx.arrays
+        gK, gk = np.empty_like(K), np.empty(K.shape[:2])
+        gS = np.empty((K.shape[0], K.shape[1], K.shape[1]))
+        gxi0 = np.empty((K.shape[2], Z.shape[2]))
+        _rollout_backward(K, A, B, Z, eps, _np(grad_Z), gK, gk, gS, gxi0)
+        t = torch.from_numpy
+        return t(gK), t(gk), t(gS), t(gxi0), None, None, None, None, None
+
+
+@dataclass
+class RolloutNoise:
+    """Standard-normal noise that fully determines a batch of rollouts (reparametrization).
+
+    Layout (time, coordinate, sample), N = L·M trajectories ordered dynamics-major
+    (sample index l·M + m): initial (n, N) for p(ξ1); policy (T, d_u, N) for S_t ε_t;
+    force (T, d_u, N) for the dynamics' force noise σ_f η_t.
+    """
+
+    initial: torch.Tensor
+    policy: torch.Tensor
+    force: torch.Tensor
+    n_dynamics: int
+
+    @classmethod
+    def sample(cls, n_dynamics, n_samples, n_steps, state_dim, control_dim,
+               generator: torch.Generator) -> "RolloutNoise":
+        # float32 draws: torch's vectorized sampler is ~4× faster than float64 draws here; the
+        # rollouts run in float64, where float32 values are exact.
+        n = n_dynamics * n_samples
+        draw = lambda *shape: torch.randn(shape, generator=generator, dtype=torch.float32)
+        return cls(draw(state_dim, n).double(), draw(n_steps, control_dim, n),
+                   draw(n_steps, control_dim, n), n_dynamics)
+
+    @property
+    def n_samples(self) -> int:
+        return self.initial.shape[1] // self.n_dynamics
+
+
+def rollout_linear_gaussian(gains, feedforward, noise_chol, A, B, xi0, policy_noise,
+                            force_noise_std, force_noise):
+    """Roll out u_t = −K_t ξ_t + k_t + S_t ε_t through ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t).
+
+    gains K (T, d_u, n), feedforward k (T, d_u), noise_chol S (T, d_u, d_u): torch, may carry
+    gradients. A (n, n), B (n, d_u): dynamics matrices. Batches of N trajectories in the
+    (time, coordinate, sample) layout: xi0 (n, N) initial states; policy_noise ε and force_noise
+    η (T, d_u, N) standard normal; force_noise_std σ_f (N,) per trajectory.
+    Returns the trajectory (T, n + d_u, N): states ξ_t in its first n rows, commanded controls
+    u_t in the rest (the command is the policy's output; the force noise acts on the plant, not
+    on what the policy commands). `split_trajectory` gives the two parts.
+    """
+    as_t = lambda x: torch.as_tensor(x, dtype=torch.float64)
+    return LinearGaussianRollout.apply(gains, feedforward, noise_chol, as_t(xi0), as_t(A), as_t(B),
+                                       torch.as_tensor(policy_noise), torch.as_tensor(force_noise),
+                                       as_t(force_noise_std))
+
+
+def split_trajectory(trajectory, state_dim: int):
+    """(T, n + d_u, N) → states (T, n, N), controls (T, d_u, N) (views)."""
+    return trajectory[:, :state_dim], trajectory[:, state_dim:]
+
+
+def batch_major(x, n_dynamics: int):
+    """(T, k, L·M) → (L, M, T, k) view."""
+    T, k, N = x.shape
+    return x.reshape(T, k, n_dynamics, N // n_dynamics).permute(2, 3, 0, 1)

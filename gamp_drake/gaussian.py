@@ -1,0 +1,28 @@
+"""Gaussian primitives shared across the package (one implementation of each)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def diagonal_log_prob(x, mean, std):
+    """log N(x; mean, diag(std²)) summed over the last axis (torch)."""
+    z = (x - mean) / std
+    return -0.5 * (z ** 2).sum(-1) - torch.log(std).sum(-1) - 0.5 * x.shape[-1] * LOG_2PI
+
+
+def bhattacharyya(mean1, cov1, mean2, cov2) -> np.ndarray:
+    """Bhattacharyya distance between N(mean1, cov1) and N(mean2, cov2), batched over leading axes
+    (numpy): D_B = ⅛ Δμᵀ Σ⁻¹ Δμ + ½ ln(|Σ| / √(|Σ1||Σ2|)), Σ = (Σ1 + Σ2)/2."""
+    mean1, cov1, mean2, cov2 = (np.asarray(a, float) for a in (mean1, cov1, mean2, cov2))
+    cov = 0.5 * (cov1 + cov2)
+    chol = np.linalg.cholesky(cov)
+    # A triangular solve with the Cholesky factor rather than an explicit inverse.
+    y = np.linalg.solve(chol, (mean1 - mean2)[..., None])[..., 0]
+    logdet = lambda c: 2.0 * np.log(np.diagonal(np.linalg.cholesky(c), axis1=-2, axis2=-1)).sum(-1)
+    return 0.125 * (y ** 2).sum(-1) + 0.5 * (logdet(cov) - 0.5 * (logdet(cov1) + logdet(cov2)))

@@ -1,0 +1,130 @@
+"""The time-dependent feedback Gaussian policy of the paper's eq. (15)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .basis import NormalizedGaussianBasis, phase_of_steps
+
+
+class TimeFeedbackPolicy(nn.Module):
+    """π(u | ξ, t) = N(u; −K_p(t) x − K_v(t) ẋ + d(t), Σ(t)) for state ξ = [x, ẋ] (eq. 15).
+
+    Parametrization (all terms linear in normalized Gaussian basis functions of the phase
+    s = t / duration):
+      K_p(t) = diag(kp_max · sigmoid(Φ(s) W_kp)), K_v(t) = diag(kv_max · sigmoid(Φ(s) W_kv)):
+        diagonal, positive, and bounded so that the discrete closed loop stays stable at dt;
+      d(t) = K_p(t) x*(t) + K_v(t) v*(t) + f(t), with x*, v*, f = Φ(s) W: a target state and a
+        feed-forward force, so that changing a gain does not move the mean motion;
+      Σ(t) = diag(exp(Φ(s) W_logstd))².
+    """
+
+    def __init__(self, dim: int, duration: float, n_basis: int = 30, kp_max: float = 1000.0,
+                 kv_max: float = 100.0, width_factor: float = 1.0):
+        super().__init__()
+        self.dim, self.duration = int(dim), float(duration)
+        self.kp_max, self.kv_max = float(kp_max), float(kv_max)
+        self.basis = NormalizedGaussianBasis(n_basis, width_factor)
+        # One tensor for the six weight sets (one matmul per evaluation), rows named by TERMS.
+        self.weights = nn.Parameter(torch.zeros(len(self.TERMS), n_basis, dim, dtype=torch.float64))
+
+    TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.dim
+
+    @classmethod
+    def from_demonstrations(cls, demos, n_basis: int = 30, kp_init: float = 100.0,
+                            kv_init: float | None = None, std_init: float | None = None,
+                            **kwargs) -> "TimeFeedbackPolicy":
+        """Initialize from demonstrations: x*, v*, f fit (least squares on the basis) the mean
+        demonstrated position, velocity and control, so that the mean command reproduces the mean
+        demo; moderate constant gains (kv defaults to critical damping 2√kp at unit mass); Σ from
+        the demos' control spread (std_init overrides)."""
+        dim = demos.state_dim // 2
+        policy = cls(dim, demos.duration, n_basis=n_basis, **kwargs)
+        phase = phase_of_steps(demos.n_steps)
+        mean_pos = demos.positions.mean(0)
+        mean_vel = demos.velocities.mean(0)
+        mean_u = demos.control.mean(0)
+        kv_init = 2.0 * np.sqrt(kp_init) if kv_init is None else kv_init
+        if std_init is None:
+            std_init = float(demos.control.std(0).mean())
+        with torch.no_grad():
+            for term, target in (("target_pos", mean_pos), ("target_vel", mean_vel),
+                                 ("feedforward", mean_u)):
+                policy.weight(term).copy_(torch.as_tensor(policy.basis.fit(phase, target)))
+            policy.weight("kp").fill_(_logit(kp_init / policy.kp_max))
+            policy.weight("kv").fill_(_logit(kv_init / policy.kv_max))
+            policy.weight("log_std").fill_(np.log(std_init))
+        return policy
+
+    def weight(self, term: str) -> torch.Tensor:
+        """The (n_basis, d) weights of one term (a view into `weights`)."""
+        return self.weights[self.TERMS.index(term)]
+
+    def phase(self, times) -> np.ndarray:
+        return np.clip(np.asarray(times, float) / self.duration, 0.0, 1.0)
+
+    def step_phase(self, n_steps: int) -> np.ndarray:
+        return phase_of_steps(n_steps)
+
+    def basis_matrix(self, phase) -> torch.Tensor:
+        """Φ (len(phase), n_basis); evaluate once and pass it for repeated calls at fixed phases."""
+        return self.basis.torch(phase)
+
+    def terms(self, phase=None, basis=None):
+        """Per-phase terms as torch tensors: kp, kv, x*, v*, f, std, each (len(phase), d).
+        Give the phases, or their precomputed basis matrix."""
+        if basis is None:
+            basis = self.basis_matrix(phase)
+        values = basis @ self.weights  # (6, T, d)
+        kp = self.kp_max * torch.sigmoid(values[0])
+        kv = self.kv_max * torch.sigmoid(values[1])
+        return kp, kv, values[2], values[3], values[4], torch.exp(values[5])
+
+    def linear_gaussian(self, phase=None, basis=None):
+        """The policy as u = −K ξ + k + S ε: K (T, d, 2d), k (T, d), S (T, d, d)."""
+        kp, kv, xs, vs, ff, std = self.terms(phase, basis)
+        K = torch.cat([torch.diag_embed(kp), torch.diag_embed(kv)], dim=-1)
+        k = kp * xs + kv * vs + ff
+        return K, k, torch.diag_embed(std)
+
+    def mean(self, state, phase):
+        """Mean command for states (..., T, 2d) at the T phases."""
+        K, k, _ = self.linear_gaussian(phase)
+        return k - torch.einsum("tij,...tj->...ti", K, torch.as_tensor(state, dtype=k.dtype))
+
+    def log_prob(self, state, control, phase):
+        """log π(u_t | ξ_t, t) for (..., T, ·) arrays → (..., T)."""
+        from ..gaussian import diagonal_log_prob
+        _, _, _, _, _, std = self.terms(phase)
+        return diagonal_log_prob(torch.as_tensor(control, dtype=std.dtype), self.mean(state, phase), std)
+
+    def config(self) -> dict:
+        return {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
+                "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,
+                "width_factor": self.basis.width_factor}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "TimeFeedbackPolicy":
+        config = dict(config)
+        config.pop("kind", None)
+        return cls(**config)
+
+    def gains_summary(self, n_steps: int) -> dict:
+        with torch.no_grad():
+            kp, kv, *_ , std = self.terms(self.step_phase(n_steps))
+        return {"kp_mean": float(kp.mean()), "kv_mean": float(kv.mean()), "std_mean": float(std.mean())}
+
+
+def _logit(p: float) -> float:
+    p = float(np.clip(p, 1e-6, 1 - 1e-6))
+    return float(np.log(p / (1 - p)))

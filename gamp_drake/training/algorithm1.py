@@ -1,0 +1,175 @@
+"""Algorithm 1: robust adversarial training of a policy over dynamics parameters θ_f ~ p(θ_f)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..discriminators import (TIME_REDUCTIONS, TimeGaussian, fused_generator_loss, relative_reg,
+                              trajectory_features)
+from .generator import TrajectoryGenerator
+
+
+FEATURES = ("state_control", "state")
+
+
+@dataclass
+class Algorithm1Config:
+    """Settings of Algorithm 1 (see RobustTrainer)."""
+
+    n_dynamics: int = 3            # L parameter sets θ_f per iteration
+    n_samples: int = 32            # M trajectories per θ_f
+    learning_rate: float = 0.01    # Adam on the policy parameters
+    memory: float = 0.5            # q_samples update: weight of the previous model
+    resample_every: int = 1        # redraw the L θ_f every this many iterations
+    time_reduction: str = "mean"   # "mean" or "sum" of per-step log-densities (see generator_loss)
+    q_reg: float = 0.01            # covariance floor of q_data and q_samples, as a fraction of
+                                   # each coordinate's time-averaged demo variance
+    features: str = "state_control"  # discriminator features: [ξ_t, u_t] (eq. 5) or "state" ξ_t
+    grad_clip: float = 10.0        # max gradient norm (0 disables)
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("n_dynamics", "n_samples", "resample_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
+        if self.n_samples < 2:
+            raise ValueError(f"n_samples: expected ≥ 2 to fit q_samples, got {self.n_samples}")
+        if not 0.0 <= self.memory < 1.0:
+            raise ValueError(f"memory: expected 0 ≤ memory < 1, got {self.memory}")
+        if self.time_reduction not in TIME_REDUCTIONS:
+            raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS}, got {self.time_reduction!r}")
+        if self.features not in FEATURES:
+            raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate: expected > 0, got {self.learning_rate}")
+
+
+class RobustTrainer:
+    """Algorithm 1 as a trainer object.
+
+    fit_q_data() fits q_data once on the demonstrations; each step() samples M trajectories for
+    each of the L dynamics parameter sets, refits each q_samples^(j) on its samples (stochastic ML
+    with memory) and takes one optimizer step on −log D_q. train() alternates steps until an
+    iteration count or a wall-clock budget.
+    """
+
+    def __init__(self, policy, dynamics, initial_state, parameter_distribution, demos,
+                 config: Algorithm1Config | None = None):
+        self.config = config or Algorithm1Config()
+        self.demos = demos
+        self.generator = TrajectoryGenerator(policy, dynamics, initial_state, demos.n_steps)
+        self.parameter_distribution = parameter_distribution
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate, fused=True)
+        # Separate streams for θ_f draws and rollout noise, both from the config's seed.
+        self.rng = np.random.default_rng(self.config.seed)
+        self.noise_rng = torch.Generator().manual_seed(self.config.seed)
+        self.q_data: TimeGaussian | None = None
+        self.q_samples: TimeGaussian | None = None
+        self.params = None
+        self.iteration = 0
+        self.history: dict[str, list] = {"loss": [], "seconds": []}
+        self.fit_q_data()
+
+    @property
+    def policy(self):
+        return self.generator.policy
+
+    def fit_q_data(self) -> TimeGaussian:
+        z = self.demo_features()
+        self.q_reg = relative_reg(z, self.config.q_reg)
+        self.q_data = TimeGaussian.fit(z, reg=self.q_reg)
+        return self.q_data
+
+    def features(self, trajectory):
+        """The discriminator's per-step features z_t (T, D, N) from rollouts (T, n + d_u, N)."""
+        if self.config.features == "state":
+            return trajectory[:, :self.generator.dynamics.state_dim]
+        return trajectory
+
+    def demo_features(self) -> np.ndarray:
+        """The demonstrations' features, batch-major (n_demos, T, D)."""
+        if self.config.features == "state":
+            return self.demos.state
+        return trajectory_features(self.demos.state, self.demos.control)
+
+    def _draw_parameters(self):
+        if self.params is None or self.iteration % self.config.resample_every == 0:
+            self.params = self.parameter_distribution.sample(self.config.n_dynamics, self.rng)
+
+    def train_discriminator(self, z) -> TimeGaussian:
+        """Refit q_samples^(j) for every j on z (L, M, T, D) (detached)."""
+        z = z.detach()
+        if self.q_samples is None:
+            self.q_samples = TimeGaussian.fit(z, reg=self.q_reg)
+        else:
+            self.q_samples.update(z, self.config.memory)
+        return self.q_samples
+
+    def step(self) -> float:
+        """One iteration of Algorithm 1; returns the generator loss."""
+        cfg = self.config
+        self._draw_parameters()
+        noise = self.generator.noise(cfg.n_dynamics, cfg.n_samples, self.noise_rng)
+        trajectory = self.generator.rollout_time_major(self.params, noise)  # (T, n + d_u, L·M)
+        z = self.features(trajectory)  # (T, D, L·M)
+        T, D, N = z.shape
+        z_groups = z.view(T, D, cfg.n_dynamics, cfg.n_samples)
+        self.train_discriminator(z_groups.permute(2, 3, 0, 1))
+        loss = fused_generator_loss(z_groups, self.q_data, self.q_samples, cfg.time_reduction)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            _clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        self.iteration += 1
+        loss_value = float(loss.detach())
+        self.history["loss"].append(loss_value)
+        return loss_value
+
+    def train(self, iterations: int | None = None, seconds: float | None = None,
+              progress: bool = True, callback=None) -> dict:
+        """Run step() until `iterations` steps or `seconds` of wall-clock time, whichever first."""
+        if iterations is None and seconds is None:
+            raise ValueError("iterations/seconds: give at least one stopping criterion")
+        start = time.perf_counter()
+        bar = tqdm(total=iterations if iterations else None, disable=not progress,
+                   desc="GAMP (Algorithm 1)", unit="it", leave=False)
+        done = 0
+        try:
+            while True:
+                if iterations is not None and done >= iterations:
+                    break
+                elapsed = time.perf_counter() - start
+                if seconds is not None and elapsed >= seconds:
+                    break
+                loss = self.step()
+                if not np.isfinite(loss):
+                    raise FloatingPointError(f"loss became {loss} at iteration {self.iteration}")
+                done += 1
+                bar.update(1)
+                if done % 50 == 0:
+                    bar.set_postfix(loss=f"{loss:.3f}")
+                if callback is not None:
+                    callback(self)
+        finally:
+            bar.close()
+        self.history["seconds"].append(time.perf_counter() - start)
+        return self.history
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)
+
+
+def _clip_grad_norm(parameters, max_norm: float) -> None:
+    """Scale gradients to a total norm ≤ max_norm (torch's helper costs ~0.25 ms per call here,
+    a twentieth of an iteration)."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    norm = float(torch.sqrt(sum((g * g).sum() for g in grads)))
+    if norm > max_norm:
+        for g in grads:
+            g.mul_(max_norm / norm)
