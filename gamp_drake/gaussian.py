@@ -16,6 +16,16 @@ def diagonal_log_prob(x, mean, std):
     return -0.5 * (z ** 2).sum(-1) - torch.log(std).sum(-1) - 0.5 * x.shape[-1] * LOG_2PI
 
 
+def cholesky_log_prob(x, mean, chol):
+    """log N(x; mean, S Sᵀ) for a lower-triangular S (torch, batched over leading axes;
+    chol broadcasts against x's trailing (T, d) axes as (T, d, d))."""
+    diff = (x - mean).unsqueeze(-1)
+    z = torch.linalg.solve_triangular(chol.expand(diff.shape[:-2] + chol.shape[-2:]), diff,
+                                      upper=False).squeeze(-1)
+    half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    return -0.5 * (z ** 2).sum(-1) - half_logdet - 0.5 * x.shape[-1] * LOG_2PI
+
+
 def bhattacharyya(mean1, cov1, mean2, cov2) -> np.ndarray:
     """Bhattacharyya distance between N(mean1, cov1) and N(mean2, cov2), batched over leading axes
     (numpy): D_B = ⅛ Δμᵀ Σ⁻¹ Δμ + ½ ln(|Σ| / √(|Σ1||Σ2|)), Σ = (Σ1 + Σ2)/2."""

@@ -194,13 +194,24 @@ class TimeGaussian:
 
     # Fitting ------------------------------------------------------------------------------
     @classmethod
-    def fit(cls, z, reg=1e-6) -> "TimeGaussian":
+    def fit(cls, z, reg=1e-6, shrinkage: float = 0.0) -> "TimeGaussian":
         """Closed-form maximum likelihood (regularized): z (N, T, D) → one model,
-        (G, M, T, D) → G models."""
+        (G, M, T, D) → G models.
+
+        shrinkage λ ∈ [0, 1] blends each covariance with its diagonal, (1 − λ) S + λ diag(S):
+        with few samples (13 demonstrations in 4–6 dimensions) the ML covariance's smallest
+        eigenvalues are far too small, and a generator matched to it is under-dispersed.
+        """
+        if not 0.0 <= shrinkage <= 1.0:
+            raise ValueError(f"shrinkage: expected 0 ≤ shrinkage ≤ 1, got {shrinkage}")
         z_tm, batched = _time_major(z)
         model = cls.__new__(cls)
         model.batched, model.reg = batched, np.asarray(reg, np.float64)
         mean, cov = _moments(z_tm)
+        if shrinkage > 0.0:
+            diag = np.einsum("...ii->...i", cov)
+            cov = (1.0 - shrinkage) * cov
+            np.einsum("...ii->...i", cov)[...] += shrinkage * diag
         model._set(mean, cov + model._reg_matrix(z_tm.shape[1]))
         return model
 

@@ -18,17 +18,23 @@ class TimeFeedbackPolicy(nn.Module):
         diagonal, positive, and bounded so that the discrete closed loop stays stable at dt;
       d(t) = K_p(t) x*(t) + K_v(t) v*(t) + f(t), with x*, v*, f = Φ(s) W: a target state and a
         feed-forward force, so that changing a gain does not move the mean motion;
-      Σ(t) = diag(exp(Φ(s) W_logstd))².
+      Σ(t) = S(t) S(t)ᵀ with S lower triangular: diagonal exp(Φ(s) W_logstd), strictly lower
+        entries Φ(s) W_offdiag (full_noise=True; zero and fixed otherwise). A full Σ lets the noise
+        act along the path, the way timing variations of the demonstrations do.
     """
 
     def __init__(self, dim: int, duration: float, n_basis: int = 30, kp_max: float = 1000.0,
-                 kv_max: float = 100.0, width_factor: float = 1.0):
+                 kv_max: float = 100.0, width_factor: float = 1.0, full_noise: bool = True):
         super().__init__()
         self.dim, self.duration = int(dim), float(duration)
         self.kp_max, self.kv_max = float(kp_max), float(kv_max)
         self.basis = NormalizedGaussianBasis(n_basis, width_factor)
         # One tensor for the six weight sets (one matmul per evaluation), rows named by TERMS.
         self.weights = nn.Parameter(torch.zeros(len(self.TERMS), n_basis, dim, dtype=torch.float64))
+        self.full_noise = bool(full_noise)
+        self._lower = torch.tril_indices(dim, dim, offset=-1)
+        if self.full_noise:
+            self.noise_offdiag = nn.Parameter(torch.zeros(n_basis, self._lower.shape[1], dtype=torch.float64))
 
     TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
 
@@ -90,12 +96,23 @@ class TimeFeedbackPolicy(nn.Module):
         kv = self.kv_max * torch.sigmoid(values[1])
         return kp, kv, values[2], values[3], values[4], torch.exp(values[5])
 
+    def noise_factor(self, std, basis):
+        """S (T, d, d): lower-triangular factor of Σ(t)."""
+        S = torch.diag_embed(std)
+        if self.full_noise and self.dim > 1:
+            lower = torch.zeros_like(S)
+            lower[:, self._lower[0], self._lower[1]] = basis @ self.noise_offdiag
+            S = S + lower
+        return S
+
     def linear_gaussian(self, phase=None, basis=None):
         """The policy as u = −K ξ + k + S ε: K (T, d, 2d), k (T, d), S (T, d, d)."""
-        kp, kv, xs, vs, ff, std = self.terms(phase, basis)
+        if basis is None:
+            basis = self.basis_matrix(phase)
+        kp, kv, xs, vs, ff, std = self.terms(basis=basis)
         K = torch.cat([torch.diag_embed(kp), torch.diag_embed(kv)], dim=-1)
         k = kp * xs + kv * vs + ff
-        return K, k, torch.diag_embed(std)
+        return K, k, self.noise_factor(std, basis)
 
     def mean(self, state, phase):
         """Mean command for states (..., T, 2d) at the T phases."""
@@ -104,14 +121,16 @@ class TimeFeedbackPolicy(nn.Module):
 
     def log_prob(self, state, control, phase):
         """log π(u_t | ξ_t, t) for (..., T, ·) arrays → (..., T)."""
-        from ..gaussian import diagonal_log_prob
-        _, _, _, _, _, std = self.terms(phase)
-        return diagonal_log_prob(torch.as_tensor(control, dtype=std.dtype), self.mean(state, phase), std)
+        from ..gaussian import cholesky_log_prob
+        K, k, S = self.linear_gaussian(phase)
+        state = torch.as_tensor(state, dtype=k.dtype)
+        mean = k - torch.einsum("tij,...tj->...ti", K, state)
+        return cholesky_log_prob(torch.as_tensor(control, dtype=k.dtype), mean, S)
 
     def config(self) -> dict:
         return {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
                 "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,
-                "width_factor": self.basis.width_factor}
+                "width_factor": self.basis.width_factor, "full_noise": self.full_noise}
 
     @classmethod
     def from_config(cls, config: dict) -> "TimeFeedbackPolicy":

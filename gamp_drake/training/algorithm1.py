@@ -29,6 +29,7 @@ class Algorithm1Config:
     time_reduction: str = "mean"   # "mean" or "sum" of per-step log-densities (see generator_loss)
     q_reg: float = 0.01            # covariance floor of q_data and q_samples, as a fraction of
                                    # each coordinate's time-averaged demo variance
+    q_data_shrinkage: float = 0.0  # blend q_data's covariances with their diagonals (few demos)
     features: str = "state_control"  # discriminator features: [ξ_t, u_t] (eq. 5) or "state" ξ_t
     grad_clip: float = 10.0        # max gradient norm (0 disables)
     seed: int = 0
@@ -82,7 +83,7 @@ class RobustTrainer:
     def fit_q_data(self) -> TimeGaussian:
         z = self.demo_features()
         self.q_reg = relative_reg(z, self.config.q_reg)
-        self.q_data = TimeGaussian.fit(z, reg=self.q_reg)
+        self.q_data = TimeGaussian.fit(z, reg=self.q_reg, shrinkage=self.config.q_data_shrinkage)
         return self.q_data
 
     def features(self, trajectory):

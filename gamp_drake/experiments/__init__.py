@@ -1,0 +1,1 @@
+"""One module per paper experiment, each behind a `gamp-drake` subcommand."""
