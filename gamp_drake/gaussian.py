@@ -17,13 +17,15 @@ def diagonal_log_prob(x, mean, std):
 
 
 def cholesky_log_prob(x, mean, chol):
-    """log N(x; mean, S Sᵀ) for a lower-triangular S (torch, batched over leading axes;
-    chol broadcasts against x's trailing (T, d) axes as (T, d, d))."""
-    diff = (x - mean).unsqueeze(-1)
-    z = torch.linalg.solve_triangular(chol.expand(diff.shape[:-2] + chol.shape[-2:]), diff,
-                                      upper=False).squeeze(-1)
+    """log N(x; mean, S Sᵀ) for a lower-triangular S (torch): x, mean (..., T, d), chol (T, d, d);
+    one triangular solve per time step for all leading samples."""
+    diff = (x - mean).movedim(-2, 0)  # (T, ..., d)
+    T, d = diff.shape[0], diff.shape[-1]
+    flat = diff.reshape(T, -1, d).transpose(1, 2)  # (T, d, n)
+    z = torch.linalg.solve_triangular(chol, flat, upper=False)
+    quad = (z ** 2).sum(1).transpose(0, 1).reshape(diff.shape[1:-1] + (T,))
     half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-    return -0.5 * (z ** 2).sum(-1) - half_logdet - 0.5 * x.shape[-1] * LOG_2PI
+    return -0.5 * quad - half_logdet - 0.5 * d * LOG_2PI
 
 
 def bhattacharyya(mean1, cov1, mean2, cov2) -> np.ndarray:

@@ -11,7 +11,7 @@ def _letters(args) -> int:
     config = LettersConfig(data_dir=args.data_dir,
                            letters=args.letters.split(",") if args.letters else None,
                            seconds=args.seconds, iterations=args.iterations, seed=args.seed,
-                           n_eval_samples=args.eval_samples)
+                           n_eval_samples=args.eval_samples, methods=args.methods.split(","))
     checkpoints = args.checkpoints
     if checkpoints is None and args.out:
         from pathlib import Path
@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="optional iteration cap per letter")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-samples", type=int, default=20)
+    p.add_argument("--methods", default="gamp,promp,gmr_lqt,hmm_lqt,bc",
+                   help="comma-separated subset of gamp,promp,gmr_lqt,hmm_lqt,bc")
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")

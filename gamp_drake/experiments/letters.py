@@ -1,5 +1,6 @@
-"""The 2-D letters experiment (paper, appendix B.1): robust GAMP over p(θ_f), evaluated in three
-environments with MSE and Bhattacharyya distance."""
+"""The 2-D letters experiment (paper, appendix B.1 and its table): robust GAMP over p(θ_f) and the
+baselines (ProMP, GMR + LQT, HMM + LQT, behaviour cloning), evaluated in three environments with
+MSE and Bhattacharyya distance on the same data, noise draws and metric code."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ from ..data import atomic_write, default_data_dir, load_lasa, load_letters
 from ..dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState,
                         UniformParameterDistribution)
 from ..metrics import distribution_metrics
+from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
 from ..policies import TimeFeedbackPolicy
-from ..training import Algorithm1Config, RobustTrainer, save_checkpoint
+from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
+                        fit_behaviour_cloning, save_checkpoint)
 
 #: The paper's three evaluation environments (paper scale: metres, newtons, unit mass).
 PAPER_ENVIRONMENTS = {
@@ -25,6 +28,7 @@ PAPER_ENVIRONMENTS = {
     "theta3": DynamicsParameters(init_position_noise_std=0.035), # initial-position noise, 3.5 cm
 }
 DEFAULT_LASA_SHAPES = ("GShape", "Sshape")
+METHODS = ("gamp", "promp", "gmr_lqt", "hmm_lqt", "bc")
 
 
 @dataclass
@@ -37,6 +41,11 @@ class LettersConfig:
     iterations: int | None = None        # optional iteration cap (whichever comes first)
     seed: int = 0
     n_eval_samples: int = 20
+    methods: tuple[str, ...] = METHODS
+    # Baselines.
+    promp_basis: int = 30
+    gmm_components: int = 10
+    hmm_states: int = 10
     # Policy (eq. 15).
     n_basis: int = 30
     kp_init: float = 100.0
@@ -60,6 +69,10 @@ class LettersConfig:
             raise ValueError(f"seconds: expected > 0, got {self.seconds}")
         if self.n_eval_samples < 2:
             raise ValueError(f"n_eval_samples: expected ≥ 2, got {self.n_eval_samples}")
+        self.methods = tuple(self.methods)
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ValueError(f"methods: unknown {unknown or 'none given'}; expected a subset of {METHODS}")
 
 
 def load_dataset(config: LettersConfig) -> dict:
@@ -100,16 +113,42 @@ def evaluate_sampler(sample_states, demos, environments=None, n_samples: int = 2
     return out
 
 
-def gamp_sampler(trainer: RobustTrainer):
+def generator_sampler(generator: TrajectoryGenerator):
+    """sample_states for evaluate_sampler from any policy or controller's generator."""
     def sample(params, n_samples, seed):
-        return trainer.generator.sample([params], n_samples, seed)[0][0]
+        return generator.sample([params], n_samples, seed)[0][0]
     return sample
+
+
+def gamp_sampler(trainer: RobustTrainer):
+    return generator_sampler(trainer.generator)
+
+
+def fit_baseline(method: str, demos, config: LettersConfig) -> TrajectoryGenerator:
+    """Fit one baseline on the demos; its controller runs through the same rollout code and
+    p(ξ1) as GAMP."""
+    dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
+    if method == "promp":
+        controller = ProMP.fit(demos, n_basis=config.promp_basis).controller(dynamics, demos.n_steps)
+    elif method == "gmr_lqt":
+        controller, _ = fit_gmr_lqt(demos, dynamics, n_components=config.gmm_components, seed=config.seed)
+    elif method == "hmm_lqt":
+        controller, _ = fit_hmm_lqt(demos, dynamics, n_states=config.hmm_states)
+    elif method == "bc":
+        torch.manual_seed(config.seed)
+        controller = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=config.n_basis,
+                                                            kp_init=config.kp_init,
+                                                            full_noise=config.full_noise)
+        fit_behaviour_cloning(controller, demos)
+    else:
+        raise ValueError(f"method: unknown baseline {method!r}")
+    return TrajectoryGenerator(controller, dynamics, GaussianInitialState.fit(demos), demos.n_steps)
 
 
 def summarize(per_letter: dict) -> dict:
     """{method: {env: {mse_mean, mse_std, bd_mean, bd_std}}} over letters."""
     summary = {}
-    methods = sorted({m for letter in per_letter.values() for m in letter})
+    methods = list(dict.fromkeys(m for letter in per_letter.values() for m in letter))
     for method in methods:
         envs = {}
         rows = [letter[method] for letter in per_letter.values() if method in letter]
@@ -135,26 +174,39 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_letter(path, demos, samples_by_env: dict, title: str) -> None:
-    """Demos (grey) against samples (colour) in each environment, one panel each."""
+def plot_letter(path, demos, samples: dict, title: str) -> None:
+    """Grid of demos (grey) against samples (colour): rows methods, columns environments.
+    samples: {method: {env: states (n, T, d_ξ)}}."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(samples_by_env), figsize=(4 * len(samples_by_env), 4),
-                             sharex=True, sharey=True)
-    for ax, (env, states) in zip(np.atleast_1d(axes), samples_by_env.items()):
-        for demo in demos.positions:
-            ax.plot(demo[:, 0], demo[:, 1], color="0.5", lw=1.0)
-        for sample in states[..., :2]:
-            ax.plot(sample[:, 0], sample[:, 1], color="tab:red", lw=0.7, alpha=0.7)
-        ax.set_title(env)
-        ax.set_aspect("equal")
+    methods = list(samples)
+    envs = list(next(iter(samples.values())))
+    # Frame the demonstrations (diverging samples leave the frame rather than shrink the letter).
+    low, high = demos.positions.min(axis=(0, 1)), demos.positions.max(axis=(0, 1))
+    pad = 0.35 * (high - low)
+    fig, axes = plt.subplots(len(methods), len(envs), figsize=(3.2 * len(envs), 3.2 * len(methods)),
+                             sharex=True, sharey=True, squeeze=False)
+    for row, method in enumerate(methods):
+        for col, env in enumerate(envs):
+            ax = axes[row, col]
+            for demo in demos.positions:
+                ax.plot(demo[:, 0], demo[:, 1], color="0.55", lw=1.0)
+            for sample in samples[method][env][..., :2]:
+                ax.plot(sample[:, 0], sample[:, 1], color="tab:red", lw=0.7, alpha=0.7)
+            ax.set_xlim(low[0] - pad[0], high[0] + pad[0])
+            ax.set_ylim(low[1] - pad[1], high[1] + pad[1])
+            ax.set_aspect("equal")
+            if row == 0:
+                ax.set_title(env)
+            if col == 0:
+                ax.set_ylabel(method)
     fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -164,26 +216,39 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     torch.set_num_threads(1)  # small batched ops: threads cost more than they bring
     dataset = load_dataset(config)
     results = {"config": asdict(config), "letters": {}, "train_seconds": {}, "iterations": {}}
+    results["fit_seconds"] = {}
     for name, demos in dataset.items():
-        trainer = build_gamp(demos, config)
-        start = time.perf_counter()
-        trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
-        results["train_seconds"][name] = time.perf_counter() - start
-        results["iterations"][name] = trainer.iteration
-        sampler = gamp_sampler(trainer)
-        results["letters"][name] = {"gamp": evaluate_sampler(sampler, demos, n_samples=config.n_eval_samples,
-                                                             seed=config.seed + 1)}
-        if checkpoints is not None:
-            save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,
-                            extra={"letter": name, "iterations": trainer.iteration,
-                                   "initial_state": trainer.generator.initial_state.to_dict()})
+        generators, fit_seconds = {}, {}
+        for method in config.methods:
+            start = time.perf_counter()
+            if method == "gamp":
+                trainer = build_gamp(demos, config)
+                trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
+                results["iterations"][name] = trainer.iteration
+                generators[method] = trainer.generator
+                if checkpoints is not None:
+                    save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,
+                                    extra={"letter": name, "iterations": trainer.iteration,
+                                           "initial_state": trainer.generator.initial_state.to_dict()})
+            else:
+                generators[method] = fit_baseline(method, demos, config)
+            fit_seconds[method] = time.perf_counter() - start
+        if "gamp" in fit_seconds:
+            results["train_seconds"][name] = fit_seconds["gamp"]
+        results["fit_seconds"][name] = fit_seconds
+        # Every method is evaluated on the same environments with the same noise draws.
+        results["letters"][name] = {
+            method: evaluate_sampler(generator_sampler(gen), demos, n_samples=config.n_eval_samples,
+                                     seed=config.seed + 1)
+            for method, gen in generators.items()}
         if plots is not None:
-            samples = {env: sampler(p, config.n_eval_samples, config.seed + 1)
-                       for env, p in PAPER_ENVIRONMENTS.items()}
-            plot_letter(Path(plots) / f"{name}.png", demos, samples, f"{name}: demos vs GAMP samples")
-        g = results["letters"][name]["gamp"]
-        log(f"{name}: {trainer.iteration} it in {results['train_seconds'][name]:.1f} s | " +
-            " | ".join(f"{e} mse {v['mse']:.4f} bd {v['bd']:.3f}" for e, v in g.items()))
+            samples = {method: {env: generator_sampler(gen)(p, config.n_eval_samples, config.seed + 1)
+                                for env, p in PAPER_ENVIRONMENTS.items()}
+                       for method, gen in generators.items()}
+            plot_letter(Path(plots) / f"{name}.png", demos, samples, f"{name}: demonstrations vs samples")
+        for method, row in results["letters"][name].items():
+            log(f"{name} {method:8s} ({fit_seconds[method]:.2f} s) | " +
+                " | ".join(f"{e} mse {v['mse']:.4f} bd {v['bd']:.3f}" for e, v in row.items()))
     results["summary"] = summarize(results["letters"])
     log(format_table(results["summary"]))
     if out is not None:

@@ -14,7 +14,8 @@ class NormalizedGaussianBasis:
     demonstrations' curvature.
     """
 
-    def __init__(self, n_basis: int, width_factor: float = 1.0, margin: float = 0.0):
+    def __init__(self, n_basis: int, width_factor: float = 1.0, margin: float = 0.0,
+                 width: float | None = None):
         if n_basis < 1:
             raise ValueError(f"n_basis: expected ≥ 1, got {n_basis}")
         if not width_factor > 0:
@@ -24,7 +25,7 @@ class NormalizedGaussianBasis:
         self.margin = float(margin)
         self.centers = np.linspace(-margin, 1.0 + margin, n_basis)
         spacing = (1.0 + 2 * margin) / max(n_basis - 1, 1)
-        self.width = width_factor * spacing
+        self.width = width_factor * spacing if width is None else float(width)
 
     def __call__(self, phase) -> np.ndarray:
         """(len(phase), n_basis) activations, rows summing to 1."""
@@ -33,6 +34,13 @@ class NormalizedGaussianBasis:
         logits -= logits.max(axis=1, keepdims=True)
         w = np.exp(logits)
         return w / w.sum(axis=1, keepdims=True)
+
+    def derivative(self, phase) -> np.ndarray:
+        """dφ_i/ds (len(phase), n_basis): φ_i (g_i'/g_i − Σ_j φ_j g_j'/g_j), g_i'/g_i = −(s − c_i)/h²."""
+        s = np.atleast_1d(np.asarray(phase, float))[:, None]
+        phi = self(phase)
+        dlog = -(s - self.centers[None]) / self.width ** 2
+        return phi * (dlog - (phi * dlog).sum(axis=1, keepdims=True))
 
     def torch(self, phase, dtype=torch.float64) -> torch.Tensor:
         return torch.as_tensor(self(phase), dtype=dtype)
@@ -44,7 +52,8 @@ class NormalizedGaussianBasis:
         return np.linalg.solve(gram, Phi.T @ np.asarray(values, float).reshape(len(Phi), -1))
 
     def to_dict(self) -> dict:
-        return {"n_basis": self.n_basis, "width_factor": self.width_factor, "margin": self.margin}
+        return {"n_basis": self.n_basis, "width_factor": self.width_factor, "margin": self.margin,
+                "width": self.width}
 
 
 def phase_of_steps(n_steps: int) -> np.ndarray:
