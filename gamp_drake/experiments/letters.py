@@ -50,6 +50,7 @@ class LettersConfig:
     n_basis: int = 30
     kp_init: float = 100.0
     noise_std_init: float | None = None  # None: the demos' control spread
+    bc_init: bool = False                # start Algorithm 1 from the behaviour-cloning fit
     full_noise: bool = True
     # p(θ_f) for robust training: independent uniform ranges covering the test environments.
     force_noise_range: tuple[float, float] = (0.0, 10.0)
@@ -90,6 +91,8 @@ def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
                                                     kp_init=config.kp_init,
                                                     std_init=config.noise_std_init,
                                                     full_noise=config.full_noise)
+    if config.bc_init:
+        fit_behaviour_cloning(policy, demos)
     dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
     distribution = UniformParameterDistribution(force_noise_std=config.force_noise_range,
                                                 init_position_noise_std=config.init_position_noise_range)
