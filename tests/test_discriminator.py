@@ -107,7 +107,7 @@ def test_fused_loss_equals_composition(reduction):
     z2 = torch.tensor(z.transpose(2, 3, 0, 1).copy(), requires_grad=True)  # (T, D, G, M)
     fused = fused_generator_loss(z2, q_data, q_samples, reduction)
     fused.backward()
-    assert float(fused) == pytest.approx(float(ref.detach()), rel=1e-12)
+    assert float(fused.detach()) == pytest.approx(float(ref.detach()), rel=1e-12)
     np.testing.assert_allclose(z2.grad.numpy().transpose(2, 3, 0, 1), z1.grad.numpy(), atol=1e-12)
 
 

@@ -148,3 +148,15 @@ def test_parameter_validation():
     assert values.min() >= 2 and values.max() <= 4 and 2.8 < values.mean() < 3.2
     sets = FixedParameterSets([{"force_noise_std": 1.0}, DynamicsParameters()])
     assert sets.sample(2, np.random.default_rng(0)) == sets.sets
+
+
+def test_uniform_in_variance():
+    from gamp_drake.dynamics import UniformParameterDistribution, distribution_from_dict
+    dist = UniformParameterDistribution("variance", force_noise_std=(0.0, 10.0))
+    values = np.array([d.force_noise_std for d in dist.sample(20000, np.random.default_rng(0))])
+    assert (values ** 2).mean() == pytest.approx(50.0, rel=0.02)   # E[s²] = (0 + 100) / 2
+    assert values.mean() == pytest.approx(20 / 3, rel=0.02)        # E[s] = ⅔ · 10
+    again = distribution_from_dict(dist.to_dict())
+    assert again.uniform_in == "variance" and again.ranges == dist.ranges
+    with pytest.raises(ValueError, match="uniform_in"):
+        UniformParameterDistribution("log", force_noise_std=(0, 1))

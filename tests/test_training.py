@@ -115,3 +115,17 @@ def test_letters_cli_reports_bad_input(tmp_path, capsys):
     from gamp_drake.experiments.cli import main
     assert main(["letters", "--data-dir", str(tmp_path), "--seconds", "1"]) == 2
     assert "no letter files" in capsys.readouterr().err
+
+
+def test_q_samples_restart_when_parameters_are_redrawn(synthetic_demos):
+    """Memory blends q_samples across iterations only while θ_f stays the same."""
+    trainer = make_trainer(synthetic_demos, resample_every=3, memory=0.5)
+    fits = []
+    original = trainer.train_discriminator
+
+    def spy(z, restart=False):
+        fits.append(restart)
+        return original(z, restart)
+    trainer.train_discriminator = spy
+    trainer.train(iterations=7, progress=False)
+    assert fits == [True, False, False, True, False, False, True]

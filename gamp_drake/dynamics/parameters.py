@@ -33,9 +33,18 @@ def stack_parameters(params) -> dict[str, np.ndarray]:
 
 
 class UniformParameterDistribution:
-    """p(θ_f): each field independently uniform on [low, high]."""
+    """p(θ_f): each field independently uniform on [low, high].
 
-    def __init__(self, **ranges):
+    uniform_in="variance" draws each std s with s² ~ U[low², high²] instead: noise adds in
+    variance, so this spreads the draws evenly in the quantity that sets the sample spread
+    (under "std", E[s²] = (low² + low·high + high²)/3 sits below the midpoint of the range's
+    variances and the policy is tuned towards the low-noise end).
+    """
+
+    def __init__(self, uniform_in: str = "std", **ranges):
+        if uniform_in not in ("std", "variance"):
+            raise ValueError(f"uniform_in: expected 'std' or 'variance', got {uniform_in!r}")
+        self.uniform_in = uniform_in
         known = {f.name for f in fields(DynamicsParameters)}
         for name, (low, high) in ranges.items():
             if name not in known:
@@ -45,11 +54,15 @@ class UniformParameterDistribution:
         self.ranges = {k: (float(a), float(b)) for k, (a, b) in ranges.items()}
 
     def sample(self, n: int, rng: np.random.Generator) -> list[DynamicsParameters]:
-        draws = {k: rng.uniform(a, b, size=n) for k, (a, b) in self.ranges.items()}
+        if self.uniform_in == "variance":
+            draws = {k: np.sqrt(rng.uniform(a * a, b * b, size=n)) for k, (a, b) in self.ranges.items()}
+        else:
+            draws = {k: rng.uniform(a, b, size=n) for k, (a, b) in self.ranges.items()}
         return [DynamicsParameters(**{k: float(v[i]) for k, v in draws.items()}) for i in range(n)]
 
     def to_dict(self) -> dict:
-        return {"kind": "uniform", "ranges": {k: list(v) for k, v in self.ranges.items()}}
+        return {"kind": "uniform", "uniform_in": self.uniform_in,
+                "ranges": {k: list(v) for k, v in self.ranges.items()}}
 
 
 class FixedParameterSets:
@@ -72,7 +85,8 @@ class FixedParameterSets:
 
 def distribution_from_dict(data: dict):
     if data["kind"] == "uniform":
-        return UniformParameterDistribution(**{k: tuple(v) for k, v in data["ranges"].items()})
+        return UniformParameterDistribution(data.get("uniform_in", "std"),
+                                            **{k: tuple(v) for k, v in data["ranges"].items()})
     if data["kind"] == "fixed":
         return FixedParameterSets(data["sets"])
     raise ValueError(f"kind: unknown parameter distribution {data['kind']!r}")

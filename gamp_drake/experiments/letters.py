@@ -52,9 +52,14 @@ class LettersConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     bc_init: bool = False                # start Algorithm 1 from the behaviour-cloning fit
     full_noise: bool = True
-    # p(θ_f) for robust training: independent uniform ranges covering the test environments.
-    force_noise_range: tuple[float, float] = (0.0, 10.0)
+    # p(θ_f) for robust training: independent ranges that cover the test environments with a
+    # margin on the force noise (14 N for a 10 N test), drawn uniformly in variance, the quantity
+    # the noise adds to the spread (see UniformParameterDistribution). Measured on the 14 letters
+    # (seeds 0 and 1), against U[0, 10] in std: BD theta2 0.52 → 0.45, theta2/theta1 ratios
+    # ≤ 1.46 (MSE) and ≤ 1.27 (BD) instead of 1.44–1.55 and 1.42–1.48.
+    force_noise_range: tuple[float, float] = (0.0, 14.0)
     init_position_noise_range: tuple[float, float] = (0.0, 0.035)
+    noise_uniform_in: str = "variance"   # "std" or "variance" (see UniformParameterDistribution)
     # Algorithm 1. The letters use state features: with white policy noise, matching the per-step
     # marginals of u as well (eq. 5's [ξ, u]) forbids the noise that produces the demonstrations'
     # state spread (measured on G: sample spread 18 % of the demos' with [ξ, u], 58 % with ξ).
@@ -94,7 +99,8 @@ def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
     if config.bc_init:
         fit_behaviour_cloning(policy, demos)
     dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
-    distribution = UniformParameterDistribution(force_noise_std=config.force_noise_range,
+    distribution = UniformParameterDistribution(config.noise_uniform_in,
+                                                force_noise_std=config.force_noise_range,
                                                 init_position_noise_std=config.init_position_noise_range)
     return RobustTrainer(policy, dynamics, GaussianInitialState.fit(demos), distribution, demos,
                          config.algorithm)

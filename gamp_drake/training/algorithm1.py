@@ -25,7 +25,8 @@ class Algorithm1Config:
     n_samples: int = 32            # M trajectories per θ_f
     learning_rate: float = 0.01    # Adam on the policy parameters
     memory: float = 0.5            # q_samples update: weight of the previous model
-    resample_every: int = 1        # redraw the L θ_f every this many iterations
+    resample_every: int = 1        # redraw the L θ_f every this many iterations (q_samples
+                                   # restarts then: memory acts between redraws only)
     time_reduction: str = "mean"   # "mean" or "sum" of per-step log-densities (see generator_loss)
     q_reg: float = 0.01            # covariance floor of q_data and q_samples, as a fraction of
                                    # each coordinate's time-averaged demo variance
@@ -98,14 +99,21 @@ class RobustTrainer:
             return self.demos.state
         return trajectory_features(self.demos.state, self.demos.control)
 
-    def _draw_parameters(self):
+    def _draw_parameters(self) -> bool:
+        """Redraw the L θ_f every `resample_every` iterations; True when they changed."""
         if self.params is None or self.iteration % self.config.resample_every == 0:
-            self.params = self.parameter_distribution.sample(self.config.n_dynamics, self.rng)
+            new = self.parameter_distribution.sample(self.config.n_dynamics, self.rng)
+            changed = new != self.params
+            self.params = new
+            return changed
+        return False
 
-    def train_discriminator(self, z) -> TimeGaussian:
-        """Refit q_samples^(j) for every j on z (L, M, T, D) (detached)."""
+    def train_discriminator(self, z, restart: bool = False) -> TimeGaussian:
+        """Refit q_samples^(j) for every j on z (L, M, T, D) (detached): with memory while the
+        θ_f^(j) stay the same, from scratch when they were redrawn (restart), so that each
+        q_samples^(j) models the samples of its own dynamics rather than a blend of past ones."""
         z = z.detach()
-        if self.q_samples is None:
+        if self.q_samples is None or restart:
             self.q_samples = TimeGaussian.fit(z, reg=self.q_reg)
         else:
             self.q_samples.update(z, self.config.memory)
@@ -114,13 +122,13 @@ class RobustTrainer:
     def step(self) -> float:
         """One iteration of Algorithm 1; returns the generator loss."""
         cfg = self.config
-        self._draw_parameters()
+        redrawn = self._draw_parameters()
         noise = self.generator.noise(cfg.n_dynamics, cfg.n_samples, self.noise_rng)
         trajectory = self.generator.rollout_time_major(self.params, noise)  # (T, n + d_u, L·M)
         z = self.features(trajectory)  # (T, D, L·M)
         T, D, N = z.shape
         z_groups = z.view(T, D, cfg.n_dynamics, cfg.n_samples)
-        self.train_discriminator(z_groups.permute(2, 3, 0, 1))
+        self.train_discriminator(z_groups.permute(2, 3, 0, 1), restart=redrawn)
         loss = fused_generator_loss(z_groups, self.q_data, self.q_samples, cfg.time_reduction)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
