@@ -10,12 +10,6 @@ import torch
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def diagonal_log_prob(x, mean, std):
-    """log N(x; mean, diag(std²)) summed over the last axis (torch)."""
-    z = (x - mean) / std
-    return -0.5 * (z ** 2).sum(-1) - torch.log(std).sum(-1) - 0.5 * x.shape[-1] * LOG_2PI
-
-
 def cholesky_log_prob(x, mean, chol):
     """log N(x; mean, S Sᵀ) for a lower-triangular S (torch): x, mean (..., T, d), chol (T, d, d);
     one triangular solve per time step for all leading samples."""

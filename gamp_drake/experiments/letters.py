@@ -234,6 +234,7 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
                 trainer = build_gamp(demos, config)
                 trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
                 results["iterations"][name] = trainer.iteration
+                results.setdefault("gamp_gains", {})[name] = trainer.policy.gains_summary(demos.n_steps)
                 generators[method] = trainer.generator
                 if checkpoints is not None:
                     save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,

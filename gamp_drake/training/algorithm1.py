@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -170,8 +170,6 @@ class RobustTrainer:
         self.history["seconds"].append(time.perf_counter() - start)
         return self.history
 
-    def config_dict(self) -> dict:
-        return asdict(self.config)
 
 
 def _clip_grad_norm(parameters, max_norm: float) -> None:
