@@ -1,0 +1,104 @@
+"""Batched, differentiable forward kinematics in torch, built from a parsed MultibodyPlant.
+
+The chain (fixed joint offsets, revolute axes, welds, the target frame's offset) is read from the
+plant's kinematic tree, so the model file and the torch kinematics cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from pydrake.multibody.tree import JointIndex
+
+
+class KinematicChain:
+    """Pose and geometric Jacobian of a frame of `plant` as functions of the revolute joint
+    positions along the path from the world (torch, batched over leading axes of q)."""
+
+    def __init__(self, plant, frame, joint_names=None):
+        self.frame_name = frame.name()
+        inboard = {}
+        for i in range(plant.num_joints()):
+            joint = plant.get_joint(JointIndex(i))
+            inboard[int(joint.child_body().index())] = joint
+        steps, body = [], frame.body()
+        while int(body.index()) != int(plant.world_body().index()):
+            joint = inboard[int(body.index())]
+            steps.append(joint)
+            body = joint.parent_body()
+        steps.reverse()
+        # The chain as a list of fixed transforms (R, p) and revolute axes, read once: per joint
+        # X_PF (joint frame on the parent body), the joint's motion (axis, or X_FM of a weld),
+        # X_MC (child body from the joint frame on the child); last the target's offset.
+        self._steps = []  # ("fixed", R, p) or ("revolute", axis)
+        revolute = []
+
+        def fixed(X):
+            self._steps.append(("fixed", torch.tensor(X.rotation().matrix()),
+                                torch.tensor(np.array(X.translation()))))
+        for joint in steps:
+            fixed(joint.frame_on_parent().GetFixedPoseInBodyFrame())
+            kind = joint.type_name()
+            if kind == "revolute":
+                self._steps.append(("revolute", torch.tensor(np.array(joint.revolute_axis()))))
+                revolute.append(joint.name())
+            elif kind == "weld":
+                fixed(joint.X_FM())
+            else:
+                raise ValueError(f"joint {joint.name()!r}: kinematics supports revolute and weld "
+                                 f"joints, got {kind}")
+            fixed(joint.frame_on_child().GetFixedPoseInBodyFrame().inverse())
+        fixed(frame.GetFixedPoseInBodyFrame())
+        self.joint_names = tuple(revolute)
+        if joint_names is not None and tuple(joint_names) != self.joint_names:
+            raise ValueError(f"joint_names: the chain to {self.frame_name!r} has {self.joint_names}")
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    def forward(self, q):
+        """q (..., n_joints) → rotation R_WT (..., 3, 3), position p_WT (..., 3), and for each
+        revolute joint its world axis (..., n, 3) and origin (..., n, 3)."""
+        q = torch.as_tensor(q, dtype=torch.float64)
+        batch = q.shape[:-1]
+        R = torch.eye(3, dtype=q.dtype).expand(batch + (3, 3))
+        p = torch.zeros(batch + (3,), dtype=q.dtype)
+        if q.shape[-1] != self.n_joints:
+            raise ValueError(f"q: expected (..., {self.n_joints}) positions of {self.joint_names}, "
+                             f"got shape {tuple(q.shape)}")
+        axes, origins, k = [], [], 0
+        for step in self._steps:
+            if step[0] == "fixed":
+                _, Rl, pl = step
+                p = p + (R @ pl.unsqueeze(-1)).squeeze(-1)
+                R = R @ Rl
+            else:
+                axis = step[1]
+                axes.append((R @ axis.unsqueeze(-1)).squeeze(-1))
+                origins.append(p)
+                R = R @ _axis_rotation(axis, q[..., k])
+                k += 1
+        return R, p, torch.stack(axes, -2), torch.stack(origins, -2)
+
+    def pose(self, q):
+        """(R_WT (..., 3, 3), p_WT (..., 3))."""
+        R, p, _, _ = self.forward(q)
+        return R, p
+
+    def jacobian(self, q):
+        """Geometric Jacobian (..., 6, n): rows [ω; v] of the target frame's origin in the world,
+        the layout of Drake's CalcJacobianSpatialVelocity."""
+        R, p, axes, origins = self.forward(q)
+        linear = torch.cross(axes, p.unsqueeze(-2) - origins, dim=-1)
+        return torch.cat([axes, linear], dim=-1).transpose(-1, -2)
+
+
+def _axis_rotation(axis, angle):
+    """Rodrigues: rotation by `angle` (...,) about the unit `axis` (3,)."""
+    x, y, z = axis
+    zero = torch.zeros((), dtype=angle.dtype)
+    K = torch.stack([torch.stack([zero, -z, y]), torch.stack([z, zero, -x]),
+                     torch.stack([-y, x, zero])])
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    return torch.eye(3, dtype=angle.dtype) + s * K + (1 - c) * (K @ K)
