@@ -37,7 +37,7 @@ class ProMP:
         phase = phase_of_steps(demos.n_steps)
         weights = np.stack([basis.fit(phase, y, reg=1e-10).T.ravel() for y in demos.positions])
         cov = np.cov(weights, rowvar=False, bias=True) + reg * np.eye(weights.shape[1])
-        return cls(basis, d, demos.duration, weights.mean(0), cov)
+        return cls(basis, d, demos.time_span, weights.mean(0), cov)
 
     # Features ------------------------------------------------------------------------------
     def position_features(self, phase) -> np.ndarray:

@@ -62,6 +62,12 @@ class Demonstrations:
     def duration(self) -> float:
         return self.dt * self.n_steps
 
+    @property
+    def time_span(self) -> float:
+        """Time from the first to the last step, (n_steps − 1) · dt: step k is at phase
+        k / (n_steps − 1) = t_k / time_span."""
+        return self.dt * (self.n_steps - 1)
+
     # Double-integrator views --------------------------------------------------------------
     @property
     def positions(self) -> np.ndarray:

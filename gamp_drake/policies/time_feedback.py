@@ -13,7 +13,7 @@ class TimeFeedbackPolicy(nn.Module):
     """π(u | ξ, t) = N(u; −K_p(t) x − K_v(t) ẋ + d(t), Σ(t)) for state ξ = [x, ẋ] (eq. 15).
 
     Parametrization (all terms linear in normalized Gaussian basis functions of the phase
-    s = t / duration):
+    s = t / duration, duration being the time of the last step (phase 1)):
       K_p(t) = diag(kp_max · sigmoid(Φ(s) W_kp)), K_v(t) = diag(kv_max · sigmoid(Φ(s) W_kv)):
         diagonal, positive, and bounded so that the discrete closed loop stays stable at dt;
       d(t) = K_p(t) x*(t) + K_v(t) v*(t) + f(t), with x*, v*, f = Φ(s) W: a target state and a
@@ -55,7 +55,7 @@ class TimeFeedbackPolicy(nn.Module):
         demo; moderate constant gains (kv defaults to critical damping 2√kp at unit mass); Σ from
         the demos' control spread (std_init overrides)."""
         dim = demos.state_dim // 2
-        policy = cls(dim, demos.duration, n_basis=n_basis, **kwargs)
+        policy = cls(dim, demos.time_span, n_basis=n_basis, **kwargs)
         phase = phase_of_steps(demos.n_steps)
         mean_pos = demos.positions.mean(0)
         mean_vel = demos.velocities.mean(0)

@@ -1,0 +1,103 @@
+"""Drake LeafSystems for gamp_drake policies and dynamics models."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from ..policies import LinearGaussianController, TimeFeedbackPolicy
+
+
+class LinearGaussianSnapshot:
+    """Numpy snapshot of a time-dependent linear-Gaussian policy u = −K(t) ξ + k(t) + S(t) ε,
+    tabulated at the update times t_j = j · period (one table lookup per step)."""
+
+    def __init__(self, policy, period: float, duration: float):
+        n_steps = int(round(duration / period)) + 1
+        times = np.arange(n_steps) * period
+        with torch.no_grad():
+            if isinstance(policy, TimeFeedbackPolicy):
+                K, k, S = policy.linear_gaussian(policy.phase(times))
+            elif isinstance(policy, LinearGaussianController):
+                K, k, S = policy.linear_gaussian(np.clip(times / duration, 0.0, 1.0))
+            else:
+                raise TypeError(f"policy: no snapshot for {type(policy).__name__}")
+        self.K, self.k, self.S = (np.ascontiguousarray(x.numpy()) for x in (K, k, S))
+        self.period = float(period)
+        self.state_dim, self.control_dim = self.K.shape[2], self.K.shape[1]
+
+    def index(self, time: float) -> int:
+        return min(int(time / self.period + 1e-9), len(self.k) - 1)
+
+    def __call__(self, time: float, state, noise) -> np.ndarray:
+        j = self.index(time)
+        return self.k[j] - self.K[j] @ state + self.S[j] @ noise
+
+
+class PolicySystem(LeafSystem):
+    """A gamp_drake policy as a Drake system.
+
+    Inputs: `state` (ξ), `noise` (standard normal, d_u; feed it from a RandomSource and seed runs
+    with SetRandomContext). Output: `command` (u). With `hold=True` (for continuous plants) the
+    command is a discrete state refreshed every `period` (zero-order hold); with `hold=False`
+    (for discrete-time models that hold the command themselves) it is computed directly from
+    the inputs. The policy runs as a numpy snapshot taken at construction.
+    """
+
+    def __init__(self, policy, period: float = 1e-3, duration: float | None = None,
+                 hold: bool = True):
+        super().__init__()
+        duration = duration if duration is not None else getattr(policy, "duration", None)
+        if duration is None:
+            raise ValueError("duration: give the movement's duration for this policy")
+        self.snapshot = LinearGaussianSnapshot(policy, period, duration)
+        n, du = self.snapshot.state_dim, self.snapshot.control_dim
+        self.period, self.hold = float(period), bool(hold)
+        self.state_port = self.DeclareVectorInputPort("state", n)
+        self.noise_port = self.DeclareVectorInputPort("noise", du)
+        if hold:
+            self._command = self.DeclareDiscreteState(du)
+            self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+            self.DeclareStateOutputPort("command", self._command)
+        else:
+            self.DeclareVectorOutputPort("command", du, self._calc_command)
+
+    def _evaluate(self, context) -> np.ndarray:
+        return self.snapshot(context.get_time(), self.state_port.Eval(context),
+                             self.noise_port.Eval(context))
+
+    def _update(self, context, discrete_state):
+        discrete_state.set_value(self._evaluate(context))
+
+    def _calc_command(self, context, output: BasicVector):
+        output.SetFromVector(self._evaluate(context))
+
+
+class LearnedDynamicsSystem(LeafSystem):
+    """A gamp_drake dynamics model as a discrete-time system, usable in place of the plant.
+
+    ξ_{k+1} = model.step(ξ_k, u_k + σ_f η_k) every `period`; inputs `command` (u) and
+    `force_noise` (η, standard normal; optional, zero when unconnected); output `state`.
+    """
+
+    def __init__(self, dynamics, initial_state, force_noise_std: float = 0.0):
+        super().__init__()
+        self.dynamics = dynamics
+        self.force_noise_std = float(force_noise_std)
+        n, du = dynamics.state_dim, dynamics.control_dim
+        self.command_port = self.DeclareVectorInputPort("command", du)
+        self.noise_port = self.DeclareVectorInputPort("force_noise", du)
+        self._state = self.DeclareDiscreteState(np.asarray(initial_state, float))
+        self.DeclarePeriodicDiscreteUpdateEvent(dynamics.dt, 0.0, self._update)
+        self.DeclareStateOutputPort("state", self._state)
+
+    def set_initial_state(self, context, state) -> None:
+        context.SetDiscreteState(self._state, np.asarray(state, float))
+
+    def _update(self, context, discrete_state):
+        force = self.command_port.Eval(context)
+        if self.force_noise_std > 0 and self.noise_port.HasValue(context):
+            force = force + self.force_noise_std * self.noise_port.Eval(context)
+        xi = context.get_discrete_state(self._state).get_value()
+        discrete_state.set_value(self.dynamics.step(xi, force))
