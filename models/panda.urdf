@@ -10,7 +10,7 @@
   - geometry: capsules and cylinders approximating each link; a pen tool on the hand with a
     sphere tip (frame pen_tip at the sphere's centre, 0.16 m from the flange along its z).
 -->
-<robot name="panda">
+<robot name="panda" xmlns:drake="http://drake.mit.edu">
   <link name="panda_link0">
     <inertial>
       <origin xyz="-0.041018 -0.00014 0.049974" rpy="0 0 0"/>
@@ -160,6 +160,14 @@
       <material name="blue"><color rgba="0.1 0.2 0.8 1"/></material></visual>
     <visual><origin xyz="0 0 0.1"/><geometry><sphere radius="0.005"/></geometry>
       <material name="black"><color rgba="0.05 0.05 0.05 1"/></material></visual>
-    <collision name="pen_tip_collision"><origin xyz="0 0 0.1"/><geometry><sphere radius="0.005"/></geometry></collision>
+    <collision name="pen_tip_collision"><origin xyz="0 0 0.1"/><geometry><sphere radius="0.005"/></geometry>
+      <drake:proximity_properties>
+        <drake:compliant_hydroelastic/>
+        <drake:hydroelastic_modulus value="5e6"/>
+        <drake:mesh_resolution_hint value="0.002"/>
+        <drake:mu_dynamic value="0.3"/>
+        <drake:mu_static value="0.4"/>
+      </drake:proximity_properties>
+    </collision>
   </link>
 </robot>

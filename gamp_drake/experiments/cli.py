@@ -21,6 +21,13 @@ def _letters(args) -> int:
     return 0
 
 
+def _panda_demo(args) -> int:
+    from .panda_demo import PandaDemoConfig, run_panda_demo
+    run_panda_demo(PandaDemoConfig(letter=args.letter, data_dir=args.data_dir, contact=args.contact,
+                                   seed=args.seed), args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gamp-drake", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -39,6 +46,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_letters)
+
+    p = sub.add_parser("panda-demo", help="the Drake Panda draws a letter with a scripted policy")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--letter", default="GShape", help="LASA shape, or a letter with --data-dir")
+    p.add_argument("--data-dir", help="folder of PbDlib letter .mat files")
+    p.add_argument("--contact", default="point", choices=["point", "hydroelastic"])
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_panda_demo)
     return parser
 
 

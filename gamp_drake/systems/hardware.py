@@ -1,0 +1,165 @@
+"""The hardware-equivalent diagram: a policy commanding Cartesian forces at the pen tip of the
+Panda MultibodyPlant (table, paper, optional box, point or hydroelastic contact), logged in the
+Demonstrations layout, optionally shown and recorded in Meshcat."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common import RandomDistribution, RandomGenerator
+from pydrake.geometry import Meshcat, MeshcatVisualizer, Rgba
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, ContactModel, MultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import RandomSource, VectorLogSink
+
+from ..data import Demonstrations
+from ..policies import LinearGaussianController
+from .controllers import CartesianForceController, TaskSpaceState
+from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
+from .policy_system import PolicySystem
+
+PEN_TIP_RADIUS = 0.005
+CONTACT_MODELS = {"point": ContactModel.kPoint, "hydroelastic": ContactModel.kHydroelasticWithFallback}
+
+
+@dataclass
+class HardwareDiagram:
+    diagram: object
+    plant: MultibodyPlant
+    panda: object
+    policy: PolicySystem
+    state_log: VectorLogSink
+    command_log: VectorLogSink
+    visualizer: MeshcatVisualizer | None
+    meshcat: Meshcat | None
+    record_period: float
+    table_height: float
+
+
+def reference_tip_position() -> np.ndarray:
+    """Pen-tip position at Q_REFERENCE (pointing down, about 0.46 m in front of the base)."""
+    plant = MultibodyPlant(0.0)
+    panda = add_panda(plant)
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, panda.model, Q_REFERENCE)
+    return plant.CalcRelativeTransform(context, plant.world_frame(), panda.frames["pen_tip"]).translation()
+
+
+def build_hardware_diagram(policy, duration: float, table_height: float | None = None,
+                           contact: str = "point", box_pose: RigidTransform | None = None,
+                           time_step: float = 1e-3, policy_period: float = 1e-3,
+                           record_period: float = 0.01, meshcat: Meshcat | None = None,
+                           force_controller: dict | None = None) -> HardwareDiagram:
+    """Policy (3-D tip force, ZOH at policy_period) → Cartesian force controller → Panda plant.
+
+    The table's surface is at `table_height` (default: where the pen tip touches it at
+    Q_REFERENCE); a free 1 kg box is added at `box_pose` if given.
+    """
+    if contact not in CONTACT_MODELS:
+        raise ValueError(f"contact: expected one of {tuple(CONTACT_MODELS)}, got {contact!r}")
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step)
+    panda = add_panda(plant)
+    tip = reference_tip_position()
+    if table_height is None:
+        table_height = tip[2] - PEN_TIP_RADIUS
+    add_scene_model(plant, "table", RigidTransform([tip[0], 0.0, table_height]))
+    add_scene_model(plant, "paper", RigidTransform([tip[0], 0.0, table_height]))
+    if box_pose is not None:
+        add_scene_model(plant, "box", box_pose, weld=False)
+    plant.set_contact_model(CONTACT_MODELS[contact])
+    plant.Finalize()
+    filter_self_collisions(plant, panda.model, scene_graph)
+    for joint, q in zip(panda.joints, Q_REFERENCE):
+        joint.set_default_angle(q)
+
+    # The controllers' own model of the robot (no scene).
+    model_plant = MultibodyPlant(0.0)
+    model_panda = add_panda(model_plant)
+    model_plant.Finalize()
+    task_state = builder.AddNamedSystem(
+        "task_state", TaskSpaceState(model_plant, model_panda.model, model_panda.frames["pen_tip"]))
+    controller = builder.AddNamedSystem(
+        "force_controller", CartesianForceController(model_plant, model_panda.model,
+                                                     model_panda.frames["pen_tip"],
+                                                     **(force_controller or {})))
+    pol = builder.AddNamedSystem("policy", PolicySystem(policy, period=policy_period,
+                                                        duration=duration, hold=True))
+    noise = builder.AddNamedSystem("policy_noise", RandomSource(RandomDistribution.kGaussian, 3, policy_period))
+    robot_state = plant.get_state_output_port(panda.model)
+    builder.Connect(robot_state, task_state.GetInputPort("robot_state"))
+    builder.Connect(robot_state, controller.GetInputPort("robot_state"))
+    builder.Connect(task_state.GetOutputPort("state"), pol.GetInputPort("state"))
+    builder.Connect(noise.get_output_port(), pol.GetInputPort("noise"))
+    builder.Connect(pol.GetOutputPort("command"), controller.GetInputPort("force"))
+    builder.Connect(controller.GetOutputPort("torque"), plant.get_actuation_input_port(panda.model))
+    state_log = builder.AddNamedSystem("state_log", VectorLogSink(6, record_period))
+    command_log = builder.AddNamedSystem("command_log", VectorLogSink(3, record_period))
+    builder.Connect(task_state.GetOutputPort("state"), state_log.get_input_port())
+    builder.Connect(pol.GetOutputPort("command"), command_log.get_input_port())
+    visualizer = None
+    if meshcat is not None:
+        visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+    diagram = builder.Build()
+    diagram.set_name("hardware_equivalent")
+    return HardwareDiagram(diagram, plant, panda, pol, state_log, command_log, visualizer, meshcat,
+                           record_period, table_height)
+
+
+@dataclass
+class ExecutionRecord:
+    """One execution in the Demonstrations layout of one demo: state (T, 6), control (T, 3)."""
+
+    state: np.ndarray
+    control: np.ndarray
+    dt: float
+    realtime_factor: float
+
+
+def executions_to_demonstrations(records, name: str = "panda_executions") -> Demonstrations:
+    """Stack ≥ 2 executions (cut to the shortest) into Demonstrations."""
+    n = min(len(r.state) for r in records)
+    return Demonstrations(state=np.stack([r.state[:n] for r in records]),
+                          control=np.stack([r.control[:n] for r in records]),
+                          dt=records[0].dt, name=name)
+
+
+def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
+                 record: bool = False) -> ExecutionRecord:
+    """Simulate `duration` seconds from Q_REFERENCE at rest; returns the logged execution.
+    With a Meshcat visualizer and record=True, the run is recorded for playback/export."""
+    import time
+    simulator = Simulator(hw.diagram)
+    context = simulator.get_mutable_context()
+    hw.diagram.SetRandomContext(context, RandomGenerator(int(seed)))
+    if hw.visualizer is not None and record:
+        hw.visualizer.StartRecording()
+    simulator.Initialize()
+    start = time.perf_counter()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - start
+    if hw.visualizer is not None and record:
+        hw.visualizer.StopRecording()
+        hw.visualizer.PublishRecording()
+    states = hw.state_log.FindLog(context).data().T
+    commands = hw.command_log.FindLog(context).data().T
+    n = min(len(states), len(commands), int(round(duration / hw.record_period)))
+    return ExecutionRecord(states[:n], commands[:n], hw.record_period, duration / wall)
+
+
+def scripted_letter_policy(positions, dt: float, center, height: float, kp: float = 2000.0,
+                           kv: float = 90.0, press: float = 2.0, mass: float = 2.0):
+    """A deterministic task-space PD tracker drawing a 2-D path (n, 2) on the table plane:
+    u = K_p (p* − p) + K_v (ṗ* − ṗ) + m p̈* − press ẑ, as a LinearGaussianController (S = 0)."""
+    positions = np.asarray(positions, float)
+    T = len(positions)
+    target = np.column_stack([positions + np.asarray(center, float)[:2], np.full(T, height)])
+    vel = np.gradient(target, dt, axis=0)
+    acc = np.gradient(vel, dt, axis=0)
+    K = np.tile(np.hstack([kp * np.eye(3), kv * np.eye(3)]), (T, 1, 1))
+    k = kp * target + kv * vel + mass * acc - np.array([0.0, 0.0, press])
+    return LinearGaussianController(K, k, np.zeros((T, 3, 3)), name="scripted_letter"), target

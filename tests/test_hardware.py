@@ -1,0 +1,131 @@
+"""The hardware-equivalent diagram: controllers, contact, logging, Meshcat export, browser."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from gamp_drake.systems import Q_REFERENCE, TORQUE_LIMIT, add_panda
+from gamp_drake.systems.controllers import JointAccelerationController
+from gamp_drake.systems.hardware import (build_hardware_diagram, reference_tip_position,
+                                         run_hardware, scripted_letter_policy)
+from gamp_drake.systems.visualization import diagram_picture, draw_trace, export_html
+
+
+def letter_path(demos, scale=0.5):
+    path = demos.positions.mean(0) * scale
+    return path - path[0]
+
+
+@pytest.fixture(scope="module")
+def lasa_g():
+    from gamp_drake.data import load_lasa
+    return load_lasa(["GShape"])["GShape"]
+
+
+def test_pen_draws_the_letter_on_the_table(lasa_g):
+    tip = reference_tip_position()
+    policy, target = scripted_letter_policy(letter_path(lasa_g), lasa_g.dt, tip, tip[2])
+    hw = build_hardware_diagram(policy, lasa_g.time_span)
+    record = run_hardware(hw, 2.0, seed=0)
+    assert record.state.shape == (200, 6) and record.control.shape == (200, 3)
+    error = np.linalg.norm(record.state[:, :2] - target[:, :2], axis=1)
+    assert error.mean() < 0.02 and error.max() < 0.04            # metres
+    assert np.abs(record.state[:, 2] - tip[2]).max() < 0.002     # the tip stays on the paper
+    np.testing.assert_allclose(record.control[5:, 2], -2.0 + 2000 * (tip[2] - record.state[5:, 2])
+                               - 90 * record.state[5:, 5] + 2.0 * np.gradient(np.gradient(target[5:, 2])),
+                               atol=0.5)  # the command is the tracker's law at the logged state
+
+
+def test_hydroelastic_contact_runs(lasa_g):
+    tip = reference_tip_position()
+    policy, target = scripted_letter_policy(letter_path(lasa_g), lasa_g.dt, tip, tip[2])
+    record = run_hardware(build_hardware_diagram(policy, lasa_g.time_span, contact="hydroelastic"), 0.5)
+    error = np.linalg.norm(record.state[:, :2] - target[:50, :2], axis=1)
+    assert error.mean() < 0.02
+    # Compliant contact: the tip sinks a little into the table under the 2 N press.
+    assert -2e-3 < (record.state[10:, 2] - tip[2]).min() < -1e-5
+    with pytest.raises(ValueError, match="contact: expected one of"):
+        build_hardware_diagram(policy, lasa_g.time_span, contact="soft")
+
+
+def test_force_controller_holds_the_arm_still_without_contact(lasa_g):
+    """Zero tip force: gravity compensation, orientation hold and posture damping keep the arm
+    at rest (table lowered out of reach)."""
+    tip = reference_tip_position()
+    policy, _ = scripted_letter_policy(np.zeros((20, 2)), 0.01, tip, tip[2], kp=0.0, kv=0.0,
+                                       press=0.0, mass=0.0)
+    hw = build_hardware_diagram(policy, 0.19, table_height=0.0)
+    record = run_hardware(hw, 0.5)
+    assert np.abs(record.state[:, :3] - tip).max() < 1e-3
+
+
+def test_inverse_dynamics_realizes_commanded_accelerations():
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(MultibodyPlant(0.0))
+    panda = add_panda(plant)
+    plant.Finalize()
+    model = MultibodyPlant(0.0)
+    model_panda = add_panda(model)
+    model.Finalize()
+    acc = np.array([0.3, -0.2, 0.1, 0.4, -0.3, 0.2, 0.5])
+    ctrl = builder.AddSystem(JointAccelerationController(model, model_panda.model))
+    src = builder.AddSystem(ConstantVectorSource(acc))
+    builder.Connect(plant.get_state_output_port(panda.model), ctrl.GetInputPort("robot_state"))
+    builder.Connect(src.get_output_port(), ctrl.GetInputPort("acceleration"))
+    builder.Connect(ctrl.GetOutputPort("torque"), plant.get_actuation_input_port(panda.model))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    context = plant.GetMyMutableContextFromRoot(sim.get_mutable_context())
+    plant.SetPositions(context, Q_REFERENCE)
+    sim.AdvanceTo(0.5)
+    np.testing.assert_allclose(plant.GetPositions(context), Q_REFERENCE + 0.5 * acc * 0.25, atol=1e-5)
+    tau = ctrl.GetOutputPort("torque").Eval(ctrl.GetMyContextFromRoot(sim.get_context()))
+    assert np.all(np.abs(tau) <= TORQUE_LIMIT)
+
+
+def test_meshcat_html_and_browser_screenshot(tmp_path, lasa_g):
+    from pydrake.geometry import Meshcat
+    tip = reference_tip_position()
+    policy, target = scripted_letter_policy(letter_path(lasa_g), lasa_g.dt, tip, tip[2])
+    meshcat = Meshcat()
+    hw = build_hardware_diagram(policy, lasa_g.time_span, meshcat=meshcat)
+    record = run_hardware(hw, 0.3, record=True)
+    draw_trace(meshcat, "pen", record.state[:, :3])
+    html = export_html(meshcat, tmp_path / "run.html")
+    text = html.read_text()
+    assert len(text) > 100_000 and "<script" in text and "http://" not in text.split("<script")[0]
+    picture = diagram_picture(hw.diagram, tmp_path / "diagram")
+    assert picture.suffix == (".svg" if shutil.which("dot") else ".dot") and picture.stat().st_size > 1000
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium is not installed (.ci/run installs Debian's chromium)")
+    shot = tmp_path / "shot.png"
+    subprocess.run(["timeout", "90", chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                    "--disable-background-networking", "--no-first-run", "--disable-component-update",
+                    "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", "--window-size=640,480",
+                    "--virtual-time-budget=8000", f"--screenshot={shot}", html.as_uri()],
+                   check=True, capture_output=True)
+    import matplotlib.image
+    pixels = matplotlib.image.imread(shot)[..., :3]
+    assert pixels.std() > 0.02                                   # not a blank page
+    colours = np.unique((pixels * 15).astype(int).reshape(-1, 3), axis=0)
+    assert len(colours) > 20                                     # robot, table, paper, trace
+
+
+def test_panda_demo_cli(tmp_path):
+    import json
+    from gamp_drake.experiments.cli import main
+    assert main(["panda-demo", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["tracking_error_mean_m"] < 0.02
+    for name in summary["files"].values():
+        assert (tmp_path / name).stat().st_size > 1000
+    from gamp_drake.data import Demonstrations
+    executions = Demonstrations.load(tmp_path / "executions.npz")
+    assert executions.state.shape == (2, 200, 6)
