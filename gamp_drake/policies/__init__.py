@@ -2,7 +2,8 @@
 
 from .basis import NormalizedGaussianBasis, phase_of_steps
 from .linear_gaussian import LinearGaussianController
+from .mlp import MLPGaussianPolicy, MLPSnapshot
 from .time_feedback import TimeFeedbackPolicy
 
-__all__ = ["NormalizedGaussianBasis", "phase_of_steps", "LinearGaussianController",
+__all__ = ["NormalizedGaussianBasis", "phase_of_steps", "LinearGaussianController", "MLPGaussianPolicy", "MLPSnapshot",
            "TimeFeedbackPolicy"]

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from ..policies import LinearGaussianController, TimeFeedbackPolicy
+from ..policies import LinearGaussianController, MLPGaussianPolicy, TimeFeedbackPolicy
 
 
 class LinearGaussianSnapshot:
@@ -48,10 +48,13 @@ class PolicySystem(LeafSystem):
     def __init__(self, policy, period: float = 1e-3, duration: float | None = None,
                  hold: bool = True):
         super().__init__()
-        duration = duration if duration is not None else getattr(policy, "duration", None)
-        if duration is None:
-            raise ValueError("duration: give the movement's duration for this policy")
-        self.snapshot = LinearGaussianSnapshot(policy, period, duration)
+        if isinstance(policy, MLPGaussianPolicy):
+            self.snapshot = policy.snapshot()  # time-independent
+        else:
+            duration = duration if duration is not None else getattr(policy, "duration", None)
+            if duration is None:
+                raise ValueError("duration: give the movement's duration for this policy")
+            self.snapshot = LinearGaussianSnapshot(policy, period, duration)
         n, du = self.snapshot.state_dim, self.snapshot.control_dim
         self.period, self.hold = float(period), bool(hold)
         self.state_port = self.DeclareVectorInputPort("state", n)

@@ -1,0 +1,115 @@
+"""MLP Gaussian policy: a state-dependent mean and full covariance (paper, section 2.1.1)."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from torch import nn
+
+
+class MLPGaussianPolicy(nn.Module):
+    """π(u | ξ, c) = N(μ(x), Σ(x)) with x = [ξ, c] (c: optional context, e.g. an object's
+    position and vectorized rotation for "MLP adaptation").
+
+    An MLP with `hidden` tanh layers (default 2 × 150) outputs the mean (d_u) and a symmetric
+    matrix A (d_u(d_u+1)/2 entries); the covariance is Σ = expm(A) (covariance="expm", the
+    paper's choice: symmetric positive definite for any A) or S Sᵀ with S lower triangular with
+    exp'd diagonal (covariance="cholesky").
+    """
+
+    def __init__(self, state_dim: int, control_dim: int, context_dim: int = 0,
+                 hidden=(150, 150), covariance: str = "expm", init_log_std: float = 0.0):
+        super().__init__()
+        if covariance not in ("expm", "cholesky"):
+            raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {covariance!r}")
+        self.state_dim, self.control_dim, self.context_dim = state_dim, control_dim, context_dim
+        self.covariance = covariance
+        self.hidden = tuple(hidden)
+        layers, width = [], state_dim + context_dim
+        for h in self.hidden:
+            layers += [nn.Linear(width, h, dtype=torch.float64), nn.Tanh()]
+            width = h
+        self.body = nn.Sequential(*layers)
+        self._tril = torch.tril_indices(control_dim, control_dim)
+        self.head = nn.Linear(width, control_dim + self._tril.shape[1], dtype=torch.float64)
+        with torch.no_grad():
+            self.head.weight.mul_(0.01)
+            self.head.bias.zero_()
+            diag = self._tril[0] == self._tril[1]
+            # expm(2 log σ I) = σ² I and exp(log σ) on the Cholesky diagonal: both give std σ.
+            self.head.bias[control_dim:][diag] = (2.0 if covariance == "expm" else 1.0) * init_log_std
+
+    def forward(self, state, context=None):
+        """Mean (..., d_u) and lower-triangular factor S (..., d_u, d_u) of Σ = S Sᵀ."""
+        x = torch.as_tensor(state, dtype=torch.float64)
+        if self.context_dim:
+            x = torch.cat([x, torch.as_tensor(context, dtype=torch.float64).expand(x.shape[:-1] + (self.context_dim,))], -1)
+        out = self.head(self.body(x))
+        du = self.control_dim
+        mean, entries = out[..., :du], out[..., du:]
+        M = torch.zeros(out.shape[:-1] + (du, du), dtype=out.dtype)
+        M[..., self._tril[0], self._tril[1]] = entries
+        if self.covariance == "expm":
+            A = M + M.transpose(-1, -2) - torch.diag_embed(torch.diagonal(M, dim1=-2, dim2=-1))
+            return mean, torch.linalg.cholesky(torch.linalg.matrix_exp(A))
+        diag = torch.diagonal(M, dim1=-2, dim2=-1)
+        return mean, M - torch.diag_embed(diag) + torch.diag_embed(torch.exp(diag))
+
+    def log_prob(self, state, control, context=None):
+        from ..gaussian import LOG_2PI
+        mean, S = self(state, context)
+        diff = (torch.as_tensor(control, dtype=torch.float64) - mean).unsqueeze(-1)
+        z = torch.linalg.solve_triangular(S, diff, upper=False).squeeze(-1)
+        return (-0.5 * (z ** 2).sum(-1) - torch.log(torch.diagonal(S, dim1=-2, dim2=-1)).sum(-1)
+                - 0.5 * self.control_dim * LOG_2PI)
+
+    def sample(self, state, noise, context=None):
+        mean, S = self(state, context)
+        return mean + (S @ torch.as_tensor(noise, dtype=torch.float64).unsqueeze(-1)).squeeze(-1)
+
+    def snapshot(self) -> "MLPSnapshot":
+        return MLPSnapshot(self)
+
+
+@numba.njit(cache=True)
+def _mlp_sample(weights, biases, x, noise, rows, cols, expm):
+    """u = μ(x) + S(x) ε for the snapshot's tanh MLP, S the Cholesky factor of Σ = expm(A)
+    (expm of the symmetric A by its eigendecomposition), as in the torch policy."""
+    h = x
+    for i in range(len(weights) - 1):
+        h = np.tanh(weights[i] @ h + biases[i])
+    out = weights[-1] @ h + biases[-1]
+    du = noise.shape[0]
+    M = np.zeros((du, du))
+    for i in range(rows.shape[0]):
+        M[rows[i], cols[i]] = out[du + i]
+    if expm:
+        A = M + M.T - np.diag(np.diag(M))
+        vals, vecs = np.linalg.eigh(A)
+        S = np.linalg.cholesky((vecs * np.exp(vals)) @ vecs.T)
+    else:
+        S = M - np.diag(np.diag(M)) + np.diag(np.exp(np.diag(M)))
+    return out[:du] + S @ noise
+
+
+class MLPSnapshot:
+    """Numpy copy of an MLPGaussianPolicy for per-step evaluation inside Drake systems (a torch
+    call costs ~100 µs there), evaluated by one compiled function."""
+
+    def __init__(self, policy: MLPGaussianPolicy):
+        linears = [m for m in policy.body if isinstance(m, nn.Linear)] + [policy.head]
+        self.weights = numba.typed.List([np.ascontiguousarray(m.weight.detach().numpy()) for m in linears])
+        self.biases = numba.typed.List([np.ascontiguousarray(m.bias.detach().numpy()) for m in linears])
+        self.control_dim, self.covariance = policy.control_dim, policy.covariance
+        self.context_dim = policy.context_dim
+        self.rows, self.cols = (np.ascontiguousarray(i.numpy()) for i in policy._tril)
+        self.state_dim = policy.state_dim
+        self._expm = policy.covariance == "expm"
+
+    def __call__(self, time, state, noise, context=None) -> np.ndarray:
+        x = np.asarray(state, float)
+        if self.context_dim:
+            x = np.concatenate([x, np.asarray(context, float)])
+        return _mlp_sample(self.weights, self.biases, x, np.asarray(noise, float), self.rows,
+                           self.cols, self._expm)

@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+import torch
+from scipy.linalg import expm
+from scipy.stats import multivariate_normal
+
+from gamp_drake.policies import MLPGaussianPolicy
+
+
+def random_policy(covariance, context_dim=0):
+    torch.manual_seed(0)
+    policy = MLPGaussianPolicy(6, 3, context_dim=context_dim, covariance=covariance)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.normal_(0.0, 0.3)
+    return policy
+
+
+@pytest.mark.parametrize("covariance", ["expm", "cholesky"])
+def test_snapshot_matches_torch(covariance):
+    policy = random_policy(covariance, context_dim=2)
+    snap = policy.snapshot()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x, c, e = rng.standard_normal(6), rng.standard_normal(2), rng.standard_normal(3)
+        with torch.no_grad():
+            ref = policy.sample(torch.tensor(x), torch.tensor(e), torch.tensor(c)).numpy()
+        np.testing.assert_allclose(snap(0.0, x, e, c), ref, atol=1e-6)
+
+
+def test_expm_covariance_and_log_prob():
+    policy = random_policy("expm")
+    x = torch.tensor(np.random.default_rng(1).standard_normal(6))
+    out = policy.head(policy.body(x)).detach().numpy()
+    A = np.zeros((3, 3))
+    A[np.tril_indices(3)] = out[3:]
+    A = A + A.T - np.diag(np.diag(A))
+    with torch.no_grad():
+        mean, S = policy(x)
+        u = np.array([0.1, -0.2, 0.3])
+        lp = float(policy.log_prob(x, torch.tensor(u)))
+    np.testing.assert_allclose((S @ S.T).numpy(), expm(A), atol=1e-12)
+    assert lp == pytest.approx(multivariate_normal(mean.numpy(), expm(A)).logpdf(u), abs=1e-10)
+
+
+def test_initial_std_and_validation():
+    policy = MLPGaussianPolicy(4, 2, init_log_std=np.log(0.5))
+    with torch.no_grad():
+        _, S = policy(torch.zeros(4))
+    np.testing.assert_allclose(torch.diagonal(S).numpy(), 0.5, rtol=0.05)
+    with pytest.raises(ValueError, match="covariance"):
+        MLPGaussianPolicy(4, 2, covariance="diag")
