@@ -1,6 +1,7 @@
 """Drake execution path against the torch gradient path."""
 
 import numpy as np
+import pytest
 import torch
 
 from gamp_drake.dynamics import DoubleIntegrator, rollout_linear_gaussian, split_trajectory
@@ -59,3 +60,62 @@ def test_random_source_runs_are_seeded(synthetic_demos):
     c, _ = run_model_diagram(model, 30, seed=5)
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
+
+
+def test_discriminator_system_accumulates_the_run(synthetic_demos):
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from gamp_drake.discriminators import TimeGaussian, generator_loss, trajectory_features
+    from gamp_drake.systems.discriminator_system import DiscriminatorSystem
+    from gamp_drake.systems.policy_system import LearnedDynamicsSystem, PolicySystem
+    from gamp_drake.systems.diagrams import NoiseReplay
+    demos = synthetic_demos
+    policy = trained_like_policy(demos)
+    dyn = DoubleIntegrator(2, demos.dt)
+    T = demos.n_steps
+    rng = np.random.default_rng(2)
+    q_data = TimeGaussian.fit(trajectory_features(demos.state, demos.control), reg=1e-2)
+    q_samples = TimeGaussian.fit(trajectory_features(demos.state, demos.control) * 1.1 + 0.01, reg=1e-2)
+    builder = DiagramBuilder()
+    pol = builder.AddSystem(PolicySystem(policy, period=dyn.dt, hold=False))
+    model = builder.AddSystem(LearnedDynamicsSystem(dyn, demos.state[0, 0]))
+    noise = builder.AddSystem(NoiseReplay(rng.standard_normal((T, 2)), dyn.dt))
+    disc = builder.AddSystem(DiscriminatorSystem(q_data, q_samples, 4, 2, dyn.dt))
+    builder.Connect(noise.get_output_port(), pol.GetInputPort("noise"))
+    builder.Connect(model.GetOutputPort("state"), pol.GetInputPort("state"))
+    builder.Connect(pol.GetOutputPort("command"), model.GetInputPort("command"))
+    builder.Connect(model.GetOutputPort("state"), disc.GetInputPort("state"))
+    builder.Connect(pol.GetOutputPort("command"), disc.GetInputPort("command"))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    sim.Initialize()
+    states, commands = [], []
+    for k in range(T):
+        if k:
+            sim.AdvanceTo(k * dyn.dt)
+        ctx = sim.get_context()
+        states.append(model.GetOutputPort("state").Eval(model.GetMyContextFromRoot(ctx)).copy())
+        commands.append(pol.GetOutputPort("command").Eval(pol.GetMyContextFromRoot(ctx)).copy())
+    sim.AdvanceTo(T * dyn.dt)  # the last step's update
+    out = disc.GetOutputPort("log_densities").Eval(disc.GetMyContextFromRoot(sim.get_context()))
+    z = torch.tensor(np.concatenate([states, commands], -1)[None])
+    a, b = q_data.log_prob_steps(z), q_samples.log_prob_steps(z)
+    np.testing.assert_allclose(out[:2], [float(a.sum()), float(b.sum())], rtol=1e-10)
+    assert -out[2] == pytest.approx(float(generator_loss(a, b, "mean")), rel=1e-10)
+
+
+def test_policy_system_with_context_matches_torch_mlp():
+    from pydrake.systems.framework import DiagramBuilder
+    from gamp_drake.policies import MLPGaussianPolicy
+    from gamp_drake.systems.policy_system import PolicySystem
+    torch.manual_seed(1)
+    policy = MLPGaussianPolicy(4, 2, context_dim=3)
+    system = PolicySystem(policy, period=1e-3, hold=False)
+    context = system.CreateDefaultContext()
+    x, e, c = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.5, -1.0]), np.array([0.2, 0.0, 1.0])
+    system.GetInputPort("state").FixValue(context, x)
+    system.GetInputPort("noise").FixValue(context, e)
+    system.GetInputPort("context").FixValue(context, c)
+    with torch.no_grad():
+        ref = policy.sample(torch.tensor(x), torch.tensor(e), torch.tensor(c)).numpy()
+    np.testing.assert_allclose(system.GetOutputPort("command").Eval(context), ref, atol=1e-6)

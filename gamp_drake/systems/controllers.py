@@ -56,7 +56,7 @@ class TaskSpaceState(LeafSystem):
 
 class CartesianForceController(LeafSystem):
     """τ = J_vᵀ f + g(q) + J_ωᵀ (K_o e_R − D_o ω) + N (K_n (q_ref − q) − D_n q̇), clipped to the
-    torque limits.
+    torque limits (g: the torque that cancels gravity).
 
     A Cartesian force f at the frame leaves orientation and the arm's null space free, so the
     controller holds the orientation (gains K_o, D_o towards R_desired) and damps the posture
@@ -92,8 +92,10 @@ class CartesianForceController(LeafSystem):
         tau = J[3:].T @ self.force_port.Eval(context)
         tau += J[:3].T @ (self.k_o * e_R - self.d_o * omega)
         tau -= self.kin.plant.CalcGravityGeneralizedForces(self.kin.context)
-        null = np.eye(nq) - np.linalg.pinv(J) @ J
-        tau += null @ (self.k_n * (self.q_ref - q) - self.d_n * v)
+        # N = I − J⁺J with J⁺ = Jᵀ(J Jᵀ)⁻¹ (J has full row rank away from singularities; the
+        # tiny damping keeps the solve defined there). A 6 × 6 solve instead of an SVD.
+        posture = self.k_n * (self.q_ref - q) - self.d_n * v
+        tau += posture - J.T @ np.linalg.solve(J @ J.T + 1e-9 * np.eye(6), J @ posture)
         output.SetFromVector(np.clip(tau, -self.torque_limit, self.torque_limit))
 
 

@@ -39,7 +39,8 @@ class PolicySystem(LeafSystem):
     """A gamp_drake policy as a Drake system.
 
     Inputs: `state` (ξ), `noise` (standard normal, d_u; feed it from a RandomSource and seed runs
-    with SetRandomContext). Output: `command` (u). With `hold=True` (for continuous plants) the
+    with SetRandomContext), and `context` (e.g. an object pose) for policies that take one.
+    Output: `command` (u). With `hold=True` (for continuous plants) the
     command is a discrete state refreshed every `period` (zero-order hold); with `hold=False`
     (for discrete-time models that hold the command themselves) it is computed directly from
     the inputs. The policy runs as a numpy snapshot taken at construction.
@@ -59,6 +60,9 @@ class PolicySystem(LeafSystem):
         self.period, self.hold = float(period), bool(hold)
         self.state_port = self.DeclareVectorInputPort("state", n)
         self.noise_port = self.DeclareVectorInputPort("noise", du)
+        context_dim = getattr(self.snapshot, "context_dim", 0)
+        self.context_port = (self.DeclareVectorInputPort("context", context_dim) if context_dim
+                             else None)
         if hold:
             self._command = self.DeclareDiscreteState(du)
             self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
@@ -67,8 +71,9 @@ class PolicySystem(LeafSystem):
             self.DeclareVectorOutputPort("command", du, self._calc_command)
 
     def _evaluate(self, context) -> np.ndarray:
+        extra = () if self.context_port is None else (self.context_port.Eval(context),)
         return self.snapshot(context.get_time(), self.state_port.Eval(context),
-                             self.noise_port.Eval(context))
+                             self.noise_port.Eval(context), *extra)
 
     def _update(self, context, discrete_state):
         discrete_state.set_value(self._evaluate(context))
