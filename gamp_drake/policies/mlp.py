@@ -99,8 +99,9 @@ class MLPSnapshot:
 
     def __init__(self, policy: MLPGaussianPolicy):
         linears = [m for m in policy.body if isinstance(m, nn.Linear)] + [policy.head]
-        self.weights = numba.typed.List([np.ascontiguousarray(m.weight.detach().numpy()) for m in linears])
-        self.biases = numba.typed.List([np.ascontiguousarray(m.bias.detach().numpy()) for m in linears])
+        # Homogeneous tuples unbox faster than typed lists at each call.
+        self.weights = tuple(np.ascontiguousarray(m.weight.detach().numpy()) for m in linears)
+        self.biases = tuple(np.ascontiguousarray(m.bias.detach().numpy()) for m in linears)
         self.control_dim, self.covariance = policy.control_dim, policy.covariance
         self.context_dim = policy.context_dim
         self.rows, self.cols = (np.ascontiguousarray(i.numpy()) for i in policy._tril)
