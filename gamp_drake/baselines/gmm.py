@@ -20,25 +20,6 @@ def gaussian_log_density(x, mean, cov) -> np.ndarray:
     return out
 
 
-def kmeans(x, n_clusters: int, rng: np.random.Generator, iterations: int = 50) -> np.ndarray:
-    """Lloyd's k-means with k-means++ seeding; returns labels (N,)."""
-    centers = [x[rng.integers(len(x))]]
-    for _ in range(1, n_clusters):
-        d2 = np.min(((x[:, None] - np.array(centers)[None]) ** 2).sum(-1), axis=1)
-        centers.append(x[rng.choice(len(x), p=d2 / d2.sum())])
-    centers = np.array(centers)
-    labels = np.zeros(len(x), int)
-    for _ in range(iterations):
-        labels_new = ((x[:, None] - centers[None]) ** 2).sum(-1).argmin(1)
-        if _ > 0 and np.array_equal(labels_new, labels):
-            break
-        labels = labels_new
-        for k in range(n_clusters):
-            if np.any(labels == k):
-                centers[k] = x[labels == k].mean(0)
-    return labels
-
-
 class GaussianMixture:
     """K full-covariance components: priors (K,), means (K, D), covs (K, D, D)."""
 
@@ -48,27 +29,24 @@ class GaussianMixture:
     @classmethod
     def fit(cls, x, n_components: int, reg: float = 1e-6, iterations: int = 100, tol: float = 1e-6,
             seed: int = 0) -> "GaussianMixture":
-        """EM from a k-means initialization; reg·I (or a (D,) vector) is added to each covariance."""
+        """EM from a k-means initialization (the discriminators' BatchedGMM, one batch);
+        reg·I (or a (D,) vector) is added to each covariance."""
+        import torch
+        from ..discriminators.gmm import BatchedGMM
         x = np.asarray(x, float)
         if x.ndim != 2 or len(x) < n_components:
             raise ValueError(f"x: expected (N ≥ {n_components}, D) points, got shape {x.shape}")
-        rng = np.random.default_rng(seed)
-        labels = kmeans(x, n_components, rng)
-        resp = np.eye(n_components)[labels]
-        model = cls(*_m_step(x, resp, reg))
-        model.log_likelihoods = []
+        gmm = BatchedGMM.fit(x, n_components, iterations=0, reg=reg,
+                             generator=torch.Generator().manual_seed(seed))
+        log_likelihoods = []
         for _ in range(iterations):
-            log_resp, ll = model._e_step(x)
-            model.log_likelihoods.append(ll)
-            model.priors, model.means, model.covs = _m_step(x, np.exp(log_resp), reg)
-            if len(model.log_likelihoods) > 1 and abs(ll - model.log_likelihoods[-2]) < tol * abs(ll):
+            ll = float(gmm.em_step(x)[0]) * len(x)  # total log-likelihood before the step
+            log_likelihoods.append(ll)
+            if len(log_likelihoods) > 1 and abs(ll - log_likelihoods[-2]) < tol * abs(ll):
                 break
+        model = cls(np.exp(gmm.log_weights[0]), gmm.means[0], gmm.covs[0])
+        model.log_likelihoods = log_likelihoods
         return model
-
-    def _e_step(self, x):
-        joint = gaussian_log_density(x, self.means, self.covs) + np.log(self.priors)
-        norm = logsumexp(joint, axis=1, keepdims=True)
-        return joint - norm, float(norm.sum())
 
     def log_prob(self, x) -> np.ndarray:
         return logsumexp(gaussian_log_density(np.asarray(x, float), self.means, self.covs)

@@ -1,7 +1,8 @@
 """Close-to-optimal discriminators D_q = q_data / (q_data + q_samples)."""
 
+from .gmm import BatchedGMM, kmeans
 from .loss import TIME_REDUCTIONS, generator_loss, log_discriminator
 from .time_gaussian import TimeGaussian, fused_generator_loss, relative_reg, trajectory_features
 
-__all__ = ["TIME_REDUCTIONS", "generator_loss", "log_discriminator", "TimeGaussian", "fused_generator_loss", "relative_reg",
+__all__ = ["BatchedGMM", "kmeans", "TIME_REDUCTIONS", "generator_loss", "log_discriminator", "TimeGaussian", "fused_generator_loss", "relative_reg",
            "trajectory_features"]

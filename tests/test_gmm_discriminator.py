@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from gamp_drake.discriminators.gmm import BatchedGMM, kmeans
+
+
+def clusters(seed=0, n=300):
+    rng = np.random.default_rng(seed)
+    centres = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    return np.concatenate([c + 0.4 * rng.standard_normal((n, 2)) for c in centres]), centres
+
+
+def test_em_recovers_clusters_and_is_monotone():
+    x, centres = clusters()
+    gmm = BatchedGMM.fit(x, 3, iterations=0, generator=torch.Generator().manual_seed(1))
+    lls = [float(gmm.em_step(x)[0]) for _ in range(15)]
+    assert np.all(np.diff(lls) > -1e-10)
+    order = np.argsort(gmm.means[0, :, 0] + 10 * gmm.means[0, :, 1])
+    np.testing.assert_allclose(gmm.means[0, order], centres, atol=0.1)
+    np.testing.assert_allclose(np.exp(gmm.log_weights[0]), 1 / 3, atol=0.02)
+    np.testing.assert_allclose(gmm.covs[0, order], np.tile(0.16 * np.eye(2), (3, 1, 1)), atol=0.03)
+
+
+def test_log_prob_against_scipy_and_gradient():
+    x, _ = clusters(1, 50)
+    gmm = BatchedGMM.fit(x, 3, iterations=5, generator=torch.Generator().manual_seed(0))
+    w = np.exp(gmm.log_weights[0])
+    ref = np.log(sum(w[k] * multivariate_normal(gmm.means[0, k], gmm.covs[0, k]).pdf(x) for k in range(3)))
+    np.testing.assert_allclose(gmm.log_prob(torch.tensor(x)).numpy(), ref, atol=1e-10)
+    xt = torch.tensor(x[:6], requires_grad=True)
+    assert torch.autograd.gradcheck(gmm.log_prob, (xt,))
+
+
+def test_batched_models_are_independent():
+    a, _ = clusters(2, 100)
+    b = a[::-1] * 2.0 + 1.0
+    joint = BatchedGMM.fit(np.stack([a, b]), 3, iterations=10, generator=torch.Generator().manual_seed(3))
+    alone = BatchedGMM.fit(b, 3, iterations=10, generator=torch.Generator().manual_seed(3))
+    # Same data, same number of steps: the second batch's likelihood matches fitting it alone.
+    assert float(joint.em_step(np.stack([a, b]))[1]) == pytest.approx(float(alone.em_step(b)[0]), abs=0.05)
+
+
+def test_stochastic_update_blends_sufficient_statistics():
+    x, _ = clusters(3)
+    g = torch.Generator().manual_seed(0)
+    base = BatchedGMM.fit(x, 3, iterations=5, generator=g)
+    plain = BatchedGMM(base.log_weights, base.means, base.covs, reg=1e-6)
+    plain.em_step(x)
+    fresh = BatchedGMM(base.log_weights, base.means, base.covs, reg=1e-6).stochastic_update(x, memory=0.0)
+    np.testing.assert_allclose(fresh.means, plain.means, atol=1e-12)
+    shifted = x + np.array([1.0, 0.0])
+    blended = BatchedGMM(base.log_weights, base.means, base.covs, reg=1e-6)
+    blended.stochastic_update(x, memory=0.0).stochastic_update(shifted, memory=0.5)
+    # With memory ½ the overall mean moves half way towards the shifted samples.
+    mean = (np.exp(blended.log_weights[0])[:, None] * blended.means[0]).sum(0)
+    assert mean[0] == pytest.approx(x[:, 0].mean() + 0.5, abs=0.05)
+    with pytest.raises(ValueError, match="memory"):
+        blended.stochastic_update(x, memory=1.0)
+
+
+def test_kmeans_and_reinitialization():
+    x, centres = clusters(4)
+    c, onehot = kmeans(torch.tensor(x)[None], 3, generator=torch.Generator().manual_seed(0))
+    order = np.argsort(c[0, :, 0].numpy() + 10 * c[0, :, 1].numpy())
+    np.testing.assert_allclose(c[0, order].numpy(), centres, atol=0.1)
+    assert onehot.sum() == len(x)
+    collapsed = BatchedGMM(np.log(np.full((1, 3), 1 / 3)), np.zeros((1, 3, 2)),
+                           np.tile(np.eye(2), (1, 3, 1, 1)))
+    collapsed.reinitialize(x, generator=torch.Generator().manual_seed(0))
+    assert np.ptp(collapsed.means[0, :, 0]) > 3.0
