@@ -28,9 +28,15 @@ class GaussianMixture:
 
     @classmethod
     def fit(cls, x, n_components: int, reg: float = 1e-6, iterations: int = 100, tol: float = 1e-6,
-            seed: int = 0) -> "GaussianMixture":
-        """EM from a k-means initialization (the discriminators' BatchedGMM, one batch);
+            seed: int = 0, n_init: int = 3) -> "GaussianMixture":
+        """EM from k-means initializations (the discriminators' BatchedGMM, one batch), n_init
+        restarts keeping the highest likelihood (EM's local optima differ by initialization);
         reg·I (or a (D,) vector) is added to each covariance."""
+        fits = [cls._fit_once(x, n_components, reg, iterations, tol, seed + i) for i in range(n_init)]
+        return max(fits, key=lambda m: m.log_likelihoods[-1])
+
+    @classmethod
+    def _fit_once(cls, x, n_components, reg, iterations, tol, seed) -> "GaussianMixture":
         import torch
         from ..discriminators.gmm import BatchedGMM
         x = np.asarray(x, float)

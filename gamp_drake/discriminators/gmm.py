@@ -185,9 +185,9 @@ class BatchedGMM:
         return out[0] if squeeze else out
 
 
-def kmeans(x, k: int, iterations: int = 10, generator: torch.Generator | None = None):
+def kmeans(x, k: int, iterations: int = 50, generator: torch.Generator | None = None):
     """Batched Lloyd's k-means with k-means++ seeding on x (B, N, D): centres (B, K, D) and
-    one-hot assignments (B, N, K)."""
+    one-hot assignments (B, N, K); Lloyd iterations stop when no assignment changes."""
     B, N, D = x.shape
     if N < k:
         raise ValueError(f"x: need at least {k} points for {k} components, got {N}")
@@ -199,9 +199,12 @@ def kmeans(x, k: int, iterations: int = 10, generator: torch.Generator | None = 
         idx = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
         centres.append(x[torch.arange(B), idx])
     centres = torch.stack(centres, 1)
+    assign = None
     for _ in range(iterations):
-        assign = torch.cdist(x, centres).argmin(-1)
+        previous, assign = assign, torch.cdist(x, centres).argmin(-1)
         onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype)
+        if previous is not None and torch.equal(previous, assign):
+            break
         counts = onehot.sum(1)
         sums = onehot.transpose(1, 2) @ x
         centres = torch.where(counts.unsqueeze(-1) > 0, sums / counts.clamp_min(1).unsqueeze(-1), centres)

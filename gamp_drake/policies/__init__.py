@@ -3,7 +3,9 @@
 from .basis import NormalizedGaussianBasis, phase_of_steps
 from .linear_gaussian import LinearGaussianController
 from .mlp import MLPGaussianPolicy, MLPSnapshot
+from .product import GaussianExpert, product_log_prob, product_of_experts, sample_product
 from .time_feedback import TimeFeedbackPolicy
 
 __all__ = ["NormalizedGaussianBasis", "phase_of_steps", "LinearGaussianController", "MLPGaussianPolicy", "MLPSnapshot",
+           "GaussianExpert", "product_log_prob", "product_of_experts", "sample_product",
            "TimeFeedbackPolicy"]

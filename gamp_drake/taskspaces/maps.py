@@ -1,0 +1,90 @@
+"""Task maps T_p(x) with their command Jacobians, for products of policies over task spaces.
+
+Every map takes positions x (..., d) and an optional context (..., c) (e.g. an object's pose)
+and returns task-space positions y (..., d_p) and the Jacobian J = ∂y/∂x (..., d_p, d), which
+maps commands (velocities, accelerations) into the task space. Torch, batched, differentiable.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class TaskMap:
+    """Interface: __call__(x, context) → y; jacobian(x, context) → J."""
+
+    dim: int
+
+    def __call__(self, x, context=None):
+        raise NotImplementedError
+
+    def jacobian(self, x, context=None):
+        raise NotImplementedError
+
+
+class IdentityMap(TaskMap):
+    """y = x (joint space, or the end-effector space itself)."""
+
+    def __init__(self, dim: int):
+        self.dim = int(dim)
+
+    def __call__(self, x, context=None):
+        return torch.as_tensor(x, dtype=torch.float64)
+
+    def jacobian(self, x, context=None):
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return torch.eye(self.dim, dtype=x.dtype).expand(x.shape[:-1] + (self.dim, self.dim))
+
+
+class FixedFrameMap(TaskMap):
+    """y = Rᵀ (x − t): positions in a fixed frame with rotation R (d, d) and origin t (d,)."""
+
+    def __init__(self, rotation, origin):
+        self.R = torch.as_tensor(rotation, dtype=torch.float64)
+        self.t = torch.as_tensor(origin, dtype=torch.float64)
+        self.dim = self.t.shape[0]
+
+    def __call__(self, x, context=None):
+        return (torch.as_tensor(x, dtype=torch.float64) - self.t) @ self.R
+
+    def jacobian(self, x, context=None):
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return self.R.T.expand(x.shape[:-1] + (self.dim, self.dim))
+
+
+class ObjectFrameMap(TaskMap):
+    """y = R(c)ᵀ (x − p(c)): positions in the frame of a (static during a movement) object whose
+    pose comes from the context c = [p (d), vec(R) (d·d, row-major)]: 2-D (d = 2) now, the same
+    layout serves SE(3) (d = 3)."""
+
+    def __init__(self, dim: int):
+        self.dim = int(dim)
+
+    @property
+    def context_dim(self) -> int:
+        return self.dim + self.dim ** 2
+
+    def split(self, context):
+        c = torch.as_tensor(context, dtype=torch.float64)
+        if c.shape[-1] != self.context_dim:
+            raise ValueError(f"context: expected (..., {self.context_dim}) = position and "
+                             f"row-major rotation, got {tuple(c.shape)}")
+        return c[..., :self.dim], c[..., self.dim:].reshape(c.shape[:-1] + (self.dim, self.dim))
+
+    def __call__(self, x, context=None):
+        p, R = self.split(context)
+        return ((torch.as_tensor(x, dtype=torch.float64) - p).unsqueeze(-2) @ R).squeeze(-2)
+
+    def jacobian(self, x, context=None):
+        _, R = self.split(context)
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return R.transpose(-1, -2).expand(x.shape[:-1] + (self.dim, self.dim))
+
+
+def planar_pose_context(position, angle):
+    """Context [p, vec(R(angle))] of a 2-D object pose, for ObjectFrameMap(2)."""
+    position = torch.as_tensor(position, dtype=torch.float64)
+    angle = torch.as_tensor(angle, dtype=torch.float64)
+    c, s = torch.cos(angle), torch.sin(angle)
+    R = torch.stack([c, -s, s, c], -1)
+    return torch.cat([position, R], -1)
