@@ -1,10 +1,11 @@
 """Demonstrations: the type, its on-disk format, validation and loaders."""
 
+from .chunks import Chunks, sample_chunks
 from .demonstrations import (FORMAT_VERSION, Demonstrations, DemonstrationsError, atomic_write,
                              validate)
 from .loaders import (DATA_DIR_ENV, LASA_SCALE, LETTERS_DT, LETTERS_SCALE, default_data_dir,
                       lasa_names, load_lasa, load_letter_file, load_letters)
 
-__all__ = ["FORMAT_VERSION", "Demonstrations", "DemonstrationsError", "atomic_write", "validate",
+__all__ = ["Chunks", "sample_chunks", "FORMAT_VERSION", "Demonstrations", "DemonstrationsError", "atomic_write", "validate",
            "DATA_DIR_ENV", "LASA_SCALE", "LETTERS_DT", "LETTERS_SCALE", "default_data_dir",
            "lasa_names", "load_lasa", "load_letter_file", "load_letters"]

@@ -4,9 +4,9 @@ from .double_integrator import DoubleIntegrator, GaussianInitialState
 from .parameters import (DynamicsParameters, FixedParameterSets, UniformParameterDistribution,
                          distribution_from_dict, stack_parameters)
 from .rollout import (LinearGaussianRollout, RolloutNoise, batch_major, rollout_linear_gaussian,
-                      split_trajectory)
+                      rollout_policy, split_trajectory)
 
 __all__ = ["DoubleIntegrator", "GaussianInitialState", "DynamicsParameters", "FixedParameterSets",
            "UniformParameterDistribution", "distribution_from_dict", "stack_parameters",
            "LinearGaussianRollout", "RolloutNoise", "batch_major", "rollout_linear_gaussian",
-           "split_trajectory"]
+           "split_trajectory", "rollout_policy"]

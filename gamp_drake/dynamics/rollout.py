@@ -208,3 +208,25 @@ def batch_major(x, n_dynamics: int):
     """(T, k, L·M) → (L, M, T, k) view."""
     T, k, N = x.shape
     return x.reshape(T, k, n_dynamics, N // n_dynamics).permute(2, 3, 0, 1)
+
+
+def rollout_policy(sample_command, dynamics, xi0, policy_noise, force_noise_std, force_noise):
+    """Reparametrized rollout of any stochastic policy through `dynamics`, one step at a time
+    (torch autograd; for nonlinear policies such as MLPs or products of experts, whose closed
+    loop is not linear — keep horizons short, e.g. training chunks).
+
+    sample_command(t, state (N, n), noise (N, d_u)) → command (N, d_u); xi0 (N, n);
+    policy_noise, force_noise (T, N, d_u); force_noise_std (N,). Returns states (T, N, n) and
+    commands (T, N, d_u), batch-major in the sample axis (unlike the compiled linear rollout).
+    """
+    xi = torch.as_tensor(xi0, dtype=torch.float64)
+    sigma = torch.as_tensor(force_noise_std, dtype=torch.float64).unsqueeze(-1)
+    states, commands = [], []
+    T = policy_noise.shape[0]
+    for t in range(T):
+        u = sample_command(t, xi, torch.as_tensor(policy_noise[t], dtype=torch.float64))
+        states.append(xi)
+        commands.append(u)
+        if t + 1 < T:
+            xi = dynamics.step(xi, u + sigma * torch.as_tensor(force_noise[t], dtype=torch.float64))
+    return torch.stack(states), torch.stack(commands)
