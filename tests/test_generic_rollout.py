@@ -66,3 +66,29 @@ def test_behaviour_cloning_of_an_mlp_with_context():
     no_context = Demonstrations(state=state, control=control, dt=0.01)
     with pytest.raises(ValueError, match="demos.context"):
         fit_behaviour_cloning(policy, no_context, iterations=1)
+
+
+def test_moving_object_dataset(data_dir, tmp_path):
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.taskspaces import ObjectFrameMap
+    letters = load_letters(data_dir, "S,J")
+    train, test = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    assert train.state.shape == (50, 400, 4) and test.state.shape == (50, 400, 4)
+    assert train.context.shape == (50, 6)
+    # Deterministic, and storable with its context.
+    again, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    np.testing.assert_array_equal(again.state, train.state)
+    back = Demonstrations.load(train.save(tmp_path / "train.npz"))
+    np.testing.assert_array_equal(back.context, train.context)
+    # The first part is the S in the world frame; after the blend the J seen from the object
+    # frame is the J itself (relative to its start), whatever the object's pose.
+    S, J = letters["S"].positions, letters["J"].positions
+    np.testing.assert_allclose(train.positions[0, :175], S[0, :175], atol=1e-12)
+    frame = ObjectFrameMap(2)
+    for n in (0, 10, 20):  # demo 0 of situations 0, 1, 2 (different poses and pairings)
+        situation = n // 10
+        jj = J[(0 + 2 * situation) % len(J)]
+        local = frame(torch.tensor(train.positions[n, 225:]), torch.tensor(train.context[n])).numpy()
+        np.testing.assert_allclose(local, (jj - jj[0])[25:], atol=1e-9)
+    # Situations differ in pose, train and test do not share poses.
+    assert len(np.unique(np.round(np.concatenate([train.context, test.context])[:, :2], 6), axis=0)) == 10
