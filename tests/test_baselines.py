@@ -4,11 +4,9 @@ import itertools
 
 import numpy as np
 import pytest
-import torch
 
 from gamp_drake.baselines import (GaussianMixture, LeftRightHMM, ProMP, fit_gmr_lqt, fit_hmm_lqt,
                                   forward_backward, linear_quadratic_tracker)
-from gamp_drake.baselines.gmm import gaussian_log_density
 from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, GaussianInitialState
 from gamp_drake.policies import NormalizedGaussianBasis, phase_of_steps
 from gamp_drake.training import TrajectoryGenerator, fit_behaviour_cloning

@@ -63,7 +63,7 @@ def test_task_maps_and_their_jacobians():
                                   torch.tensor(0.4, dtype=torch.float64)).expand(2, 6)
     R = FixedFrameMap(np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([1.0, 1.0]))
     for task_map, ctx in ((IdentityMap(2), None), (R, None), (ObjectFrameMap(2), context)):
-        y = task_map(x, ctx)
+        assert task_map(x, ctx).shape == (2, 2)
         J = task_map.jacobian(x, ctx)
         for i in range(2):
             J_auto = torch.autograd.functional.jacobian(lambda v: task_map(v, None if ctx is None else ctx[i]), x[i])

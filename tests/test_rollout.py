@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from gamp_drake.dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState,
-                                 RolloutNoise, rollout_linear_gaussian, split_trajectory)
+                                 rollout_linear_gaussian, split_trajectory)
 from gamp_drake.policies import TimeFeedbackPolicy
 from gamp_drake.training import TrajectoryGenerator
 

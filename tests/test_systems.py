@@ -105,7 +105,6 @@ def test_discriminator_system_accumulates_the_run(synthetic_demos):
 
 
 def test_policy_system_with_context_matches_torch_mlp():
-    from pydrake.systems.framework import DiagramBuilder
     from gamp_drake.policies import MLPGaussianPolicy
     from gamp_drake.systems.policy_system import PolicySystem
     torch.manual_seed(1)

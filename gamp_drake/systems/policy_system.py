@@ -93,7 +93,7 @@ class LearnedDynamicsSystem(LeafSystem):
         super().__init__()
         self.dynamics = dynamics
         self.force_noise_std = float(force_noise_std)
-        n, du = dynamics.state_dim, dynamics.control_dim
+        du = dynamics.control_dim
         self.command_port = self.DeclareVectorInputPort("command", du)
         self.noise_port = self.DeclareVectorInputPort("force_noise", du)
         self._state = self.DeclareDiscreteState(np.asarray(initial_state, float))
