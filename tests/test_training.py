@@ -129,3 +129,14 @@ def test_q_samples_restart_when_parameters_are_redrawn(synthetic_demos):
     trainer.train_discriminator = spy
     trainer.train(iterations=7, progress=False)
     assert fits == [True, False, False, True, False, False, True]
+
+
+def test_tutorial_runs_top_to_bottom():
+    import os
+    import runpy
+    from pathlib import Path
+    os.environ["TUTORIAL_SECONDS"] = "1"
+    try:
+        runpy.run_path(str(Path(__file__).resolve().parents[1] / "notebooks" / "01_letters_quickstart.py"))
+    finally:
+        del os.environ["TUTORIAL_SECONDS"]
