@@ -11,13 +11,20 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 
 def cholesky_log_prob(x, mean, chol):
-    """log N(x; mean, S Sᵀ) for a lower-triangular S (torch): x, mean (..., T, d), chol (T, d, d);
-    one triangular solve per time step for all leading samples."""
-    diff = (x - mean).movedim(-2, 0)  # (T, ..., d)
-    T, d = diff.shape[0], diff.shape[-1]
-    flat = diff.reshape(T, -1, d).transpose(1, 2)  # (T, d, n)
-    z = torch.linalg.solve_triangular(chol, flat, upper=False)
-    quad = (z ** 2).sum(1).transpose(0, 1).reshape(diff.shape[1:-1] + (T,))
+    """log N(x; mean, S Sᵀ) for lower-triangular S (torch).
+
+    x, mean: (*E, *C, d); chol: (*C, d, d), its batch shape C a suffix of x's (e.g. one factor per
+    time step, C = (T,), shared by E samples; or one per point, E = ()). The E samples are
+    gathered into the right-hand side of one triangular solve per factor, so chol is never
+    expanded."""
+    diff = x - mean
+    d = diff.shape[-1]
+    C = chol.shape[:-2]
+    E = diff.shape[:diff.ndim - 1 - len(C)]
+    n = int(torch.tensor(E).prod()) if E else 1
+    rhs = diff.reshape((n,) + C + (d,)).movedim(0, -1)  # (*C, d, n)
+    z = torch.linalg.solve_triangular(chol, rhs, upper=False)
+    quad = (z ** 2).sum(-2).movedim(-1, 0).reshape(E + C)
     half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
     return -0.5 * quad - half_logdet - 0.5 * d * LOG_2PI
 

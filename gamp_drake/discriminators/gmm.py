@@ -106,18 +106,17 @@ class BatchedGMM:
         x = _batched(x)
         model = cls.__new__(cls)
         model.reg = np.asarray(reg, float)
-        model._stats = None
-        model._k = int(n_components)
-        model.reinitialize(x, generator)
+        model._init_by_kmeans(x, int(n_components), generator)
         for _ in range(iterations):
             model.em_step(x)
         return model
 
     def reinitialize(self, x, generator: torch.Generator | None = None) -> "BatchedGMM":
         """Re-initialize by k-means on x (every N policy steps, against collapsed components)."""
-        x = _batched(x)
-        K = self.means.shape[1] if hasattr(self, "means") else None
-        _, resp = kmeans(torch.from_numpy(x), K or self._k, generator=generator)
+        return self._init_by_kmeans(_batched(x), self.means.shape[1], generator)
+
+    def _init_by_kmeans(self, x, n_components: int, generator) -> "BatchedGMM":
+        _, resp = kmeans(torch.from_numpy(x), n_components, generator=generator)
         resp = resp.numpy() / x.shape[1]
         s0 = resp.sum(1)
         s1 = np.einsum("bnk,bni->bki", resp, x)

@@ -57,12 +57,9 @@ class MLPGaussianPolicy(nn.Module):
         return mean, M - torch.diag_embed(diag) + torch.diag_embed(torch.exp(diag))
 
     def log_prob(self, state, control, context=None):
-        from ..gaussian import LOG_2PI
+        from ..gaussian import cholesky_log_prob
         mean, S = self(state, context)
-        diff = (torch.as_tensor(control, dtype=torch.float64) - mean).unsqueeze(-1)
-        z = torch.linalg.solve_triangular(S, diff, upper=False).squeeze(-1)
-        return (-0.5 * (z ** 2).sum(-1) - torch.log(torch.diagonal(S, dim1=-2, dim2=-1)).sum(-1)
-                - 0.5 * self.control_dim * LOG_2PI)
+        return cholesky_log_prob(torch.as_tensor(control, dtype=torch.float64), mean, S)
 
     def sample(self, state, noise, context=None):
         mean, S = self(state, context)

@@ -4,6 +4,7 @@ Demonstrations layout, optionally shown and recorded in Meshcat."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,12 +42,19 @@ class HardwareDiagram:
 
 def reference_tip_position() -> np.ndarray:
     """Pen-tip position at Q_REFERENCE (pointing down, about 0.46 m in front of the base)."""
+    return np.array(_reference_tip_position())
+
+
+@functools.lru_cache(maxsize=1)
+def _reference_tip_position() -> tuple:
+    # A constant of the model: built once per process, not at every diagram build.
     plant = MultibodyPlant(0.0)
     panda = add_panda(plant)
     plant.Finalize()
     context = plant.CreateDefaultContext()
     plant.SetPositions(context, panda.model, Q_REFERENCE)
-    return plant.CalcRelativeTransform(context, plant.world_frame(), panda.frames["pen_tip"]).translation()
+    return tuple(plant.CalcRelativeTransform(context, plant.world_frame(),
+                                             panda.frames["pen_tip"]).translation())
 
 
 def build_hardware_diagram(policy, duration: float, table_height: float | None = None,

@@ -10,7 +10,7 @@ from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 PANDA_URDF = MODELS_DIR / "panda.urdf"
@@ -49,7 +49,7 @@ def add_panda(plant: MultibodyPlant, X_WBase: RigidTransform | None = None,
         if not plant.HasJointActuatorNamed(joint_name + "_actuator", model):
             plant.AddJointActuator(joint_name + "_actuator", joint, effort)
     pen = plant.GetBodyByName("pen", model)
-    pen_tip = plant.AddFrame(_fixed_frame("pen_tip", pen, RigidTransform([0.0, 0.0, 0.1])))
+    pen_tip = plant.AddFrame(FixedOffsetFrame("pen_tip", pen.body_frame(), RigidTransform([0.0, 0.0, 0.1])))
     frames = {"base": base, "flange": plant.GetFrameByName("panda_link8", model),
               "hand": plant.GetFrameByName("panda_hand", model), "pen_tip": pen_tip}
     return PandaModel(plant, model, frames)
@@ -78,7 +78,3 @@ def add_scene_model(plant: MultibodyPlant, name: str, X_W: RigidTransform | None
         plant.SetDefaultFloatingBaseBodyPose(body, X_W)
     return model
 
-
-def _fixed_frame(name, body, X_BF):
-    from pydrake.multibody.tree import FixedOffsetFrame
-    return FixedOffsetFrame(name, body.body_frame(), X_BF)
