@@ -19,6 +19,9 @@ def random_policy(covariance, context_dim=0):
 @pytest.mark.parametrize("covariance", ["expm", "cholesky"])
 def test_snapshot_matches_torch(covariance):
     policy = random_policy(covariance, context_dim=2)
+    rng0 = np.random.default_rng(5)
+    policy.set_normalization(rng0.normal(1.0, 3.0, (50, 8)), rng0.normal(0.0, 7.0, (50, 3)))
+    assert 1.5 < float(policy.input_scale.min()) and float(policy.output_scale.max()) < 12
     snap = policy.snapshot()
     rng = np.random.default_rng(0)
     for _ in range(5):
@@ -50,3 +53,34 @@ def test_initial_std_and_validation():
     np.testing.assert_allclose(torch.diagonal(S).numpy(), 0.5, rtol=0.05)
     with pytest.raises(ValueError, match="covariance"):
         MLPGaussianPolicy(4, 2, covariance="diag")
+
+
+@pytest.mark.parametrize("covariance", ["expm", "cholesky"])
+def test_large_control_dimension_scatter_matches_the_small_path(covariance):
+    """d_u > 4 fills the covariance factor by indexing; it must equal the 0/1-matrix product."""
+    policy = MLPGaussianPolicy(12, 6, hidden=(16,), covariance=covariance)
+    entries = torch.randn(3, 21, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    for symmetric, scatter in ((True, policy._symmetric_scatter), (False, policy._lower_scatter)):
+        np.testing.assert_allclose(policy._scatter(entries, scatter, symmetric).numpy(),
+                                   (entries @ scatter).numpy(), atol=0)
+
+
+def test_normalization_scales_mean_and_covariance():
+    """Inputs are standardized: (x − mean) / scale reaches the network; output scale s gives
+    mean s·μ and covariance diag(s) Σ diag(s)."""
+    torch.manual_seed(1)
+    policy = MLPGaussianPolicy(4, 2, hidden=(8,), covariance="cholesky")
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.normal_(0.0, 0.5)
+    x = torch.tensor([0.3, -0.2, 1.0, 0.5], dtype=torch.float64)
+    mean_in, scale_in = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([2.0, 2.0, 0.5, 0.5])
+    with torch.no_grad():
+        m0, S0 = policy((x - mean_in) / scale_in)
+        policy.input_mean.copy_(mean_in)
+        policy.input_scale.copy_(scale_in)
+        policy.output_scale.copy_(torch.tensor([3.0, 0.1], dtype=torch.float64))
+        m1, S1 = policy(x)
+    s = np.array([3.0, 0.1])
+    np.testing.assert_allclose(m1.numpy(), s * m0.numpy(), rtol=1e-12)
+    np.testing.assert_allclose((S1 @ S1.T).numpy(), np.outer(s, s) * (S0 @ S0.T).numpy(), rtol=1e-12)

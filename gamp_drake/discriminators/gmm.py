@@ -169,9 +169,12 @@ class BatchedGMM:
     def component_log_prob(self, x):
         """log N(x_n; μ_k, Σ_k) (B, N, K) for torch x (B, N, D); differentiable in x."""
         B, N, D = x.shape
-        P = torch.from_numpy(self._precision).reshape(B, -1, D * D)
-        outer = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(B, N, D * D)
-        return (-0.5 * outer @ P.transpose(1, 2) + x @ torch.from_numpy(self._precision_mean).transpose(1, 2)
+        K = self._precision.shape[1]
+        # xᵀ P_k x for all k through one (N, D) × (D, K·D) product: O(N K D) memory, where the
+        # outer products x xᵀ would take O(N D²).
+        P = torch.from_numpy(self._precision).permute(0, 2, 1, 3).reshape(B, D, K * D)
+        quad = ((x @ P).reshape(B, N, K, D) * x.unsqueeze(2)).sum(-1)
+        return (-0.5 * quad + x @ torch.from_numpy(self._precision_mean).transpose(1, 2)
                 + torch.from_numpy(self._const).unsqueeze(1))
 
     def log_prob(self, x):

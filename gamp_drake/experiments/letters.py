@@ -4,7 +4,6 @@ MSE and Bhattacharyya distance on the same data, noise draws and metric code."""
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data import atomic_write, default_data_dir, load_lasa, load_letters
+from ..data import default_data_dir, load_lasa, load_letters
 from ..dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState,
                         UniformParameterDistribution)
 from ..metrics import distribution_metrics
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
 from ..policies import TimeFeedbackPolicy
+from .common import write_json
 from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
                         fit_behaviour_cloning, save_checkpoint)
 
@@ -262,16 +262,5 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     results["summary"] = summarize(results["letters"])
     log(format_table(results["summary"]))
     if out is not None:
-        text = json.dumps(results, indent=2, default=_json_default).encode()
-        atomic_write(Path(out), lambda f: f.write(text))
+        write_json(out, results)
     return results
-
-
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value)}")

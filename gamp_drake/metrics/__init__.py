@@ -1,7 +1,10 @@
-"""Metrics: MSE of means and Bhattacharyya distance between demonstrations and samples."""
+"""Metrics: MSE of means and Bhattacharyya distance between demonstrations and samples; MAE to the
+closest demonstration and divergence of rollouts."""
 
 from .distribution import (DEFAULT_BD_REG, bhattacharyya_distance, bhattacharyya_per_step,
                            distribution_metrics, gaussian_per_step, mse_of_means)
+from .trajectory import diverged, mae_to_closest
 
 __all__ = ["DEFAULT_BD_REG", "bhattacharyya_distance", "bhattacharyya_per_step",
-           "distribution_metrics", "gaussian_per_step", "mse_of_means"]
+           "distribution_metrics", "gaussian_per_step", "mse_of_means", "diverged",
+           "mae_to_closest"]

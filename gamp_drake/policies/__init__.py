@@ -3,9 +3,11 @@
 from .basis import NormalizedGaussianBasis, phase_of_steps
 from .linear_gaussian import LinearGaussianController
 from .mlp import MLPGaussianPolicy, MLPSnapshot
-from .product import GaussianExpert, product_log_prob, product_of_experts, sample_product
+from .product import (CONTROL_MODES, GaussianExpert, control_map, product_log_prob,
+                      product_of_experts, sample_product)
+from .task_product import ProductOfPolicies
 from .time_feedback import TimeFeedbackPolicy
 
 __all__ = ["NormalizedGaussianBasis", "phase_of_steps", "LinearGaussianController", "MLPGaussianPolicy", "MLPSnapshot",
-           "GaussianExpert", "product_log_prob", "product_of_experts", "sample_product",
+           "CONTROL_MODES", "GaussianExpert", "control_map", "ProductOfPolicies", "product_log_prob", "product_of_experts", "sample_product",
            "TimeFeedbackPolicy"]

@@ -32,6 +32,12 @@ class MLPGaussianPolicy(nn.Module):
             width = h
         self.body = nn.Sequential(*layers)
         self._tril = torch.tril_indices(control_dim, control_dim)
+        rows, cols = self._tril
+        self._diagonal_entries = rows == cols
+        self._lower_scatter = torch.zeros(rows.shape[0], control_dim * control_dim, dtype=torch.float64)
+        self._lower_scatter[torch.arange(rows.shape[0]), rows * control_dim + cols] = 1.0
+        self._symmetric_scatter = self._lower_scatter.clone()
+        self._symmetric_scatter[torch.arange(rows.shape[0]), cols * control_dim + rows] = 1.0
         self.head = nn.Linear(width, control_dim + self._tril.shape[1], dtype=torch.float64)
         with torch.no_grad():
             self.head.weight.mul_(0.01)
@@ -39,22 +45,64 @@ class MLPGaussianPolicy(nn.Module):
             diag = self._tril[0] == self._tril[1]
             # expm(2 log σ I) = σ² I and exp(log σ) on the Cholesky diagonal: both give std σ.
             self.head.bias[control_dim:][diag] = (2.0 if covariance == "expm" else 1.0) * init_log_std
+        # Fixed affine normalization of inputs and outputs (identity until set_normalization):
+        # the network sees (x − input_mean) / input_scale; mean and covariance factor are
+        # scaled by output_scale, so unit-scale network outputs span the commands' range.
+        self.register_buffer("input_mean", torch.zeros(state_dim + context_dim, dtype=torch.float64))
+        self.register_buffer("input_scale", torch.ones(state_dim + context_dim, dtype=torch.float64))
+        self.register_buffer("output_scale", torch.ones(control_dim, dtype=torch.float64))
+
+    def set_normalization(self, inputs, outputs, floor: float = 1e-6) -> "MLPGaussianPolicy":
+        """Standardize by data: inputs (..., state_dim + context_dim) ([ξ, c] as the policy sees
+        them), outputs (..., d_u) (the commands). Scales are standard deviations (≥ floor)."""
+        x = torch.as_tensor(inputs, dtype=torch.float64).reshape(-1, self.input_mean.shape[0])
+        u = torch.as_tensor(outputs, dtype=torch.float64).reshape(-1, self.control_dim)
+        with torch.no_grad():
+            self.input_mean.copy_(x.mean(0))
+            self.input_scale.copy_(x.std(0).clamp_min(floor))
+            self.output_scale.copy_(u.std(0).clamp_min(floor))
+        return self
+
+    def normalize_to_demonstrations(self, demos) -> "MLPGaussianPolicy":
+        """set_normalization from the demos' [ξ_t, c] and u_t."""
+        x = demos.state
+        if self.context_dim:
+            if demos.context is None:
+                raise ValueError("demos.context: this policy takes a context; the demos have none")
+            x = np.concatenate([x, np.broadcast_to(demos.context[:, None], x.shape[:2] + (self.context_dim,))], -1)
+        return self.set_normalization(x, demos.control)
 
     def forward(self, state, context=None):
         """Mean (..., d_u) and lower-triangular factor S (..., d_u, d_u) of Σ = S Sᵀ."""
         x = torch.as_tensor(state, dtype=torch.float64)
         if self.context_dim:
             x = torch.cat([x, torch.as_tensor(context, dtype=torch.float64).expand(x.shape[:-1] + (self.context_dim,))], -1)
-        out = self.head(self.body(x))
+        out = self.head(self.body((x - self.input_mean) / self.input_scale))
         du = self.control_dim
-        mean, entries = out[..., :du], out[..., du:]
-        M = torch.zeros(out.shape[:-1] + (du, du), dtype=out.dtype)
-        M[..., self._tril[0], self._tril[1]] = entries
+        mean, entries = self.output_scale * out[..., :du], out[..., du:]
+        shape = out.shape[:-1] + (du, du)
         if self.covariance == "expm":
-            A = M + M.transpose(-1, -2) - torch.diag_embed(torch.diagonal(M, dim1=-2, dim2=-1))
-            return mean, torch.linalg.cholesky(torch.linalg.matrix_exp(A))
-        diag = torch.diagonal(M, dim1=-2, dim2=-1)
-        return mean, M - torch.diag_embed(diag) + torch.diag_embed(torch.exp(diag))
+            A = self._scatter(entries, self._symmetric_scatter, symmetric=True).reshape(shape)
+            chol = torch.linalg.cholesky(torch.linalg.matrix_exp(A))
+        else:
+            entries = torch.where(self._diagonal_entries, torch.exp(entries), entries)
+            chol = self._scatter(entries, self._lower_scatter, symmetric=False).reshape(shape)
+        # diag(s) S is the Cholesky factor of diag(s) Σ diag(s).
+        return mean, self.output_scale.unsqueeze(-1) * chol
+
+    def _scatter(self, entries, scatter, symmetric: bool):
+        """Lower-triangle entries (..., m) → flattened (..., d²) matrix. Small d: one product
+        with a fixed 0/1 matrix (fewest ops); larger d: indexing (the product costs O(d⁴))."""
+        du = self.control_dim
+        if du <= 4:
+            return entries @ scatter
+        rows, cols = self._tril
+        flat = entries.new_zeros(entries.shape[:-1] + (du * du,))
+        flat = flat.index_copy(-1, rows * du + cols, entries)
+        if symmetric:
+            off = rows != cols
+            flat = flat.index_copy(-1, (cols * du + rows)[off], entries[..., off])
+        return flat
 
     def log_prob(self, state, control, context=None):
         from ..gaussian import cholesky_log_prob
@@ -70,10 +118,10 @@ class MLPGaussianPolicy(nn.Module):
 
 
 @numba.njit(cache=True)
-def _mlp_sample(weights, biases, x, noise, rows, cols, expm):
+def _mlp_sample(weights, biases, x, noise, rows, cols, expm, input_mean, input_scale, output_scale):
     """u = μ(x) + S(x) ε for the snapshot's tanh MLP, S the Cholesky factor of Σ = expm(A)
     (expm of the symmetric A by its eigendecomposition), as in the torch policy."""
-    h = x
+    h = (x - input_mean) / input_scale
     for i in range(len(weights) - 1):
         h = np.tanh(weights[i] @ h + biases[i])
     out = weights[-1] @ h + biases[-1]
@@ -87,7 +135,7 @@ def _mlp_sample(weights, biases, x, noise, rows, cols, expm):
         S = np.linalg.cholesky((vecs * np.exp(vals)) @ vecs.T)
     else:
         S = M - np.diag(np.diag(M)) + np.diag(np.exp(np.diag(M)))
-    return out[:du] + S @ noise
+    return output_scale * (out[:du] + S @ noise)
 
 
 class MLPSnapshot:
@@ -104,10 +152,12 @@ class MLPSnapshot:
         self.rows, self.cols = (np.ascontiguousarray(i.numpy()) for i in policy._tril)
         self.state_dim = policy.state_dim
         self._expm = policy.covariance == "expm"
+        self.input_mean, self.input_scale, self.output_scale = (
+            b.detach().numpy().copy() for b in (policy.input_mean, policy.input_scale, policy.output_scale))
 
     def __call__(self, time, state, noise, context=None) -> np.ndarray:
         x = np.asarray(state, float)
         if self.context_dim:
             x = np.concatenate([x, np.asarray(context, float)])
         return _mlp_sample(self.weights, self.biases, x, np.asarray(noise, float), self.rows,
-                           self.cols, self._expm)
+                           self.cols, self._expm, self.input_mean, self.input_scale, self.output_scale)

@@ -2,7 +2,8 @@
 identity, fixed-frame and moving-object-frame maps of products of policies."""
 
 from .kinematics import KinematicChain
-from .maps import FixedFrameMap, IdentityMap, ObjectFrameMap, TaskMap, planar_pose_context
+from .maps import (FixedFrameMap, IdentityMap, ObjectFrameMap, TaskMap, planar_pose_context,
+                   task_space_states)
 
 __all__ = ["KinematicChain", "FixedFrameMap", "IdentityMap", "ObjectFrameMap", "TaskMap",
-           "planar_pose_context"]
+           "planar_pose_context", "task_space_states"]

@@ -21,6 +21,11 @@ class TaskMap:
     def jacobian(self, x, context=None):
         raise NotImplementedError
 
+    def jacobian_dot_velocity(self, x, xdot, context=None):
+        """J̇ ẋ (..., d_p) for acceleration control; None for maps linear in x (J̇ = 0), as all
+        maps here are (the object is still during a movement)."""
+        return None
+
 
 class IdentityMap(TaskMap):
     """y = x (joint space, or the end-effector space itself)."""
@@ -79,6 +84,20 @@ class ObjectFrameMap(TaskMap):
         _, R = self.split(context)
         x = torch.as_tensor(x, dtype=torch.float64)
         return R.transpose(-1, -2).expand(x.shape[:-1] + (self.dim, self.dim))
+
+
+def task_space_states(task_maps, state, context=None):
+    """[(z_p = [y_p, ẏ_p], J_p)] for state ξ = [x, ẋ] (..., 2d): y_p = T_p(x, c), ẏ_p = J_p ẋ.
+    Used by products of policies (the experts' inputs) and by per-space discriminators."""
+    xi = torch.as_tensor(state, dtype=torch.float64)
+    d = xi.shape[-1] // 2
+    x, xdot = xi[..., :d], xi[..., d:]
+    out = []
+    for task_map in task_maps:
+        J = task_map.jacobian(x, context)
+        ydot = (J @ xdot.unsqueeze(-1)).squeeze(-1)
+        out.append((torch.cat([task_map(x, context), ydot], -1), J))
+    return out
 
 
 def planar_pose_context(position, angle):

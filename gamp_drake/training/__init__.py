@@ -1,9 +1,12 @@
-"""Training: the generator, Algorithm 1 (robust adversarial training), checkpoints."""
+"""Training: the generator, Algorithm 1 (robust adversarial training) for time-dependent and
+(on chunks) time-independent policies, behaviour cloning, checkpoints."""
 
 from .algorithm1 import Algorithm1Config, RobustTrainer
 from .behaviour_cloning import fit_behaviour_cloning
+from .chunked import ChunkedAdversarialTrainer, ChunkedConfig, rollout_time_independent
 from .checkpoint import load_checkpoint, save_checkpoint
 from .generator import TrajectoryGenerator
 
-__all__ = ["Algorithm1Config", "RobustTrainer", "load_checkpoint", "save_checkpoint",
+__all__ = ["Algorithm1Config", "RobustTrainer", "ChunkedAdversarialTrainer", "ChunkedConfig",
+           "rollout_time_independent", "load_checkpoint", "save_checkpoint",
            "TrajectoryGenerator", "fit_behaviour_cloning"]

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from ..discriminators import (TIME_REDUCTIONS, TimeGaussian, fused_generator_loss, relative_reg,
                               trajectory_features)
 from .generator import TrajectoryGenerator
+from .loop import TrainingLoop, clip_grad_norm
 
 
 FEATURES = ("state_control", "state")
@@ -51,7 +50,7 @@ class Algorithm1Config:
             raise ValueError(f"learning_rate: expected > 0, got {self.learning_rate}")
 
 
-class RobustTrainer:
+class RobustTrainer(TrainingLoop):
     """Algorithm 1 as a trainer object.
 
     fit_q_data() fits q_data once on the demonstrations; each step() samples M trajectories for
@@ -133,50 +132,9 @@ class RobustTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            _clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
+            clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
         self.optimizer.step()
         self.iteration += 1
         loss_value = float(loss.detach())
         self.history["loss"].append(loss_value)
         return loss_value
-
-    def train(self, iterations: int | None = None, seconds: float | None = None,
-              progress: bool = True, callback=None) -> dict:
-        """Run step() until `iterations` steps or `seconds` of wall-clock time, whichever first."""
-        if iterations is None and seconds is None:
-            raise ValueError("iterations/seconds: give at least one stopping criterion")
-        start = time.perf_counter()
-        bar = tqdm(total=iterations if iterations else None, disable=not progress,
-                   desc="GAMP (Algorithm 1)", unit="it", leave=False)
-        done = 0
-        try:
-            while True:
-                if iterations is not None and done >= iterations:
-                    break
-                elapsed = time.perf_counter() - start
-                if seconds is not None and elapsed >= seconds:
-                    break
-                loss = self.step()
-                if not np.isfinite(loss):
-                    raise FloatingPointError(f"loss became {loss} at iteration {self.iteration}")
-                done += 1
-                bar.update(1)
-                if done % 50 == 0:
-                    bar.set_postfix(loss=f"{loss:.3f}")
-                if callback is not None:
-                    callback(self)
-        finally:
-            bar.close()
-        self.history["seconds"].append(time.perf_counter() - start)
-        return self.history
-
-
-
-def _clip_grad_norm(parameters, max_norm: float) -> None:
-    """Scale gradients to a total norm ≤ max_norm (torch's helper costs ~0.25 ms per call here,
-    a twentieth of an iteration)."""
-    grads = [p.grad for p in parameters if p.grad is not None]
-    norm = float(torch.sqrt(sum((g * g).sum() for g in grads)))
-    if norm > max_norm:
-        for g in grads:
-            g.mul_(max_norm / norm)

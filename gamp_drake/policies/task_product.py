@@ -1,0 +1,99 @@
+"""A product of Gaussian policies defined in several task spaces (PoGP, paper section 2.1.1).
+
+Each expert p is a time-independent Gaussian policy over the task-space state [y_p, ẏ_p]
+(y_p = T_p(x, c), ẏ_p = J_p ẋ) that outputs a distribution of task-space accelerations ÿ_p. The
+experts are fused in closed form into one Gaussian over the robot's command (eqs. 3–4, appendix A):
+an acceleration, or a force through the mass matrix. A frame attached to a moving object (pose in
+the context c) makes that expert invariant to the object's pose by construction.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..taskspaces.maps import task_space_states
+from .mlp import MLPGaussianPolicy
+from .product import GaussianExpert, control_map, product_log_prob, product_of_experts, sample_product
+
+
+class ProductOfPolicies(nn.Module):
+    """π(u | ξ, c) ∝ Π_p N(A_p u + b_p; μ_p([y_p, ẏ_p]), Σ_p([y_p, ẏ_p])) for ξ = [x, ẋ].
+
+    task_maps: TaskMap objects (y_p = T_p(x, c), Jacobian J_p); experts: Gaussian policies with
+    forward([y_p, ẏ_p]) → (mean (..., d_p), Cholesky factor (..., d_p, d_p)), e.g.
+    MLPGaussianPolicy(2 d_p, d_p). control: "acceleration" (u = ẍ) or "force" (u = M ẍ for a
+    constant mass matrix `mass` · I, the point-mass robot). All maps read the same context
+    vector, of width context_dim.
+    """
+
+    def __init__(self, task_maps, experts, state_dim: int, control: str = "acceleration",
+                 mass: float = 1.0, context_dim: int = 0, prior_precision: float = 1e-9):
+        super().__init__()
+        if len(task_maps) != len(experts) or not task_maps:
+            raise ValueError(f"task_maps, experts: expected the same number (≥ 1), got "
+                             f"{len(task_maps)} and {len(experts)}")
+        if control not in ("acceleration", "force"):
+            raise ValueError(f"control: expected 'acceleration' or 'force', got {control!r}")
+        if state_dim % 2:
+            raise ValueError(f"state_dim: expected [x, ẋ] of even width, got {state_dim}")
+        self.task_maps = list(task_maps)
+        self.experts = nn.ModuleList(experts)
+        self.state_dim, self.control_dim, self.context_dim = state_dim, state_dim // 2, context_dim
+        self.control, self.mass, self.prior_precision = control, float(mass), prior_precision
+
+    @classmethod
+    def with_mlp_experts(cls, task_maps, dim: int, context_dim: int = 0, hidden=(150, 150),
+                         covariance: str = "expm", init_log_std: float = 0.0, **kwargs):
+        """One MLPGaussianPolicy expert per task map, over [y_p, ẏ_p]."""
+        experts = [MLPGaussianPolicy(2 * m.dim, m.dim, hidden=hidden, covariance=covariance,
+                                     init_log_std=init_log_std) for m in task_maps]
+        return cls(task_maps, experts, 2 * dim, context_dim=context_dim, **kwargs)
+
+    def normalize_to_demonstrations(self, demos) -> "ProductOfPolicies":
+        """Standardize each expert by the demos seen in its task space: inputs [y_p, ẏ_p],
+        outputs ÿ_p = J_p ẍ + J̇_p ẋ (ẍ = u, or u / mass under force control)."""
+        context = None
+        if demos.context is not None:
+            context = torch.as_tensor(demos.context).unsqueeze(1).expand(-1, demos.n_steps, -1)
+        state = torch.as_tensor(demos.state)
+        acc = torch.as_tensor(demos.control) / (self.mass if self.control == "force" else 1.0)
+        x, xdot = state[..., :self.control_dim], state[..., self.control_dim:]
+        with torch.no_grad():
+            for (z, J), task_map, expert in zip(self.task_states(state, context), self.task_maps, self.experts):
+                ydd = (J @ acc.unsqueeze(-1)).squeeze(-1)
+                jdot = task_map.jacobian_dot_velocity(x, xdot, context)
+                expert.set_normalization(z, ydd if jdot is None else ydd + jdot)
+        return self
+
+    def task_states(self, state, context=None):
+        """[y_p, ẏ_p] per task space and the Jacobians J_p."""
+        return task_space_states(self.task_maps, state, context)
+
+    def experts_at(self, state, context=None) -> list[GaussianExpert]:
+        experts = []
+        xi = torch.as_tensor(state, dtype=torch.float64)
+        x, xdot = xi[..., :self.control_dim], xi[..., self.control_dim:]
+        for (z, J), (task_map, expert) in zip(self.task_states(state, context),
+                                              zip(self.task_maps, self.experts)):
+            mean, chol = expert(z)
+            jdot = task_map.jacobian_dot_velocity(x, xdot, context)
+            if self.control == "force":
+                M = self.mass * torch.eye(self.control_dim, dtype=torch.float64)
+                A, b = control_map("force", J, jdot, M.expand(J.shape[:-2] + M.shape))
+            else:
+                A, b = control_map("acceleration", J, jdot)
+            experts.append(GaussianExpert(mean, chol, A, b))
+        return experts
+
+    def forward(self, state, context=None):
+        """Mean (..., d_u) of the product and the Cholesky factor of its precision."""
+        return product_of_experts(self.experts_at(state, context), self.prior_precision)
+
+    def sample(self, state, noise, context=None):
+        mean, L = self(state, context)
+        return sample_product(mean, L, torch.as_tensor(noise, dtype=torch.float64))
+
+    def log_prob(self, state, control, context=None):
+        mean, L = self(state, context)
+        return product_log_prob(torch.as_tensor(control, dtype=torch.float64), mean, L)

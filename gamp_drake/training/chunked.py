@@ -1,0 +1,183 @@
+"""Adversarial training of time-independent policies (MLP, product of policies) on demonstration
+chunks, with one GMM discriminator per task space (paper, section 2.1.1, eqs. 6–7).
+
+Each iteration draws random short chunks of the demonstrations, rolls the policy out from the
+chunks' first states (optionally perturbed: "GAMP + noise"), refits each task space's q_samples
+by stochastic EM and takes one optimizer step on −log D_q, where
+    log q(τ) = Σ_p log q_p([y_p, ẏ_p]),   D_q = q_data / (q_data + q_samples),
+so that a trajectory must look like the demonstrations in every task space at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from ..data.chunks import sample_chunks
+from ..discriminators import BatchedGMM, generator_loss
+from ..dynamics.rollout import rollout_policy
+from ..taskspaces.maps import IdentityMap, task_space_states
+from .loop import TrainingLoop, clip_grad_norm
+
+
+@dataclass
+class ChunkedConfig:
+    """Settings of ChunkedAdversarialTrainer."""
+
+    n_chunks: int = 32               # rollouts per iteration
+    chunk_length: int = 40           # steps per chunk
+    position_noise_std: float = 0.0  # perturbation of the chunks' initial positions ("GAMP + noise")
+    velocity_noise_std: float = 0.0  # ... and velocities
+    force_noise_std: float = 0.0     # the dynamics' force noise σ_f during rollouts
+    n_components: int = 10           # K of every q_data and q_samples GMM
+    q_data_iterations: int = 50      # EM steps of the q_data fits
+    memory: float = 0.5              # stochastic EM of q_samples: weight of the previous statistics
+    reinit_every: int = 50           # k-means re-initialization of q_samples every this many steps
+    q_reg: float = 1e-3              # covariance floor: this fraction of each feature's demo variance
+    learning_rate: float = 1e-3
+    grad_clip: float = 10.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("n_chunks", "n_components", "q_data_iterations", "reinit_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
+        if self.chunk_length < 2:
+            raise ValueError(f"chunk_length: expected ≥ 2, got {self.chunk_length}")
+        for name in ("position_noise_std", "velocity_noise_std", "force_noise_std"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected ≥ 0, got {getattr(self, name)}")
+        if not 0.0 <= self.memory < 1.0:
+            raise ValueError(f"memory: expected 0 ≤ memory < 1, got {self.memory}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate: expected > 0, got {self.learning_rate}")
+        if self.n_chunks * self.chunk_length < self.n_components:
+            raise ValueError("n_chunks · chunk_length: fewer sample points than n_components")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, context=None,
+                             noise_scale: float = 1.0, generator: torch.Generator | None = None,
+                             force_noise_std: float = 0.0):
+    """Reparametrized rollout of a time-independent policy: states (T, N, n) and commands
+    (T, N, d_u) from initial_state (N, n), context (N, c) or None; noise_scale 0 rolls out the
+    policy's mean. Differentiable (wrap in torch.no_grad() to evaluate)."""
+    N = np.shape(initial_state)[0]
+    du = dynamics.control_dim
+    eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
+    eta = torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
+    sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
+    ctx = None if context is None else torch.as_tensor(context, dtype=torch.float64)
+    return rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics,
+                          torch.as_tensor(initial_state, dtype=torch.float64), eps, sigma, eta)
+
+
+class ChunkedAdversarialTrainer(TrainingLoop):
+    """GAMP for a time-independent policy with sample(state (N, n), noise (N, d_u), context) and
+    parameters(), e.g. MLPGaussianPolicy or ProductOfPolicies.
+
+    discriminator_maps: the task spaces of the discriminator (default: the identity, one GMM
+    over [x, ẋ]); each gets its own q_data (fitted once on all demo steps, mapped with each
+    demo's context) and q_samples.
+    """
+
+    progress_label = "GAMP (chunks)"
+
+    def __init__(self, policy, dynamics, demos, discriminator_maps=None,
+                 config: ChunkedConfig | None = None):
+        self.config = config or ChunkedConfig()
+        if demos.state_dim != dynamics.state_dim:
+            raise ValueError(f"demos.state: width {demos.state_dim} does not match the dynamics' "
+                             f"state dimension {dynamics.state_dim}")
+        if self.config.chunk_length > demos.n_steps:
+            raise ValueError(f"chunk_length: expected ≤ n_steps = {demos.n_steps}, got "
+                             f"{self.config.chunk_length}")
+        self.policy, self.dynamics, self.demos = policy, dynamics, demos
+        self.maps = list(discriminator_maps) if discriminator_maps else [IdentityMap(dynamics.dim)]
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.noise_rng = torch.Generator().manual_seed(self.config.seed)
+        self.iteration = 0
+        self.history: dict[str, list] = {"loss": [], "seconds": []}
+        self.q_samples: list[BatchedGMM] | None = None
+        self.fit_q_data()
+
+    def features(self, state, context=None) -> list[torch.Tensor]:
+        """[y_p, ẏ_p] (..., D_p) for each discriminator space."""
+        return [z for z, _ in task_space_states(self.maps, state, context)]
+
+    def _demo_context(self):
+        if self.demos.context is None:
+            return None
+        return torch.as_tensor(self.demos.context).unsqueeze(1).expand(-1, self.demos.n_steps, -1)
+
+    def fit_q_data(self) -> list[BatchedGMM]:
+        cfg = self.config
+        generator = torch.Generator().manual_seed(cfg.seed)
+        self.q_data, self.q_regs = [], []
+        for z in self.features(torch.as_tensor(self.demos.state), self._demo_context()):
+            points = z.reshape(-1, z.shape[-1]).numpy()
+            reg = cfg.q_reg * points.var(0)
+            self.q_regs.append(reg)
+            self.q_data.append(BatchedGMM.fit(points, cfg.n_components, cfg.q_data_iterations,
+                                              reg=reg, generator=generator))
+        return self.q_data
+
+    def initial_noise_std(self) -> np.ndarray:
+        d = self.dynamics.dim
+        return np.r_[np.full(d, self.config.position_noise_std), np.full(d, self.config.velocity_noise_std)]
+
+    def rollout(self, initial_state, n_steps: int, context=None, noise_scale: float = 1.0):
+        return rollout_time_independent(self.policy, self.dynamics, initial_state, n_steps, context,
+                                        noise_scale, self.noise_rng, self.config.force_noise_std)
+
+    def train_discriminator(self, z_samples) -> list[BatchedGMM]:
+        """Stochastic EM of each q_samples on the new samples' features (detached); k-means
+        re-initialization at the first and every `reinit_every`-th iteration."""
+        cfg = self.config
+        points = [z.detach().reshape(-1, z.shape[-1]).numpy() for z in z_samples]
+        if self.q_samples is None:
+            self.q_samples = [BatchedGMM.fit(x, cfg.n_components, iterations=5, reg=reg,
+                                             generator=self.noise_rng)
+                              for x, reg in zip(points, self.q_regs)]
+            return self.q_samples
+        for model, x in zip(self.q_samples, points):
+            if self.iteration % cfg.reinit_every == 0:
+                model.reinitialize(x, generator=self.noise_rng)
+            model.stochastic_update(x, cfg.memory)
+        return self.q_samples
+
+    def log_densities(self, z, models) -> torch.Tensor:
+        """Σ_p log q_p(z_p) over the task spaces, for features z_p (..., D_p)."""
+        total = 0.0
+        for zp, model in zip(z, models):
+            flat = zp.reshape(1, -1, zp.shape[-1])
+            total = total + model.log_prob(flat)[0].reshape(zp.shape[:-1])
+        return total
+
+    def step(self) -> float:
+        cfg = self.config
+        chunks = sample_chunks(self.demos, cfg.n_chunks, cfg.chunk_length, self.rng,
+                               self.initial_noise_std())
+        states, _ = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
+        if not torch.isfinite(states).all():
+            raise FloatingPointError(f"rollouts diverged to non-finite states at iteration {self.iteration}")
+        context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
+            (cfg.chunk_length,) + chunks.context.shape)
+        z = self.features(states, context)  # each (T, N, D_p)
+        self.train_discriminator(z)
+        loss = generator_loss(self.log_densities(z, self.q_data), self.log_densities(z, self.q_samples),
+                              "mean", time_axis=0)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        self.iteration += 1
+        value = float(loss.detach())
+        self.history["loss"].append(value)
+        return value
