@@ -28,6 +28,25 @@ def _panda_demo(args) -> int:
     return 0
 
 
+def _moving_object(args) -> int:
+    from .moving_object import MovingObjectConfig, run_moving_object
+    config = MovingObjectConfig(data_dir=args.data_dir, seed=args.seed, rows=args.rows.split(","),
+                                imitation_seconds=args.imitation_seconds,
+                                adversarial_seconds=args.adversarial_seconds)
+    run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress)
+    return 0
+
+
+def _high_dim(args) -> int:
+    from .high_dim import HighDimConfig, run_high_dim
+    config = HighDimConfig(data_dir=args.data_dir, seed=args.seed,
+                           dims=tuple(int(d) for d in args.dims.split(",")),
+                           n_concatenations=args.concatenations, imitation_seconds=args.imitation_seconds,
+                           eval_times_s=tuple(float(t) for t in args.eval_times.split(",")))
+    run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gamp-drake", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -54,6 +73,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact", default="point", choices=["point", "hydroelastic"])
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_panda_demo)
+
+    p = sub.add_parser("moving-object", help="S→J with a moving object: product of policies in two "
+                       "task spaces vs MLP adaptation (MAE table, flow-field plots)")
+    p.add_argument("--data-dir", help="folder holding the PbDlib S and J letters (default $GAMP_DATA_DIR)")
+    p.add_argument("--out", help="results JSON path")
+    p.add_argument("--plots", help="folder for the flow-field PNGs")
+    p.add_argument("--rows", default="task_space,mlp", help="comma-separated subset of task_space,mlp")
+    p.add_argument("--imitation-seconds", type=float, default=5.0)
+    p.add_argument("--adversarial-seconds", type=float, default=15.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_moving_object)
+
+    p = sub.add_parser("high-dim", help="robustness of GAMP over the state dimension (concatenated letters)")
+    p.add_argument("--data-dir", help="folder of PbDlib letter .mat files (default $GAMP_DATA_DIR)")
+    p.add_argument("--out", help="results JSON path")
+    p.add_argument("--plots", help="folder for the PNG plot")
+    p.add_argument("--dims", default="2,4,8,16,32")
+    p.add_argument("--concatenations", type=int, default=5)
+    p.add_argument("--imitation-seconds", type=float, default=5.0)
+    p.add_argument("--eval-times", default="10,20,30,40,50",
+                   help="training times (s after the imitation) at which to evaluate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_high_dim)
     return parser
 
 

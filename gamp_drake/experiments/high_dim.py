@@ -40,7 +40,7 @@ class HighDimConfig:
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (150, 150)
-    covariance: str = "cholesky"
+    covariance: str = "expm"
     init_log_std: float = -1.0
     n_rollouts: int = 10
     horizon_factor: int = 2

@@ -53,7 +53,7 @@ class MovingObjectConfig:
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (150, 150)
-    covariance: str = "cholesky"         # see README: expm costs a third of an iteration here
+    covariance: str = "expm"             # the paper's Σ = expm(A); "cholesky" trains unstably (README)
     init_log_std: float = -1.0
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=10, learning_rate=1e-3))

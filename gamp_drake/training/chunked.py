@@ -71,7 +71,8 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
     eta = torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
     sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
-    ctx = None if context is None else torch.as_tensor(context, dtype=torch.float64)
+    # A copy: contexts often arrive as read-only broadcast views.
+    ctx = None if context is None else torch.tensor(np.asarray(context), dtype=torch.float64)
     return rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics,
                           torch.as_tensor(initial_state, dtype=torch.float64), eps, sigma, eta)
 
