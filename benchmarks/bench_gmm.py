@@ -1,6 +1,11 @@
 """Timed figures of the GMM discriminator; prints one JSON object.
 
 em10_ms: median time of 10 EM steps on 1,000 2-D points with K = 20 components.
+pogp_iteration_ms: median time of one adversarial iteration of the moving-object experiment's
+product of policies (two task spaces, fixed and object frame; one MLP expert of 2 × 150 tanh
+units per space; one GMM with K = 10 per space for q_data and q_samples): 64 chunks of 25 steps
+(1,600 states) rolled out, q_samples updated by stochastic EM, one Adam step through the rollout.
+Needs the letters data ($GAMP_DATA_DIR or ../shared/data); without it the figure is null.
 """
 
 from __future__ import annotations
@@ -25,8 +30,35 @@ def main() -> None:
         for _ in range(10):
             model.em_step(x)
         times.append(time.perf_counter() - start)
-    print(json.dumps({"em10_ms": round(1e3 * float(np.median(times)), 3), "points": 1000, "K": 20,
-                      "D": 2, "torch_threads": torch.get_num_threads()}))
+    em10 = round(1e3 * float(np.median(times)), 3)
+    pogp = pogp_iteration_ms()
+    print(json.dumps({"em10_ms": em10, "points": 1000, "K": 20, "D": 2, "pogp_iteration_ms": pogp,
+                      "pogp_batch": {"chunks": 64, "chunk_length": 25, "task_spaces": 2, "K": 10,
+                                     "hidden": [150, 150], "covariance": "expm"},
+                      "torch_threads": torch.get_num_threads()}))
+
+
+def pogp_iteration_ms(iterations: int = 20):
+    import os
+    from pathlib import Path
+    from gamp_drake.dynamics import DoubleIntegrator
+    from gamp_drake.experiments.moving_object import (MovingObjectConfig, build_policy,
+                                                      discriminator_maps, load_dataset)
+    from gamp_drake.training import ChunkedAdversarialTrainer
+    data = os.environ.get("GAMP_DATA_DIR") or str(Path(__file__).resolve().parents[2] / "shared" / "data")
+    if not (Path(data) / "letters2d").is_dir():
+        return None
+    config = MovingObjectConfig(data_dir=data)
+    train, _ = load_dataset(config)
+    trainer = ChunkedAdversarialTrainer(build_policy("task_space", config, train),
+                                        DoubleIntegrator(2, train.dt), train, discriminator_maps(), config.chunks)
+    trainer.train(iterations=3, progress=False)  # warm-up: compilation, first q_samples fit
+    times = []
+    for _ in range(iterations):
+        start = time.perf_counter()
+        trainer.step()
+        times.append(time.perf_counter() - start)
+    return round(1e3 * float(np.median(times)), 2)
 
 
 if __name__ == "__main__":

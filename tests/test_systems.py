@@ -118,3 +118,45 @@ def test_policy_system_with_context_matches_torch_mlp():
     with torch.no_grad():
         ref = policy.sample(torch.tensor(x), torch.tensor(e), torch.tensor(c)).numpy()
     np.testing.assert_allclose(system.GetOutputPort("command").Eval(context), ref, atol=1e-6)
+
+
+def test_product_of_policies_in_drake_equals_the_torch_rollout():
+    """The same PoGP (fixed + object frame, MLP experts) and noise: the Drake model diagram and
+    the torch rollout give the same trajectory."""
+    from gamp_drake.dynamics import DoubleIntegrator
+    from gamp_drake.policies import ProductOfPolicies
+    from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
+    from gamp_drake.taskspaces import FixedFrameMap, ObjectFrameMap, planar_pose_context
+    from gamp_drake.training import rollout_time_independent
+    torch.manual_seed(3)
+    R = np.array([[0.0, -1.0], [1.0, 0.0]])
+    policy = ProductOfPolicies.with_mlp_experts([FixedFrameMap(R, np.array([0.1, 0.2])), ObjectFrameMap(2)], 2,
+                                                context_dim=6, hidden=(16, 16), init_log_std=-1.0)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    dyn = DoubleIntegrator(2, 0.01)
+    ctx = planar_pose_context(torch.tensor([0.4, -0.1], dtype=torch.float64),
+                              torch.tensor(0.6, dtype=torch.float64)).numpy()
+    T = 40
+    rng = np.random.default_rng(0)
+    xi0, eps = np.array([0.05, 0.1, 0.0, 0.2]), rng.standard_normal((T, 2))
+    with torch.no_grad():
+        from gamp_drake.dynamics import rollout_policy
+        states, commands = rollout_policy(lambda t, x, e: policy.sample(x, e, torch.tensor(ctx)), dyn,
+                                          xi0[None], torch.tensor(eps)[:, None], np.zeros(1),
+                                          torch.zeros(T, 1, 2, dtype=torch.float64))
+    model = build_model_diagram(policy, dyn, xi0, policy_noise=eps, context=ctx)
+    drake_states, drake_commands = run_model_diagram(model, T)
+    np.testing.assert_allclose(drake_states, states[:, 0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(drake_commands, commands[:, 0].numpy(), atol=1e-9)
+    assert np.abs(states[-1, 0, :2].numpy() - xi0[:2]).max() > 1e-3  # the policy moved the mass
+    with pytest.raises(ValueError, match="context"):
+        build_model_diagram(policy, dyn, xi0)
+    # Force control: the product over u = m ẍ gives m times the acceleration-control mean.
+    heavy = ProductOfPolicies(policy.task_maps, policy.experts, 4, control="force", mass=3.0, context_dim=6)
+    with torch.no_grad():
+        m_acc, _ = policy(torch.tensor(xi0), torch.tensor(ctx))
+        m_force, _ = heavy(torch.tensor(xi0), torch.tensor(ctx))
+    np.testing.assert_allclose(m_force.numpy(), 3.0 * m_acc.numpy(), rtol=1e-7)  # up to the 1e-9 prior
+    np.testing.assert_allclose(heavy.snapshot().gaussian(xi0, ctx)[0], m_force.numpy(), rtol=1e-8)

@@ -43,8 +43,13 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
         total[:] = 0.0
         for k in range(K):
             for n in range(N):
-                logp[k, n] = np.exp(logp[k, n] - top[n])
-                total[n] += logp[k, n]
+                # Components 36 nats below the best carry < 3e-16 of the mass: skipping their
+                # exp (most of the K per point once EM has separated the components) saves
+                # about half of the E-step.
+                gap = logp[k, n] - top[n]
+                r = np.exp(gap) if gap > -36.0 else 0.0
+                logp[k, n] = r
+                total[n] += r
         acc = 0.0
         for n in range(N):
             acc += top[n] + np.log(total[n])

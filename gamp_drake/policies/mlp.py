@@ -72,23 +72,46 @@ class MLPGaussianPolicy(nn.Module):
             x = np.concatenate([x, np.broadcast_to(demos.context[:, None], x.shape[:2] + (self.context_dim,))], -1)
         return self.set_normalization(x, demos.control)
 
-    def forward(self, state, context=None):
-        """Mean (..., d_u) and lower-triangular factor S (..., d_u, d_u) of Σ = S Sᵀ."""
+    def _outputs(self, state, context):
         x = torch.as_tensor(state, dtype=torch.float64)
         if self.context_dim:
             x = torch.cat([x, torch.as_tensor(context, dtype=torch.float64).expand(x.shape[:-1] + (self.context_dim,))], -1)
         out = self.head(self.body((x - self.input_mean) / self.input_scale))
         du = self.control_dim
-        mean, entries = self.output_scale * out[..., :du], out[..., du:]
-        shape = out.shape[:-1] + (du, du)
+        return self.output_scale * out[..., :du], out[..., du:], out.shape[:-1] + (du, du)
+
+    def forward(self, state, context=None):
+        """Mean (..., d_u) and lower-triangular factor S (..., d_u, d_u) of Σ = S Sᵀ."""
+        mean, entries, shape = self._outputs(state, context)
         if self.covariance == "expm":
-            A = self._scatter(entries, self._symmetric_scatter, symmetric=True).reshape(shape)
-            chol = torch.linalg.cholesky(torch.linalg.matrix_exp(A))
+            if self.control_dim == 2:
+                chol = _expm_cholesky_2x2(entries[..., 0], entries[..., 1], entries[..., 2])
+            else:
+                A = self._scatter(entries, self._symmetric_scatter, symmetric=True).reshape(shape)
+                chol = torch.linalg.cholesky(torch.linalg.matrix_exp(A))
         else:
             entries = torch.where(self._diagonal_entries, torch.exp(entries), entries)
             chol = self._scatter(entries, self._lower_scatter, symmetric=False).reshape(shape)
         # diag(s) S is the Cholesky factor of diag(s) Σ diag(s).
         return mean, self.output_scale.unsqueeze(-1) * chol
+
+    def precision_factor(self, state, context=None):
+        """Mean and a square root R of the precision (Rᵀ R = Σ⁻¹), what a product of experts
+        needs. With Σ = D expm(A) D (D = diag(output_scale)), R = expm(−A/2) D⁻¹: a matrix
+        exponential and no factorization or triangular solve."""
+        if self.covariance != "expm":
+            mean, S = self(state, context)
+            eye = torch.eye(self.control_dim, dtype=torch.float64).expand(S.shape)
+            return mean, torch.linalg.solve_triangular(S, eye, upper=False)
+        mean, entries, shape = self._outputs(state, context)
+        if self.control_dim == 2:
+            p11, p12, p22 = _symmetric_expm_2x2(-0.5 * entries[..., 0], -0.5 * entries[..., 1],
+                                                -0.5 * entries[..., 2])
+            root = torch.stack([p11, p12, p12, p22], -1).reshape(shape)
+        else:
+            A = self._scatter(entries, self._symmetric_scatter, symmetric=True).reshape(shape)
+            root = torch.linalg.matrix_exp(-0.5 * A)
+        return mean, root / self.output_scale
 
     def _scatter(self, entries, scatter, symmetric: bool):
         """Lower-triangle entries (..., m) → flattened (..., d²) matrix. Small d: one product
@@ -117,15 +140,35 @@ class MLPGaussianPolicy(nn.Module):
         return MLPSnapshot(self)
 
 
+def _symmetric_expm_2x2(a, b, c):
+    """expm([[a, b], [b, c]]) entries (11, 12, 22) in closed form: with m = (a + c)/2,
+    δ = (a − c)/2, r = √(δ² + b²): e^m [cosh r I + (sinh r / r)(A − m I)]. Elementwise, so it
+    costs a fraction of torch.linalg.matrix_exp on batches of 2 × 2 matrices; r is kept > 0 (the
+    ratio is smooth there and r's gradient bounded)."""
+    m, delta = 0.5 * (a + c), 0.5 * (a - c)
+    r = torch.sqrt(delta * delta + b * b + 1e-30)
+    em, ratio = torch.exp(m), torch.sinh(r) / r
+    ch = torch.cosh(r)
+    return em * (ch + ratio * delta), em * ratio * b, em * (ch - ratio * delta)
+
+
+def _expm_cholesky_2x2(a, b, c):
+    """Cholesky factor of expm([[a, b], [b, c]]): l11 = √s11, l21 = s12 / l11 and, since
+    det expm(A) = e^{a + c}, l22 = e^{(a + c)/2} / l11 (no cancellation)."""
+    s11, s12, _ = _symmetric_expm_2x2(a, b, c)
+    l11 = torch.sqrt(s11)
+    zero = torch.zeros_like(l11)
+    return torch.stack([l11, zero, s12 / l11, torch.exp(0.5 * (a + c)) / l11], -1).reshape(a.shape + (2, 2))
+
+
 @numba.njit(cache=True)
-def _mlp_sample(weights, biases, x, noise, rows, cols, expm, input_mean, input_scale, output_scale):
-    """u = μ(x) + S(x) ε for the snapshot's tanh MLP, S the Cholesky factor of Σ = expm(A)
-    (expm of the symmetric A by its eigendecomposition), as in the torch policy."""
+def _mlp_gaussian(weights, biases, x, du, rows, cols, expm, input_mean, input_scale, output_scale):
+    """Mean μ(x) and Cholesky factor S(x) of Σ for the snapshot's tanh MLP (Σ = expm(A) by the
+    eigendecomposition of the symmetric A, or the log-Cholesky factor), as in the torch policy."""
     h = (x - input_mean) / input_scale
     for i in range(len(weights) - 1):
         h = np.tanh(weights[i] @ h + biases[i])
     out = weights[-1] @ h + biases[-1]
-    du = noise.shape[0]
     M = np.zeros((du, du))
     for i in range(rows.shape[0]):
         M[rows[i], cols[i]] = out[du + i]
@@ -135,7 +178,15 @@ def _mlp_sample(weights, biases, x, noise, rows, cols, expm, input_mean, input_s
         S = np.linalg.cholesky((vecs * np.exp(vals)) @ vecs.T)
     else:
         S = M - np.diag(np.diag(M)) + np.diag(np.exp(np.diag(M)))
-    return output_scale * (out[:du] + S @ noise)
+    return output_scale * out[:du], output_scale.reshape(-1, 1) * S
+
+
+@numba.njit(cache=True)
+def _mlp_sample(weights, biases, x, noise, rows, cols, expm, input_mean, input_scale, output_scale):
+    """u = μ(x) + S(x) ε."""
+    mean, S = _mlp_gaussian(weights, biases, x, noise.shape[0], rows, cols, expm, input_mean,
+                            input_scale, output_scale)
+    return mean + S @ noise
 
 
 class MLPSnapshot:
@@ -154,6 +205,11 @@ class MLPSnapshot:
         self._expm = policy.covariance == "expm"
         self.input_mean, self.input_scale, self.output_scale = (
             b.detach().numpy().copy() for b in (policy.input_mean, policy.input_scale, policy.output_scale))
+
+    def gaussian(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and Cholesky factor of Σ at the network input x ([ξ, c])."""
+        return _mlp_gaussian(self.weights, self.biases, np.asarray(x, float), self.control_dim, self.rows,
+                             self.cols, self._expm, self.input_mean, self.input_scale, self.output_scale)
 
     def __call__(self, time, state, noise, context=None) -> np.ndarray:
         x = np.asarray(state, float)

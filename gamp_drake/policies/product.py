@@ -20,12 +20,15 @@ import torch
 @dataclass
 class GaussianExpert:
     """One expert's opinion on A u + b: mean (..., d_p), Cholesky factor of Σ_p (..., d_p, d_p),
-    and the map A (..., d_p, d_u), b (..., d_p) (b defaults to 0)."""
+    and the map A (..., d_p, d_u), b (..., d_p) (b defaults to 0). Instead of chol, an expert
+    may give precision_factor R_p, any square root of its precision (R_pᵀ R_p = Σ_p⁻¹), which
+    spares the product a triangular solve."""
 
     mean: torch.Tensor
-    chol: torch.Tensor
+    chol: torch.Tensor | None
     A: torch.Tensor
     b: torch.Tensor | None = None
+    precision_factor: torch.Tensor | None = None
 
 
 CONTROL_MODES = ("velocity", "acceleration", "force")
@@ -68,7 +71,13 @@ def product_of_experts(experts, prior_precision: float = 0.0):
         A = e.A.expand(target.shape[:-1] + e.A.shape[-2:])
         # One triangular solve and one product per expert: L_p⁻¹ [A_p, μ_p − b_p], then
         # [A_pᵀ Σ_p⁻¹ A_p, A_pᵀ Σ_p⁻¹ (μ_p − b_p)].
-        W = torch.linalg.solve_triangular(e.chol, torch.cat([A, target.unsqueeze(-1)], -1), upper=False)
+        stacked = torch.cat([A, target.unsqueeze(-1)], -1)
+        if e.precision_factor is not None:
+            W = e.precision_factor @ stacked
+        elif e.chol is not None:
+            W = torch.linalg.solve_triangular(e.chol, stacked, upper=False)
+        else:
+            raise ValueError("experts: each expert needs chol or precision_factor")
         terms = W[..., :-1].transpose(-1, -2) @ W
         precision = terms[..., :-1] if precision is None else precision + terms[..., :-1]
         rhs = terms[..., -1:] if rhs is None else rhs + terms[..., -1:]

@@ -9,6 +9,7 @@ the context c) makes that expert invariant to the object's pose by construction.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -76,14 +77,18 @@ class ProductOfPolicies(nn.Module):
         x, xdot = xi[..., :self.control_dim], xi[..., self.control_dim:]
         for (z, J), (task_map, expert) in zip(self.task_states(state, context),
                                               zip(self.task_maps, self.experts)):
-            mean, chol = expert(z)
+            if hasattr(expert, "precision_factor"):  # no factorization of Σ_p needed
+                mean, root = expert.precision_factor(z)
+                chol = None
+            else:
+                (mean, chol), root = expert(z), None
             jdot = task_map.jacobian_dot_velocity(x, xdot, context)
             if self.control == "force":
                 M = self.mass * torch.eye(self.control_dim, dtype=torch.float64)
                 A, b = control_map("force", J, jdot, M.expand(J.shape[:-2] + M.shape))
             else:
                 A, b = control_map("acceleration", J, jdot)
-            experts.append(GaussianExpert(mean, chol, A, b))
+            experts.append(GaussianExpert(mean, chol, A, b, precision_factor=root))
         return experts
 
     def forward(self, state, context=None):
@@ -97,3 +102,48 @@ class ProductOfPolicies(nn.Module):
     def log_prob(self, state, control, context=None):
         mean, L = self(state, context)
         return product_log_prob(torch.as_tensor(control, dtype=torch.float64), mean, L)
+
+    def snapshot(self) -> "ProductSnapshot":
+        return ProductSnapshot(self)
+
+
+class ProductSnapshot:
+    """Numpy copy of a ProductOfPolicies (MLP experts, affine task maps) for per-step evaluation
+    inside Drake systems: the experts' compiled MLPs, the task maps' (J, offset) cached per
+    context, and the closed-form product of eqs. (3)–(4)."""
+
+    def __init__(self, policy: ProductOfPolicies):
+        self.experts = [e.snapshot() for e in policy.experts]
+        self.task_maps = policy.task_maps
+        self.state_dim, self.control_dim, self.context_dim = policy.state_dim, policy.control_dim, policy.context_dim
+        self.scale = 1.0 / policy.mass if policy.control == "force" else 1.0  # A_p = J_p M⁻¹
+        self.prior_precision = policy.prior_precision
+        self._cached_context, self._maps = None, None
+
+    def _affine_maps(self, context):
+        key = None if context is None else np.asarray(context, float)
+        if self._maps is None or (key is not None and not np.array_equal(key, self._cached_context)):
+            ctx = None if key is None else torch.as_tensor(key)
+            self._maps = [m.affine(ctx) for m in self.task_maps]
+            self._cached_context = None if key is None else key.copy()
+        return self._maps
+
+    def gaussian(self, state, context=None):
+        """Mean of the product and the Cholesky factor L of its precision (Λ = L Lᵀ)."""
+        xi = np.asarray(state, float)
+        d = self.control_dim
+        x, xdot = xi[:d], xi[d:]
+        precision = self.prior_precision * np.eye(d)
+        rhs = np.zeros(d)
+        for (J, offset), expert in zip(self._affine_maps(context), self.experts):
+            mean, S = expert.gaussian(np.concatenate([J @ x + offset, J @ xdot]))
+            A = self.scale * J
+            W = np.linalg.solve(S, np.column_stack([A, mean]))  # S⁻¹ [A_p, μ_p] (b_p = 0: affine maps)
+            precision += W[:, :-1].T @ W[:, :-1]
+            rhs += W[:, :-1].T @ W[:, -1]
+        L = np.linalg.cholesky(precision)
+        return np.linalg.solve(precision, rhs), L
+
+    def __call__(self, time, state, noise, context=None) -> np.ndarray:
+        mean, L = self.gaussian(state, context)
+        return mean + np.linalg.solve(L.T, np.asarray(noise, float))

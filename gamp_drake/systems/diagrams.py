@@ -8,7 +8,7 @@ import numpy as np
 from pydrake.common import RandomDistribution, RandomGenerator
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import RandomSource
+from pydrake.systems.primitives import ConstantVectorSource, RandomSource
 
 from .policy_system import LearnedDynamicsSystem, PolicySystem
 
@@ -37,10 +37,11 @@ class ModelDiagram:
 
 
 def build_model_diagram(policy, dynamics, initial_state, force_noise_std: float = 0.0,
-                        policy_noise=None, force_noise=None) -> ModelDiagram:
+                        policy_noise=None, force_noise=None, context=None) -> ModelDiagram:
     """PolicySystem (no hold: the discrete model holds the command over its step) driving a
     LearnedDynamicsSystem at the model's dt. Noise comes from RandomSources (seed the run with
-    `diagram.SetRandomContext`), or from given sequences (T, d_u) to replay a torch rollout."""
+    `diagram.SetRandomContext`), or from given sequences (T, d_u) to replay a torch rollout.
+    context: the policy's context vector (e.g. an object pose), fed by a constant source."""
     builder = DiagramBuilder()
     du = dynamics.control_dim
     pol = builder.AddNamedSystem("policy", PolicySystem(policy, period=dynamics.dt, hold=False))
@@ -54,6 +55,11 @@ def build_model_diagram(policy, dynamics, initial_state, force_noise_std: float 
     builder.Connect(source("force_noise", force_noise).get_output_port(), dyn.GetInputPort("force_noise"))
     builder.Connect(dyn.GetOutputPort("state"), pol.GetInputPort("state"))
     builder.Connect(pol.GetOutputPort("command"), dyn.GetInputPort("command"))
+    if pol.context_port is not None:
+        if context is None:
+            raise ValueError("context: this policy takes a context (e.g. the object pose); give one")
+        source = builder.AddNamedSystem("context", ConstantVectorSource(np.asarray(context, float)))
+        builder.Connect(source.get_output_port(), pol.context_port)
     return ModelDiagram(builder.Build(), pol, dyn, dynamics.dt)
 
 

@@ -6,7 +6,8 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from ..policies import LinearGaussianController, MLPGaussianPolicy, TimeFeedbackPolicy
+from ..policies import (LinearGaussianController, MLPGaussianPolicy, ProductOfPolicies,
+                        TimeFeedbackPolicy)
 
 
 class LinearGaussianSnapshot:
@@ -49,7 +50,7 @@ class PolicySystem(LeafSystem):
     def __init__(self, policy, period: float = 1e-3, duration: float | None = None,
                  hold: bool = True):
         super().__init__()
-        if isinstance(policy, MLPGaussianPolicy):
+        if isinstance(policy, (MLPGaussianPolicy, ProductOfPolicies)):
             self.snapshot = policy.snapshot()  # time-independent
         else:
             duration = duration if duration is not None else getattr(policy, "duration", None)

@@ -7,6 +7,7 @@ maps commands (velocities, accelerations) into the task space. Torch, batched, d
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -19,6 +20,11 @@ class TaskMap:
         raise NotImplementedError
 
     def jacobian(self, x, context=None):
+        raise NotImplementedError
+
+    def affine(self, context=None):
+        """Numpy (J (d_p, d), offset (d_p,)) with y = J x + offset, for maps affine in x (all
+        maps here), evaluated once per context (Drake snapshots)."""
         raise NotImplementedError
 
     def jacobian_dot_velocity(self, x, xdot, context=None):
@@ -40,6 +46,9 @@ class IdentityMap(TaskMap):
         x = torch.as_tensor(x, dtype=torch.float64)
         return torch.eye(self.dim, dtype=x.dtype).expand(x.shape[:-1] + (self.dim, self.dim))
 
+    def affine(self, context=None):
+        return np.eye(self.dim), np.zeros(self.dim)
+
 
 class FixedFrameMap(TaskMap):
     """y = Rᵀ (x − t): positions in a fixed frame with rotation R (d, d) and origin t (d,)."""
@@ -55,6 +64,10 @@ class FixedFrameMap(TaskMap):
     def jacobian(self, x, context=None):
         x = torch.as_tensor(x, dtype=torch.float64)
         return self.R.T.expand(x.shape[:-1] + (self.dim, self.dim))
+
+    def affine(self, context=None):
+        R, t = self.R.numpy(), self.t.numpy()
+        return R.T.copy(), -R.T @ t
 
 
 class ObjectFrameMap(TaskMap):
@@ -84,6 +97,10 @@ class ObjectFrameMap(TaskMap):
         _, R = self.split(context)
         x = torch.as_tensor(x, dtype=torch.float64)
         return R.transpose(-1, -2).expand(x.shape[:-1] + (self.dim, self.dim))
+
+    def affine(self, context=None):
+        p, R = (a.numpy() for a in self.split(context))
+        return R.T.copy(), -R.T @ p
 
 
 def task_space_states(task_maps, state, context=None):
