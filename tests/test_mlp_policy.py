@@ -84,3 +84,32 @@ def test_normalization_scales_mean_and_covariance():
     s = np.array([3.0, 0.1])
     np.testing.assert_allclose(m1.numpy(), s * m0.numpy(), rtol=1e-12)
     np.testing.assert_allclose((S1 @ S1.T).numpy(), np.outer(s, s) * (S0 @ S0.T).numpy(), rtol=1e-12)
+
+
+def test_closed_form_2x2_expm_and_precision_factor():
+    """The 2 × 2 closed forms equal scipy's expm (also at repeated eigenvalues, where the
+    initialization starts), have finite gradients there, and R = expm(−A/2) D⁻¹ squares to Σ⁻¹."""
+    from gamp_drake.policies.mlp import _expm_cholesky_2x2, _symmetric_expm_2x2
+    rng = np.random.default_rng(4)
+    for a, b, c in [rng.normal(0, 2, 3) for _ in range(5)] + [(0.3, 0.0, 0.3), (-2.0, 1e-9, -2.0)]:
+        ref = expm(np.array([[a, b], [b, c]]))
+        s11, s12, s22 = (float(v) for v in _symmetric_expm_2x2(*(torch.tensor(float(v), dtype=torch.float64) for v in (a, b, c))))
+        np.testing.assert_allclose([s11, s12, s22], [ref[0, 0], ref[0, 1], ref[1, 1]], rtol=1e-12, atol=1e-15)
+        L = _expm_cholesky_2x2(*(torch.tensor(float(v), dtype=torch.float64) for v in (a, b, c))).numpy()
+        np.testing.assert_allclose(L @ L.T, ref, rtol=1e-12, atol=1e-15)
+    abc = torch.tensor([0.3, 0.0, 0.3], dtype=torch.float64, requires_grad=True)
+    _expm_cholesky_2x2(*abc).sum().backward()
+    assert torch.isfinite(abc.grad).all()
+    torch.autograd.gradcheck(lambda v: _expm_cholesky_2x2(v[0], v[1], v[2]),
+                             (torch.tensor([0.2, -0.4, 0.9], dtype=torch.float64, requires_grad=True),))
+    policy = random_policy("expm")
+    policy2 = MLPGaussianPolicy(6, 2, covariance="expm")
+    policy2.output_scale.copy_(torch.tensor([2.0, 0.5], dtype=torch.float64))
+    x = torch.tensor(rng.standard_normal((3, 6)))
+    for p in (policy, policy2):
+        with torch.no_grad():
+            mean, S = p(x)
+            mean2, R = p.precision_factor(x)
+        np.testing.assert_allclose(mean2.numpy(), mean.numpy())
+        np.testing.assert_allclose((R.transpose(-1, -2) @ R @ S @ S.transpose(-1, -2)).numpy(),
+                                   np.broadcast_to(np.eye(p.control_dim), S.shape), atol=1e-9)
