@@ -5,8 +5,8 @@ from .algorithm1 import Algorithm1Config, RobustTrainer
 from .behaviour_cloning import fit_behaviour_cloning
 from .chunked import ChunkedAdversarialTrainer, ChunkedConfig, rollout_time_independent
 from .checkpoint import load_checkpoint, save_checkpoint
-from .generator import TrajectoryGenerator
+from .generator import EnsembleTrajectoryGenerator, TrajectoryGenerator
 
 __all__ = ["Algorithm1Config", "RobustTrainer", "ChunkedAdversarialTrainer", "ChunkedConfig",
            "rollout_time_independent", "load_checkpoint", "save_checkpoint",
-           "TrajectoryGenerator", "fit_behaviour_cloning"]
+           "TrajectoryGenerator", "EnsembleTrajectoryGenerator", "fit_behaviour_cloning"]

@@ -60,12 +60,17 @@ class RobustTrainer(TrainingLoop):
     """
 
     def __init__(self, policy, dynamics, initial_state, parameter_distribution, demos,
-                 config: Algorithm1Config | None = None):
+                 config: Algorithm1Config | None = None, generator=None, parameters=None):
+        """generator: a generator with TrajectoryGenerator's interface (default: the compiled
+        linear one for `dynamics`), e.g. EnsembleTrajectoryGenerator for learned dynamics.
+        parameters: what the optimizer trains (default: the policy's). Algorithm 2's dynamics
+        update is this trainer with `demos` the executions and `parameters` the ensemble's."""
         self.config = config or Algorithm1Config()
         self.demos = demos
-        self.generator = TrajectoryGenerator(policy, dynamics, initial_state, demos.n_steps)
+        self.generator = generator or TrajectoryGenerator(policy, dynamics, initial_state, demos.n_steps)
         self.parameter_distribution = parameter_distribution
-        self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate, fused=True)
+        self.parameters = list(policy.parameters() if parameters is None else parameters)
+        self.optimizer = torch.optim.Adam(self.parameters, lr=self.config.learning_rate)
         # Separate streams for θ_f draws and rollout noise, both from the config's seed.
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)
@@ -132,7 +137,7 @@ class RobustTrainer(TrainingLoop):
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
+            clip_grad_norm(self.parameters, cfg.grad_clip)
         self.optimizer.step()
         self.iteration += 1
         loss_value = float(loss.detach())

@@ -53,3 +53,56 @@ class TrajectoryGenerator:
         with torch.no_grad():
             states, controls = self.rollout(params, self.noise(len(params), n_samples, generator))
         return states.numpy().copy(), controls.numpy().copy()
+
+
+class EnsembleTrajectoryGenerator:
+    """TrajectoryGenerator's interface for a time-dependent linear-Gaussian policy driving the L
+    members of a learned-dynamics ensemble (e.g. PerturbedPointMassEnsemble): sample group j of
+    a batch runs through member j. The dynamics are nonlinear, so the rollout is a step-by-step
+    torch loop (differentiable in the policy and in the ensemble's parameters).
+    freeze_policy: evaluate the policy's gains without gradients (Algorithm 2's dynamics update).
+    """
+
+    def __init__(self, policy, ensemble, initial_state, n_steps: int, freeze_policy: bool = False):
+        if policy.state_dim != ensemble.state_dim or policy.control_dim != ensemble.control_dim:
+            raise ValueError(
+                f"policy: state/control dims ({policy.state_dim}, {policy.control_dim}) do not "
+                f"match the ensemble ({ensemble.state_dim}, {ensemble.control_dim})")
+        self.policy, self.dynamics, self.initial_state = policy, ensemble, initial_state
+        self.n_steps = int(n_steps)
+        self.phase = policy.step_phase(self.n_steps)
+        self.basis = policy.basis_matrix(self.phase)
+        self.freeze_policy = freeze_policy
+
+    def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
+        return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
+                                   self.dynamics.control_dim, generator)
+
+    def rollout_time_major(self, params, noise: RolloutNoise):
+        L = self.dynamics.n_members
+        if len(params) != L or noise.n_dynamics != L:
+            raise ValueError(f"params: expected one parameter set per ensemble member ({L}), got "
+                             f"{len(params)} sets and noise for {noise.n_dynamics}")
+        batch = stack_parameters(params)
+        M, n = noise.n_samples, noise.initial.shape[0]
+        xi = self.initial_state.sample(noise.initial.T.reshape(L, M, n), batch["init_position_noise_std"])
+        if self.freeze_policy:
+            with torch.no_grad():
+                K, k, S = self.policy.linear_gaussian(basis=self.basis)
+        else:
+            K, k, S = self.policy.linear_gaussian(basis=self.basis)
+        sigma = torch.as_tensor(batch["force_noise_std"]).reshape(L, 1, 1)
+        du = self.dynamics.control_dim
+        rows = []
+        for t in range(self.n_steps):
+            eps = noise.policy[t].T.reshape(L, M, du).double()
+            u = k[t] - xi @ K[t].transpose(0, 1) + eps @ S[t].transpose(0, 1)
+            rows.append(torch.cat([xi, u], -1))
+            if t + 1 < self.n_steps:
+                eta = noise.force[t].T.reshape(L, M, du).double()
+                xi = self.dynamics.step(xi, u + sigma * eta)
+        # (T, L, M, n + d_u) → (T, n + d_u, L·M), dynamics-major as in the linear rollout.
+        return torch.stack(rows).permute(0, 3, 1, 2).reshape(self.n_steps, -1, L * M)
+
+    rollout = TrajectoryGenerator.rollout
+    sample = TrajectoryGenerator.sample

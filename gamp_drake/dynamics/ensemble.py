@@ -1,0 +1,97 @@
+"""Learned dynamics for Algorithm 2: an ensemble of point-mass models with state-dependent
+perturbation forces given by small MLPs (paper, section 3), batched over members."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class PerturbedPointMassEnsemble(nn.Module):
+    """L models of a point mass m in `dim` dimensions, ξ = [p, ṗ], command f (force):
+
+        ξ_{t+1} = A ξ_t + B (f_t + g_j(ξ_t)),   j = 1 … L,
+
+    (A, B: the exact zero-order-hold double integrator) with g_j an MLP (`hidden` tanh layers,
+    linear output) on the standardized state. All members run in one batched product per layer
+    (weights (L, in, out)); their parameters are the θ_f of Algorithm 2. The output layer is
+    scaled at construction so that each member's perturbation has `perturbation_std` (N) standard
+    deviation over `reference_states` (e.g. the demonstrations): a prior of unknown forces of the
+    right size, and an ensemble whose spread expresses that ignorance.
+    """
+
+    def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
+                 hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
+                 seed: int = 0):
+        super().__init__()
+        if n_members < 1:
+            raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
+        if not (dt > 0 and mass > 0):
+            raise ValueError(f"dt, mass: expected > 0, got {dt}, {mass}")
+        self.n_members, self.dim, self.dt, self.mass = int(n_members), int(dim), float(dt), float(mass)
+        self.hidden = tuple(hidden)
+        eye = np.eye(dim)
+        self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])
+        self.B = np.vstack([dt ** 2 / (2 * mass) * eye, dt / mass * eye])
+        self._A_t, self._B_t = torch.as_tensor(self.A.T), torch.as_tensor(self.B.T)
+        g = torch.Generator().manual_seed(seed)
+        widths = (2 * dim,) + self.hidden + (dim,)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(widths[:-1], widths[1:]):
+            w = torch.randn((n_members, a, b), generator=g, dtype=torch.float64) / np.sqrt(a)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(0.1 * torch.randn((n_members, 1, b), generator=g, dtype=torch.float64)))
+        self.register_buffer("state_mean", torch.zeros(2 * dim, dtype=torch.float64))
+        self.register_buffer("state_scale", torch.ones(2 * dim, dtype=torch.float64))
+        if reference_states is not None:
+            self.calibrate(reference_states, perturbation_std)
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.dim
+
+    def calibrate(self, reference_states, perturbation_std: float) -> "PerturbedPointMassEnsemble":
+        """Standardize inputs by reference_states (..., 2·dim) and rescale each member's output
+        layer to `perturbation_std` N of perturbation over them (0: no perturbation)."""
+        x = torch.as_tensor(np.asarray(reference_states, float)).reshape(-1, 2 * self.dim)
+        with torch.no_grad():
+            self.state_mean.copy_(x.mean(0))
+            self.state_scale.copy_(x.std(0).clamp_min(1e-6))
+            g = self.perturbation(x.expand(self.n_members, -1, -1))
+            std = g.std(dim=(1, 2)).clamp_min(1e-12).reshape(-1, 1, 1)
+            self.weights[-1].mul_(perturbation_std / std)
+            self.biases[-1].mul_(perturbation_std / std)
+        return self
+
+    def perturbation(self, state):
+        """g_j(ξ) (L, N, dim) for states (L, N, 2·dim) (member j on row j)."""
+        h = (torch.as_tensor(state, dtype=torch.float64) - self.state_mean) / self.state_scale
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < len(self.weights) - 1:
+                h = torch.tanh(h)
+        return h
+
+    def step(self, state, force):
+        """ξ_{t+1} (L, N, 2·dim) from ξ_t (L, N, 2·dim) and the applied force (L, N, dim)."""
+        return state @ self._A_t + (force + self.perturbation(state)) @ self._B_t
+
+    def member(self, j: int) -> "PerturbedPointMassEnsemble":
+        """A one-member ensemble holding copies of member j's parameters."""
+        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden)
+        with torch.no_grad():
+            for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
+                dst.copy_(src[j:j + 1])
+            single.state_mean.copy_(self.state_mean)
+            single.state_scale.copy_(self.state_scale)
+        return single
+
+    def to_dict(self) -> dict:
+        return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
+                "hidden": list(self.hidden)}

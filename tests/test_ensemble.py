@@ -1,0 +1,81 @@
+"""Learned-dynamics ensembles and their generator (Algorithm 2's model side)."""
+
+import numpy as np
+import pytest
+import torch
+
+from gamp_drake.data import Demonstrations
+from gamp_drake.dynamics import (DoubleIntegrator, DynamicsParameters, FixedParameterSets,
+                                 GaussianInitialState, PerturbedPointMassEnsemble)
+from gamp_drake.policies import TimeFeedbackPolicy
+from gamp_drake.training import (Algorithm1Config, EnsembleTrajectoryGenerator, RobustTrainer,
+                                 TrajectoryGenerator)
+
+
+def demos_3d(seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, 60)
+    pos = np.stack([np.stack([0.1 * np.sin(2 * np.pi * t) + 0.01 * rng.standard_normal(),
+                              0.1 * np.cos(2 * np.pi * t), 0.02 * t + 0.4], -1) for _ in range(6)])
+    return Demonstrations.from_positions(pos, 0.01, mass=3.0)
+
+
+def test_calibrated_perturbations_and_a_zero_ensemble_equals_the_point_mass():
+    demos = demos_3d()
+    ens = PerturbedPointMassEnsemble(4, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0)
+    g = ens.perturbation(torch.as_tensor(demos.state).reshape(1, -1, 6).expand(4, -1, -1))
+    np.testing.assert_allclose(g.detach().std(dim=(1, 2)).numpy(), 5.0, rtol=1e-10)
+    assert g[0].detach().std() > 0 and not torch.allclose(g[0], g[1])  # members differ
+    # With the perturbation switched off, the step is the 3 kg double integrator, and the
+    # ensemble generator equals the compiled linear rollout for the same noise.
+    zero = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=0.0)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
+    init = GaussianInitialState.fit(demos)
+    params = [DynamicsParameters(force_noise_std=2.0, init_position_noise_std=0.01)] * 2
+    ens_gen = EnsembleTrajectoryGenerator(policy, zero, init, demos.n_steps)
+    lin_gen = TrajectoryGenerator(policy, DoubleIntegrator(3, 0.01, mass=3.0), init, demos.n_steps)
+    noise = ens_gen.noise(2, 5, torch.Generator().manual_seed(0))
+    a, b = ens_gen.rollout_time_major(params, noise), lin_gen.rollout_time_major(params, noise)
+    np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), atol=1e-9)
+    with pytest.raises(ValueError, match="one parameter set per ensemble member"):
+        ens_gen.rollout_time_major(params[:1], ens_gen.noise(1, 5, torch.Generator()))
+
+
+def test_dynamics_update_fits_the_ensemble_to_executions():
+    """Algorithm 2's step (d): with the policy frozen, the trainer moves the ensemble's
+    parameters so that its samples approach 'real' executions of a perturbed system (a constant
+    4 N push along x that the initial ensemble does not know)."""
+    demos = demos_3d()
+    torch.manual_seed(0)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
+    init = GaussianInitialState.fit(demos)
+    real = DoubleIntegrator(3, 0.01, mass=3.0)
+    K, k, S = (x.detach() for x in policy.linear_gaussian(policy.step_phase(demos.n_steps)))
+    rng = np.random.default_rng(1)
+    x = demos.state[:, 0].copy()
+    states, controls = [], []
+    for t in range(demos.n_steps):
+        u = k[t].numpy() - x @ K[t].numpy().T + 0.3 * rng.standard_normal((6, 3))
+        states.append(x)
+        controls.append(u)
+        x = real.step(x, u + np.array([4.0, 0.0, 0.0]))
+    executions = Demonstrations(state=np.stack(states, 1), control=np.stack(controls, 1), dt=0.01)
+    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=1.0)
+    gen = EnsembleTrajectoryGenerator(policy, ens, init, demos.n_steps, freeze_policy=True)
+    params = FixedParameterSets([DynamicsParameters(force_noise_std=0.3)] * 3)
+    trainer = RobustTrainer(policy, None, init, params, executions,
+                            Algorithm1Config(n_dynamics=3, n_samples=16, features="state", learning_rate=0.02,
+                                             q_data_shrinkage=0.3),
+                            generator=gen, parameters=ens.parameters())
+    before = [p.detach().clone() for p in policy.parameters()]
+
+    def final_x_gap():
+        s, _ = gen.sample(params.sets, 16, seed=3)
+        return abs(s[..., -1, 0].mean() - executions.state[:, -1, 0].mean())
+
+    gap0 = final_x_gap()
+    trainer.train(iterations=60, progress=False)
+    gap1 = final_x_gap()
+    assert gap1 < 0.5 * gap0, (gap0, gap1)
+    for p, q in zip(policy.parameters(), before):
+        assert torch.equal(p.detach(), q)  # the policy stayed frozen
