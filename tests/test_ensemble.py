@@ -28,7 +28,8 @@ def test_calibrated_perturbations_and_a_zero_ensemble_equals_the_point_mass():
     assert g[0].detach().std() > 0 and not torch.allclose(g[0], g[1])  # members differ
     # With the perturbation switched off, the step is the 3 kg double integrator, and the
     # ensemble generator equals the compiled linear rollout for the same noise.
-    zero = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=0.0)
+    zero = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=0.0,
+                                      force_noise_std=2.0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
     init = GaussianInitialState.fit(demos)
     params = [DynamicsParameters(force_noise_std=2.0, init_position_noise_std=0.01)] * 2
@@ -60,7 +61,8 @@ def test_dynamics_update_fits_the_ensemble_to_executions():
         controls.append(u)
         x = real.step(x, u + np.array([4.0, 0.0, 0.0]))
     executions = Demonstrations(state=np.stack(states, 1), control=np.stack(controls, 1), dt=0.01)
-    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=1.0)
+    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=1.0,
+                                     force_noise_std=0.3)
     gen = EnsembleTrajectoryGenerator(policy, ens, init, demos.n_steps, freeze_policy=True)
     params = FixedParameterSets([DynamicsParameters(force_noise_std=0.3)] * 3)
     trainer = RobustTrainer(policy, None, init, params, executions,

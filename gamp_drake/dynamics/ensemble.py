@@ -13,6 +13,7 @@ class PerturbedPointMassEnsemble(nn.Module):
 
         ξ_{t+1} = A ξ_t + B (f_t + g_j(ξ_t)),   j = 1 … L,
 
+    plus force noise σ_j η_t (σ_j = exp(log_force_noise_std[j]), learned too)
     (A, B: the exact zero-order-hold double integrator) with g_j an MLP (`hidden` tanh layers,
     linear output) on the standardized state. All members run in one batched product per layer
     (weights (L, in, out)); their parameters are the θ_f of Algorithm 2. The output layer is
@@ -23,7 +24,7 @@ class PerturbedPointMassEnsemble(nn.Module):
 
     def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
                  hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
-                 seed: int = 0):
+                 force_noise_std: float = 1.0, seed: int = 0):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
@@ -43,6 +44,9 @@ class PerturbedPointMassEnsemble(nn.Module):
             w = torch.randn((n_members, a, b), generator=g, dtype=torch.float64) / np.sqrt(a)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(0.1 * torch.randn((n_members, 1, b), generator=g, dtype=torch.float64)))
+        # The aleatoric part: i.i.d. Gaussian force noise per member, learned with the rest.
+        self.log_force_noise_std = nn.Parameter(torch.full((n_members,), float(np.log(max(force_noise_std, 1e-6))),
+                                                           dtype=torch.float64))
         self.register_buffer("state_mean", torch.zeros(2 * dim, dtype=torch.float64))
         self.register_buffer("state_scale", torch.ones(2 * dim, dtype=torch.float64))
         if reference_states is not None:
@@ -69,6 +73,10 @@ class PerturbedPointMassEnsemble(nn.Module):
             self.biases[-1].mul_(perturbation_std / std)
         return self
 
+    @property
+    def force_noise_std(self) -> torch.Tensor:
+        return torch.exp(self.log_force_noise_std)
+
     def perturbation(self, state):
         """g_j(ξ) (L, N, dim) for states (L, N, 2·dim) (member j on row j)."""
         h = (torch.as_tensor(state, dtype=torch.float64) - self.state_mean) / self.state_scale
@@ -88,6 +96,7 @@ class PerturbedPointMassEnsemble(nn.Module):
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
                 dst.copy_(src[j:j + 1])
+            single.log_force_noise_std.copy_(self.log_force_noise_std[j:j + 1])
             single.state_mean.copy_(self.state_mean)
             single.state_scale.copy_(self.state_scale)
         return single

@@ -61,11 +61,14 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
                            contact: str = "point", box_pose: RigidTransform | None = None,
                            time_step: float = 1e-3, policy_period: float = 1e-3,
                            record_period: float = 0.01, meshcat: Meshcat | None = None,
-                           force_controller: dict | None = None) -> HardwareDiagram:
+                           force_controller: dict | None = None,
+                           disturbance=None) -> HardwareDiagram:
     """Policy (3-D tip force, ZOH at policy_period) → Cartesian force controller → Panda plant.
 
     The table's surface is at `table_height` (default: where the pen tip touches it at
-    Q_REFERENCE); a free 1 kg box is added at `box_pose` if given.
+    Q_REFERENCE); a free 1 kg box is added at `box_pose` if given. disturbance: a system
+    factory `f(plant, panda) → LeafSystem` whose output (a list of
+    ExternallyAppliedSpatialForce) pushes the robot (e.g. PushDisturbance.factory(...)).
     """
     if contact not in CONTACT_MODELS:
         raise ValueError(f"contact: expected one of {tuple(CONTACT_MODELS)}, got {contact!r}")
@@ -109,6 +112,9 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     command_log = builder.AddNamedSystem("command_log", VectorLogSink(3, record_period))
     builder.Connect(task_state.GetOutputPort("state"), state_log.get_input_port())
     builder.Connect(pol.GetOutputPort("command"), command_log.get_input_port())
+    if disturbance is not None:
+        push = builder.AddNamedSystem("disturbance", disturbance(plant, panda))
+        builder.Connect(push.get_output_port(), plant.get_applied_spatial_force_input_port())
     visualizer = None
     if meshcat is not None:
         visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
@@ -126,6 +132,7 @@ class ExecutionRecord:
     control: np.ndarray
     dt: float
     realtime_factor: float
+    stopped: str | None = None  # why the run stopped early (unstable, simulator failure), if it did
 
 
 def executions_to_demonstrations(records, name: str = "panda_executions") -> Demonstrations:
@@ -137,18 +144,39 @@ def executions_to_demonstrations(records, name: str = "panda_executions") -> Dem
 
 
 def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
-                 record: bool = False) -> ExecutionRecord:
-    """Simulate `duration` seconds from Q_REFERENCE at rest; returns the logged execution.
-    With a Meshcat visualizer and record=True, the run is recorded for playback/export."""
+                 record: bool = False, initial_positions=None,
+                 max_joint_speed: float | None = None) -> ExecutionRecord:
+    """Simulate `duration` seconds from Q_REFERENCE (or `initial_positions`) at rest; returns
+    the logged execution. With a Meshcat visualizer and record=True, the run is recorded for
+    playback/export. max_joint_speed (rad/s): stop the run when any joint exceeds it (an
+    unstable execution); the record then ends early and has `stopped` set. A simulator failure
+    stops it the same way, with the reason in `stopped`."""
     import time
+    from pydrake.systems.framework import EventStatus
     simulator = Simulator(hw.diagram)
     context = simulator.get_mutable_context()
     hw.diagram.SetRandomContext(context, RandomGenerator(int(seed)))
+    plant_context = hw.plant.GetMyMutableContextFromRoot(context)
+    if initial_positions is not None:
+        hw.plant.SetPositions(plant_context, hw.panda.model, np.asarray(initial_positions, float))
+    if max_joint_speed is not None:
+        def monitor(root_context):
+            v = hw.plant.GetVelocities(hw.plant.GetMyContextFromRoot(root_context), hw.panda.model)
+            if not np.all(np.isfinite(v)) or np.abs(v).max() > max_joint_speed:
+                return EventStatus.ReachedTermination(hw.diagram, "joint speed limit exceeded")
+            return EventStatus.Succeeded()
+        simulator.set_monitor(monitor)
     if hw.visualizer is not None and record:
         hw.visualizer.StartRecording()
     simulator.Initialize()
     start = time.perf_counter()
-    simulator.AdvanceTo(duration)
+    stopped = None
+    try:
+        status = simulator.AdvanceTo(duration)
+        if status.reason() == status.ReturnReason.kReachedTerminationCondition:
+            stopped = f"{status.message()} at t = {context.get_time():.3f} s"
+    except RuntimeError as exc:  # e.g. a failed discrete update: report, do not crash the loop
+        stopped = f"simulator failure at t = {context.get_time():.3f} s: {exc}"
     wall = time.perf_counter() - start
     if hw.visualizer is not None and record:
         hw.visualizer.StopRecording()
@@ -156,7 +184,8 @@ def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
     states = hw.state_log.FindLog(context).data().T
     commands = hw.command_log.FindLog(context).data().T
     n = min(len(states), len(commands), int(round(duration / hw.record_period)))
-    return ExecutionRecord(states[:n], commands[:n], hw.record_period, duration / wall)
+    return ExecutionRecord(states[:n], commands[:n], hw.record_period,
+                           context.get_time() / max(wall, 1e-9), stopped)
 
 
 def scripted_letter_policy(positions, dt: float, center, height: float, kp: float = 2000.0,

@@ -58,7 +58,8 @@ class TrajectoryGenerator:
 class EnsembleTrajectoryGenerator:
     """TrajectoryGenerator's interface for a time-dependent linear-Gaussian policy driving the L
     members of a learned-dynamics ensemble (e.g. PerturbedPointMassEnsemble): sample group j of
-    a batch runs through member j. The dynamics are nonlinear, so the rollout is a step-by-step
+    a batch runs through member j, with member j's learned force noise σ_j (the parameter sets
+    give the initial-position noise only). The dynamics are nonlinear, so the rollout is a step-by-step
     torch loop (differentiable in the policy and in the ensemble's parameters).
     freeze_policy: evaluate the policy's gains without gradients (Algorithm 2's dynamics update).
     """
@@ -91,7 +92,7 @@ class EnsembleTrajectoryGenerator:
                 K, k, S = self.policy.linear_gaussian(basis=self.basis)
         else:
             K, k, S = self.policy.linear_gaussian(basis=self.basis)
-        sigma = torch.as_tensor(batch["force_noise_std"]).reshape(L, 1, 1)
+        sigma = self.dynamics.force_noise_std.reshape(L, 1, 1)
         du = self.dynamics.control_dim
         rows = []
         for t in range(self.n_steps):

@@ -1,0 +1,133 @@
+"""Executions on the hardware-equivalent diagram for Algorithm 2: random arm configurations for a
+given tip position (the hidden variable), external pushes, and a process pool."""
+
+from __future__ import annotations
+
+import multiprocessing
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlant
+from pydrake.solvers import Solve
+from pydrake.systems.framework import LeafSystem
+
+from .hardware import build_hardware_diagram, run_hardware
+from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
+
+PEN_DOWN = RotationMatrix(RollPitchYaw(np.pi, 0.0, 0.0))
+
+
+def arm_configuration_for_tip(position, rng: np.random.Generator, spread: float = 0.3,
+                              plant_and_panda=None) -> np.ndarray:
+    """A joint configuration with the pen tip at `position`, pointing down, drawn at random
+    among the solutions: IK (SNOPT) closest to Q_REFERENCE + N(0, spread²) (within the joint
+    limits). The configuration sets the task-space inertia the policy does not observe."""
+    if plant_and_panda is None:
+        plant = MultibodyPlant(0.0)
+        panda = add_panda(plant)
+        plant.Finalize()
+    else:
+        plant, panda = plant_and_panda
+    target = np.asarray(position, float)
+    for attempt in range(5):
+        ik = InverseKinematics(plant, with_joint_limits=True)
+        ik.AddPositionConstraint(panda.frames["pen_tip"], np.zeros(3), plant.world_frame(),
+                                 target - 1e-5, target + 1e-5)
+        ik.AddOrientationConstraint(panda.frames["pen_tip"], RotationMatrix(), plant.world_frame(),
+                                    PEN_DOWN, 0.01)
+        seed_q = np.clip(Q_REFERENCE + spread * rng.standard_normal(7), Q_LOWER + 0.05, Q_UPPER - 0.05)
+        prog, q = ik.get_mutable_prog(), ik.q()
+        prog.AddQuadraticErrorCost(np.eye(7), seed_q, q)
+        prog.SetInitialGuess(q, seed_q)
+        result = Solve(prog)
+        if result.is_success():
+            return result.GetSolution(q)
+    raise RuntimeError(f"position: no arm configuration reaches the tip position {target}")
+
+
+class PushDisturbance(LeafSystem):
+    """Short external pushes on a body: `n_pushes` forces of `magnitude` N lasting `duration` s,
+    at times uniform in [0.1, horizon − duration] s and in uniformly random horizontal-ish
+    directions, drawn once from `seed` at construction (the output is a function of time)."""
+
+    def __init__(self, body_index, horizon: float, seed: int, n_pushes: int = 2,
+                 magnitude: float = 10.0, duration: float = 0.2):
+        super().__init__()
+        rng = np.random.default_rng(seed)
+        self.body_index, self.duration = body_index, float(duration)
+        self.starts = np.sort(rng.uniform(0.1, max(horizon - duration, 0.11), n_pushes))
+        d = rng.standard_normal((n_pushes, 3)) * np.array([1.0, 1.0, 0.3])
+        self.forces = magnitude * d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.DeclareAbstractOutputPort("spatial_forces",
+                                       lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
+                                       self._calc)
+
+    @staticmethod
+    def factory(horizon: float, seed: int, body: str = "panda_hand", **kwargs):
+        return lambda plant, panda: PushDisturbance(plant.GetBodyByName(body, panda.model).index(),
+                                                    horizon, seed, **kwargs)
+
+    def force_at(self, t: float) -> np.ndarray:
+        active = (t >= self.starts) & (t < self.starts + self.duration)
+        return self.forces[active].sum(0) if active.any() else np.zeros(3)
+
+    def _calc(self, context, output):
+        f = ExternallyAppliedSpatialForce()
+        f.body_index = self.body_index
+        f.F_Bq_W = SpatialForce(np.zeros(3), self.force_at(context.get_time()))
+        output.set_value([f])
+
+
+@dataclass
+class ExecutionSetup:
+    """What every execution of one environment shares."""
+
+    environment: str = "free"         # free | push | obstacle
+    duration: float = 2.0
+    contact: str = "point"
+    box_pose: tuple | None = None     # (x, y, z, yaw) of the free box (obstacle)
+    push: dict = field(default_factory=lambda: {"n_pushes": 2, "magnitude": 10.0, "duration": 0.2})
+    configuration_spread: float = 0.3
+    max_joint_speed: float = float(2.0 * np.max(VELOCITY_LIMIT))
+
+    def __post_init__(self):
+        if self.environment not in ("free", "push", "obstacle"):
+            raise ValueError(f"environment: expected free, push or obstacle, got {self.environment!r}")
+
+
+def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=None):
+    """One execution from the tip at `initial_position` (at rest), in a random arm
+    configuration; returns (ExecutionRecord, joint configuration)."""
+    rng = np.random.default_rng(seed)
+    q0 = arm_configuration_for_tip(initial_position, rng, setup.configuration_spread)
+    box = None
+    if setup.box_pose is not None:
+        x, y, z, yaw = setup.box_pose
+        box = RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])
+    disturbance = (PushDisturbance.factory(setup.duration, seed + 7919, **setup.push)
+                   if setup.environment == "push" else None)
+    hw = build_hardware_diagram(policy, setup.duration, contact=setup.contact, box_pose=box, meshcat=meshcat,
+                                force_controller={"q_ref": q0}, disturbance=disturbance)
+    record = run_hardware(hw, setup.duration, seed=seed, record=meshcat is not None, initial_positions=q0,
+                          max_joint_speed=setup.max_joint_speed)
+    return record, q0
+
+
+def _execute_star(args):
+    import torch
+    torch.set_num_threads(1)
+    record, _ = execute(*args)
+    return record
+
+
+def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2):
+    """Executions from each initial tip position, in a fork process pool (one per core)."""
+    jobs = [(policy, p, int(s), setup) for p, s in zip(initial_positions, seeds)]
+    if processes <= 1:
+        return [_execute_star(j) for j in jobs]
+    with multiprocessing.get_context("fork").Pool(processes) as pool:
+        return pool.map(_execute_star, jobs, chunksize=max(1, len(jobs) // processes))
