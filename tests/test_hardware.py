@@ -65,6 +65,31 @@ def test_force_controller_holds_the_arm_still_without_contact(lasa_g):
     assert np.abs(record.state[:, :3] - tip).max() < 1e-3
 
 
+def test_only_the_pen_touches_the_scene_and_a_force_moves_the_tip_along_it():
+    """A tip force along x or y moves the lifted tip along it, and no link but the pen ever
+    touches the table (a table reaching under the base once pressed links 1-2 into it)."""
+    from pydrake.systems.analysis import Simulator
+    from gamp_drake.policies import LinearGaussianController
+    from gamp_drake.systems.executions import arm_configuration_for_tip
+    tip = reference_tip_position()
+    q0 = arm_configuration_for_tip(tip + [0.0, 0.0, 0.03], np.random.default_rng(0), spread=0.0)
+    for force in ([10.0, 0, 0], [0, -10.0, 0]):
+        policy = LinearGaussianController(np.zeros((50, 3, 6)), np.tile(force, (50, 1)), np.zeros((50, 3, 3)))
+        hw = build_hardware_diagram(policy, 0.5, force_controller={"q_ref": q0})
+        sim = Simulator(hw.diagram)
+        context = sim.get_mutable_context()
+        plant_context = hw.plant.GetMyMutableContextFromRoot(context)
+        hw.plant.SetPositions(plant_context, hw.panda.model, q0)
+        sim.Initialize()
+        sim.AdvanceTo(0.2)
+        contacts = hw.plant.get_contact_results_output_port().Eval(plant_context)
+        assert contacts.num_point_pair_contacts() == 0
+        p = hw.plant.CalcRelativeTransform(plant_context, hw.plant.world_frame(),
+                                           hw.panda.frames["pen_tip"]).translation()
+        displacement = p - (tip + [0.0, 0.0, 0.03])
+        assert displacement @ np.asarray(force) / 10.0 > 0.01  # more than 1 cm along the force
+
+
 def test_inverse_dynamics_realizes_commanded_accelerations():
     builder = DiagramBuilder()
     plant = builder.AddSystem(MultibodyPlant(0.0))

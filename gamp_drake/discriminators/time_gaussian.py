@@ -295,9 +295,12 @@ class TimeGaussian:
 
 def relative_reg(z, fraction: float):
     """Per-coordinate floor: `fraction` × the time-averaged variance of each coordinate of z
-    (N, T, D). Unit-free, so positions (m), velocities (m/s) and forces (N) get comparable floors."""
+    (N, T, D). Unit-free, so positions (m), velocities (m/s) and forces (N) get comparable floors.
+    Coordinates the demos never vary (e.g. the height of a planar letter) get 1e-3 of the
+    largest coordinate's variance instead of a zero floor."""
     z = np.asarray(z, float)
-    return fraction * z.var(axis=0).mean(axis=0)
+    var = z.var(axis=0).mean(axis=0)
+    return fraction * np.maximum(var, 1e-3 * var.max())
 
 
 def trajectory_features(state, control):

@@ -47,6 +47,17 @@ def _high_dim(args) -> int:
     return 0
 
 
+def _panda_draw(args) -> int:
+    from .panda_draw import PandaDrawConfig, run_panda_draw
+    config = PandaDrawConfig(letter=args.letter, environment=args.env, data_dir=args.data_dir,
+                             iterations=args.iterations, ensemble=args.ensemble,
+                             n_executions=args.executions, policy_seconds=args.policy_seconds,
+                             dynamics_seconds=args.dynamics_seconds, single_model_inits=args.single_inits,
+                             record_html=not args.no_html, seed=args.seed)
+    run_panda_draw(config, args.out, progress=not args.no_progress)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gamp-drake", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -98,6 +109,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_high_dim)
+
+    p = sub.add_parser("panda-draw", help="Algorithm 2 on the Drake Panda: learned ensemble dynamics "
+                       "refined from executions")
+    p.add_argument("--out", required=True, help="output folder (results.json, plots, Meshcat HTML)")
+    p.add_argument("--letter", default="G")
+    p.add_argument("--env", default="free", choices=["free", "push", "obstacle"])
+    p.add_argument("--data-dir", help="folder of PbDlib letter .mat files (default $GAMP_DATA_DIR)")
+    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--ensemble", type=int, default=5, help="ensemble size L")
+    p.add_argument("--executions", type=int, default=10)
+    p.add_argument("--policy-seconds", type=float, default=10.0)
+    p.add_argument("--dynamics-seconds", type=float, default=10.0)
+    p.add_argument("--single-inits", type=int, default=3, help="initializations of the single-model comparison")
+    p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_panda_draw)
     return parser
 
 

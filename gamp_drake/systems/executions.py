@@ -99,9 +99,11 @@ class ExecutionSetup:
             raise ValueError(f"environment: expected free, push or obstacle, got {self.environment!r}")
 
 
-def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=None):
+def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=None,
+            discriminator=None):
     """One execution from the tip at `initial_position` (at rest), in a random arm
-    configuration; returns (ExecutionRecord, joint configuration)."""
+    configuration; returns (ExecutionRecord, joint configuration). discriminator: (q_data,
+    q_samples) to monitor the run (ExecutionRecord.log_dq)."""
     rng = np.random.default_rng(seed)
     q0 = arm_configuration_for_tip(initial_position, rng, setup.configuration_spread)
     box = None
@@ -111,7 +113,8 @@ def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=
     disturbance = (PushDisturbance.factory(setup.duration, seed + 7919, **setup.push)
                    if setup.environment == "push" else None)
     hw = build_hardware_diagram(policy, setup.duration, contact=setup.contact, box_pose=box, meshcat=meshcat,
-                                force_controller={"q_ref": q0}, disturbance=disturbance)
+                                force_controller={"q_ref": q0}, disturbance=disturbance,
+                                discriminator=discriminator)
     record = run_hardware(hw, setup.duration, seed=seed, record=meshcat is not None, initial_positions=q0,
                           max_joint_speed=setup.max_joint_speed)
     return record, q0
@@ -124,9 +127,10 @@ def _execute_star(args):
     return record
 
 
-def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2):
+def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2,
+                 discriminator=None):
     """Executions from each initial tip position, in a fork process pool (one per core)."""
-    jobs = [(policy, p, int(s), setup) for p, s in zip(initial_positions, seeds)]
+    jobs = [(policy, p, int(s), setup, None, discriminator) for p, s in zip(initial_positions, seeds)]
     if processes <= 1:
         return [_execute_star(j) for j in jobs]
     with multiprocessing.get_context("fork").Pool(processes) as pool:

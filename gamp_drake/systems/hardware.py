@@ -23,6 +23,7 @@ from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisio
 from .policy_system import PolicySystem
 
 PEN_TIP_RADIUS = 0.005
+TABLE_OFFSET = 0.1  # table centre in front of the reference tip (m)
 CONTACT_MODELS = {"point": ContactModel.kPoint, "hydroelastic": ContactModel.kHydroelasticWithFallback}
 
 
@@ -38,6 +39,7 @@ class HardwareDiagram:
     meshcat: Meshcat | None
     record_period: float
     table_height: float
+    discriminator: object | None = None
 
 
 def reference_tip_position() -> np.ndarray:
@@ -62,13 +64,15 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
                            time_step: float = 1e-3, policy_period: float = 1e-3,
                            record_period: float = 0.01, meshcat: Meshcat | None = None,
                            force_controller: dict | None = None,
-                           disturbance=None) -> HardwareDiagram:
+                           disturbance=None, discriminator=None) -> HardwareDiagram:
     """Policy (3-D tip force, ZOH at policy_period) → Cartesian force controller → Panda plant.
 
     The table's surface is at `table_height` (default: where the pen tip touches it at
     Q_REFERENCE); a free 1 kg box is added at `box_pose` if given. disturbance: a system
     factory `f(plant, panda) → LeafSystem` whose output (a list of
     ExternallyAppliedSpatialForce) pushes the robot (e.g. PushDisturbance.factory(...)).
+    discriminator: (q_data, q_samples) TimeGaussians over the tip state (one step per
+    record_period): a DiscriminatorSystem monitors the run; run_hardware reports its log D_q.
     """
     if contact not in CONTACT_MODELS:
         raise ValueError(f"contact: expected one of {tuple(CONTACT_MODELS)}, got {contact!r}")
@@ -78,7 +82,9 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     tip = reference_tip_position()
     if table_height is None:
         table_height = tip[2] - PEN_TIP_RADIUS
-    add_scene_model(plant, "table", RigidTransform([tip[0], 0.0, table_height]))
+    # The table (0.6 m deep) starts 0.2 m in front of the reference tip: clear of the robot's
+    # base links, which a table reaching under the robot would penetrate.
+    add_scene_model(plant, "table", RigidTransform([tip[0] + TABLE_OFFSET, 0.0, table_height]))
     add_scene_model(plant, "paper", RigidTransform([tip[0], 0.0, table_height]))
     if box_pose is not None:
         add_scene_model(plant, "box", box_pose, weld=False)
@@ -112,6 +118,13 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     command_log = builder.AddNamedSystem("command_log", VectorLogSink(3, record_period))
     builder.Connect(task_state.GetOutputPort("state"), state_log.get_input_port())
     builder.Connect(pol.GetOutputPort("command"), command_log.get_input_port())
+    monitor = None
+    if discriminator is not None:
+        from .discriminator_system import DiscriminatorSystem
+        monitor = builder.AddNamedSystem("discriminator", DiscriminatorSystem(
+            *discriminator, state_dim=6, control_dim=3, period=record_period, features="state"))
+        builder.Connect(task_state.GetOutputPort("state"), monitor.GetInputPort("state"))
+        builder.Connect(pol.GetOutputPort("command"), monitor.GetInputPort("command"))
     if disturbance is not None:
         push = builder.AddNamedSystem("disturbance", disturbance(plant, panda))
         builder.Connect(push.get_output_port(), plant.get_applied_spatial_force_input_port())
@@ -121,7 +134,7 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     diagram = builder.Build()
     diagram.set_name("hardware_equivalent")
     return HardwareDiagram(diagram, plant, panda, pol, state_log, command_log, visualizer, meshcat,
-                           record_period, table_height)
+                           record_period, table_height, monitor)
 
 
 @dataclass
@@ -133,6 +146,7 @@ class ExecutionRecord:
     dt: float
     realtime_factor: float
     stopped: str | None = None  # why the run stopped early (unstable, simulator failure), if it did
+    log_dq: float | None = None  # the DiscriminatorSystem's final log D_q, when one monitored the run
 
 
 def executions_to_demonstrations(records, name: str = "panda_executions") -> Demonstrations:
@@ -184,8 +198,12 @@ def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
     states = hw.state_log.FindLog(context).data().T
     commands = hw.command_log.FindLog(context).data().T
     n = min(len(states), len(commands), int(round(duration / hw.record_period)))
+    log_dq = None
+    if hw.discriminator is not None:
+        log_dq = float(hw.discriminator.GetOutputPort("log_densities").Eval(
+            hw.discriminator.GetMyContextFromRoot(context))[2])
     return ExecutionRecord(states[:n], commands[:n], hw.record_period,
-                           context.get_time() / max(wall, 1e-9), stopped)
+                           context.get_time() / max(wall, 1e-9), stopped, log_dq)
 
 
 def scripted_letter_policy(positions, dt: float, center, height: float, kp: float = 2000.0,

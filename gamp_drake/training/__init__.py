@@ -2,11 +2,12 @@
 (on chunks) time-independent policies, behaviour cloning, checkpoints."""
 
 from .algorithm1 import Algorithm1Config, RobustTrainer
+from .algorithm2 import Algorithm2, Algorithm2Config
 from .behaviour_cloning import fit_behaviour_cloning
 from .chunked import ChunkedAdversarialTrainer, ChunkedConfig, rollout_time_independent
 from .checkpoint import load_checkpoint, save_checkpoint
 from .generator import EnsembleTrajectoryGenerator, TrajectoryGenerator
 
-__all__ = ["Algorithm1Config", "RobustTrainer", "ChunkedAdversarialTrainer", "ChunkedConfig",
+__all__ = ["Algorithm1Config", "RobustTrainer", "Algorithm2", "Algorithm2Config", "ChunkedAdversarialTrainer", "ChunkedConfig",
            "rollout_time_independent", "load_checkpoint", "save_checkpoint",
            "TrajectoryGenerator", "EnsembleTrajectoryGenerator", "fit_behaviour_cloning"]

@@ -1,0 +1,150 @@
+"""Algorithm 2: GAMP with learned dynamics refined from executions on the real system (paper,
+section 3). The "real system" is any executor, here the hardware-equivalent Panda diagram."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..data import Demonstrations
+from ..discriminators import TimeGaussian, relative_reg
+from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
+from ..metrics import bhattacharyya_distance, distribution_metrics
+from ..policies import TimeFeedbackPolicy
+from .algorithm1 import Algorithm1Config, RobustTrainer
+from .generator import EnsembleTrajectoryGenerator
+
+
+@dataclass
+class Algorithm2Config:
+    """Settings of Algorithm 2 (defaults: the issue's schedule on a 3 kg point-mass model)."""
+
+    n_members: int = 5               # L learned models (1: the single-model comparison)
+    n_executions: int = 10           # M executions per iteration
+    policy_seconds: float = 10.0     # (a) Algorithm 1 over the L members
+    dynamics_seconds: float = 10.0   # (d) dynamics update, policy frozen
+    mass: float = 3.0
+    hidden: tuple[int, ...] = (20, 20)
+    perturbation_std: float = 5.0    # initial perturbation forces (N, std over the demos)
+    force_noise_std: float = 1.0     # initial learned force noise (N)
+    n_basis: int = 30
+    kp_init: float = 300.0           # N/m on the 3 kg model (ω ≈ 10 rad/s)
+    n_model_samples: int = 10        # per member, for the model-vs-real figures
+    policy: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
+        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
+    dynamics: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
+        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("policy", "dynamics"):
+            if isinstance(getattr(self, name), dict):
+                setattr(self, name, Algorithm1Config(**getattr(self, name)))
+        self.hidden = tuple(self.hidden)
+        if self.n_members < 1 or self.n_executions < 2:
+            raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
+        for name in ("policy_seconds", "dynamics_seconds"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+
+
+class Algorithm2:
+    """The loop of Algorithm 2 around an `executor(policy, initial_positions, seeds,
+    discriminator) → list of ExecutionRecord` (e.g. systems.executions.execute_many).
+
+    iterate() runs one iteration and returns its figures: (a) policy update by Algorithm 1
+    over the ensemble; (b) executions from random demo initial states; (c) q_θ,data fitted on
+    the executions; (d) dynamics update by the same trainer with the policy frozen and the
+    ensemble's parameters optimized. Executions that stopped early are counted and left out of
+    the fits.
+    """
+
+    def __init__(self, demos: Demonstrations, executor, config: Algorithm2Config | None = None):
+        self.config = cfg = config or Algorithm2Config()
+        self.demos, self.executor = demos, executor
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.ensemble = PerturbedPointMassEnsemble(cfg.n_members, demos.state_dim // 2, demos.dt, cfg.mass,
+                                                   cfg.hidden, cfg.perturbation_std, demos.state,
+                                                   cfg.force_noise_std, seed=cfg.seed)
+        self.policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
+        self.initial_state = GaussianInitialState.fit(demos)
+        self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)
+        generator = EnsembleTrajectoryGenerator(self.policy, self.ensemble, self.initial_state, demos.n_steps)
+        self.policy_trainer = RobustTrainer(self.policy, None, self.initial_state, self.parameter_sets, demos,
+                                            replace(cfg.policy, n_dynamics=cfg.n_members, seed=cfg.seed),
+                                            generator=generator)
+        self.iteration = 0
+        self.history: list[dict] = []
+        self.executions: list[Demonstrations] = []
+
+    def model_samples(self, initial_state=None, seed: int = 0) -> np.ndarray:
+        """States (L·m, T, n) of the policy through every member (no gradients)."""
+        gen = EnsembleTrajectoryGenerator(self.policy, self.ensemble, initial_state or self.initial_state,
+                                          self.demos.n_steps)
+        states, _ = gen.sample(self.parameter_sets.sets, self.config.n_model_samples, seed=seed)
+        return states.reshape((-1,) + states.shape[2:])
+
+    def discriminator_models(self):
+        """(q_data, q_samples) for the DiscriminatorSystem that monitors the executions:
+        q_samples fitted on the current model's samples (all members pooled)."""
+        z = self.model_samples(seed=self.config.seed + 17)
+        reg = relative_reg(self.demos.state, self.config.policy.q_reg)
+        q_data = TimeGaussian.fit(self.demos.state, reg=reg, shrinkage=self.config.policy.q_data_shrinkage)
+        return q_data, TimeGaussian.fit(z, reg=reg)
+
+    def iterate(self, progress: bool = False) -> dict:
+        cfg = self.config
+        start = time.perf_counter()
+        # (a) policy update over the ensemble; q_samples restarts: the models changed.
+        self.policy_trainer.q_samples = None
+        self.policy_trainer.train(seconds=cfg.policy_seconds, progress=progress)
+        gains = self.policy.gains_summary(self.demos.n_steps)
+        # (b) executions from random demo initial states (random arm configurations inside).
+        picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
+        seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)
+        records = self.executor(self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds,
+                                self.discriminator_models())
+        good = [r for r in records if r.stopped is None and len(r.state) >= self.demos.n_steps]
+        figures = {"iteration": self.iteration, "gains": gains,
+                   "stopped": [r.stopped for r in records if r.stopped is not None],
+                   "n_executions": len(records), "n_used": len(good),
+                   "log_dq": [r.log_dq for r in records],
+                   "log_dq_mean": float(np.mean([r.log_dq for r in records if r.log_dq is not None]))
+                   if any(r.log_dq is not None for r in records) else None,
+                   "policy_iterations": self.policy_trainer.iteration}
+        if len(good) < 2:
+            figures.update({"real": None, "model_vs_real_bd_before": None, "model_vs_real_bd_after": None,
+                            "seconds": time.perf_counter() - start})
+            self.history.append(figures)
+            self.iteration += 1
+            return figures
+        T = self.demos.n_steps
+        executions = Demonstrations(state=np.stack([r.state[:T] for r in good]),
+                                    control=np.stack([r.control[:T] for r in good]), dt=self.demos.dt,
+                                    name=f"executions_{self.iteration}")
+        self.executions.append(executions)
+        figures["real"] = distribution_metrics(self.demos.state, executions.state)
+        # (c) q_θ,data on the executions, and (d) the dynamics update, policy frozen.
+        exec_init = GaussianInitialState.fit(executions)
+        figures["model_vs_real_bd_before"] = bhattacharyya_distance(
+            executions.state, self.model_samples(exec_init, seed=self.iteration))
+        generator = EnsembleTrajectoryGenerator(self.policy, self.ensemble, exec_init, T, freeze_policy=True)
+        dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
+                            replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
+                            generator=generator, parameters=self.ensemble.parameters())
+        dyn.train(seconds=cfg.dynamics_seconds, progress=progress)
+        figures["model_vs_real_bd_after"] = bhattacharyya_distance(
+            executions.state, self.model_samples(exec_init, seed=self.iteration))
+        figures["dynamics_iterations"] = dyn.iteration
+        figures["force_noise_std"] = self.ensemble.force_noise_std.detach().numpy().tolist()
+        figures["seconds"] = time.perf_counter() - start
+        self.history.append(figures)
+        self.iteration += 1
+        return figures
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)
