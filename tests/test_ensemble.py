@@ -81,3 +81,32 @@ def test_dynamics_update_fits_the_ensemble_to_executions():
     assert gap1 < 0.5 * gap0, (gap0, gap1)
     for p, q in zip(policy.parameters(), before):
         assert torch.equal(p.detach(), q)  # the policy stayed frozen
+
+
+def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients():
+    """The numba rollout and adjoint equal the per-step torch graph: trajectories and the
+    gradients of a loss with respect to the policy and to every ensemble parameter."""
+    demos = demos_3d()
+    torch.manual_seed(0)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
+    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
+                                     force_noise_std=0.7, seed=2)
+    init = GaussianInitialState.fit(demos)
+    params = [DynamicsParameters(init_position_noise_std=0.01)] * 3
+    fast = EnsembleTrajectoryGenerator(policy, ens, init, 30)
+    slow = EnsembleTrajectoryGenerator(policy, ens, init, 30, compiled=False)
+    assert fast.compiled and not slow.compiled
+    noise = fast.noise(3, 4, torch.Generator().manual_seed(1))
+    weights = torch.randn(30, 9, 12, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    grads = []
+    for gen in (fast, slow):
+        for p in list(policy.parameters()) + list(ens.parameters()):
+            p.grad = None
+        Z = gen.rollout_time_major(params, noise)
+        (torch.sin(Z) * weights).sum().backward()
+        grads.append([p.grad.clone() for p in list(policy.parameters()) + list(ens.parameters())])
+        if gen is fast:
+            Z_fast = Z.detach().clone()
+    np.testing.assert_allclose(Z_fast.numpy(), Z.detach().numpy(), rtol=1e-10, atol=1e-12)
+    for a, b in zip(*grads):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-8, atol=1e-10)

@@ -64,7 +64,8 @@ class EnsembleTrajectoryGenerator:
     freeze_policy: evaluate the policy's gains without gradients (Algorithm 2's dynamics update).
     """
 
-    def __init__(self, policy, ensemble, initial_state, n_steps: int, freeze_policy: bool = False):
+    def __init__(self, policy, ensemble, initial_state, n_steps: int, freeze_policy: bool = False,
+                 compiled: bool = True):
         if policy.state_dim != ensemble.state_dim or policy.control_dim != ensemble.control_dim:
             raise ValueError(
                 f"policy: state/control dims ({policy.state_dim}, {policy.control_dim}) do not "
@@ -74,6 +75,8 @@ class EnsembleTrajectoryGenerator:
         self.phase = policy.step_phase(self.n_steps)
         self.basis = policy.basis_matrix(self.phase)
         self.freeze_policy = freeze_policy
+        # The compiled rollout and adjoint (two hidden layers); the torch loop is the reference.
+        self.compiled = compiled and len(getattr(ensemble, "weights", ())) == 3
 
     def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
@@ -92,6 +95,10 @@ class EnsembleTrajectoryGenerator:
                 K, k, S = self.policy.linear_gaussian(basis=self.basis)
         else:
             K, k, S = self.policy.linear_gaussian(basis=self.basis)
+        if self.compiled:
+            from ..dynamics.ensemble_rollout import rollout_ensemble
+            return rollout_ensemble(K, k, S, self.dynamics, torch.as_tensor(xi).reshape(L * M, n).T,
+                                    noise.policy, noise.force)
         sigma = self.dynamics.force_noise_std.reshape(L, 1, 1)
         du = self.dynamics.control_dim
         rows = []

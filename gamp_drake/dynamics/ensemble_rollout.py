@@ -1,0 +1,254 @@
+"""Compiled rollout of a time-dependent linear-Gaussian policy through a perturbed point-mass
+ensemble (two tanh hidden layers), with a hand-written adjoint: the nonlinear counterpart of
+LinearGaussianRollout, ~10× faster than the per-step torch graph for Algorithm 2.
+
+Layout (time, coordinate, sample), N = L·M samples ordered member-major (sample i runs
+through member i // M), as in RolloutNoise.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+from .rollout import _np
+
+
+@numba.njit(cache=True, fastmath=True)
+def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta,
+                      Z, H1, H2):
+    """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t; ξ_{t+1} = A ξ_t + B (u_t + g_j(ξ_t) + σ_j η_t),
+    g_j(ξ) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ξ̂ + b1) + b2) + b3, ξ̂ = (ξ − mean) / scale.
+    Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations for the adjoint."""
+    T, du, N = eps.shape
+    n = A.shape[0]
+    L = W1.shape[0]
+    M = N // L
+    h1, h2 = W1.shape[2], W2.shape[2]
+    xh = np.empty((n, M))
+    applied = np.empty((du, N))
+    Z[0, :n] = xi0
+    for t in range(T):
+        for a in range(du):
+            for i in range(N):
+                Z[t, n + a, i] = k[t, a]
+            for j in range(n):
+                c = K[t, a, j]
+                for i in range(N):
+                    Z[t, n + a, i] -= c * Z[t, j, i]
+            for j in range(du):
+                c = S[t, a, j]
+                if c != 0.0:
+                    for i in range(N):
+                        Z[t, n + a, i] += c * eps[t, j, i]
+        if t + 1 == T:
+            break
+        for m in range(L):
+            lo = m * M
+            for c in range(n):
+                for i in range(M):
+                    xh[c, i] = (Z[t, c, lo + i] - mean[c]) / scale[c]
+            for h in range(h1):
+                for i in range(M):
+                    H1[t, h, lo + i] = b1[m, 0, h]
+                for c in range(n):
+                    w = W1[m, c, h]
+                    for i in range(M):
+                        H1[t, h, lo + i] += w * xh[c, i]
+                for i in range(M):
+                    H1[t, h, lo + i] = np.tanh(H1[t, h, lo + i])
+            for h in range(h2):
+                for i in range(M):
+                    H2[t, h, lo + i] = b2[m, 0, h]
+                for g in range(h1):
+                    w = W2[m, g, h]
+                    for i in range(M):
+                        H2[t, h, lo + i] += w * H1[t, g, lo + i]
+                for i in range(M):
+                    H2[t, h, lo + i] = np.tanh(H2[t, h, lo + i])
+            for a in range(du):
+                for i in range(M):
+                    applied[a, lo + i] = Z[t, n + a, lo + i] + b3[m, 0, a] + sigma[m] * eta[t, a, lo + i]
+                for h in range(h2):
+                    w = W3[m, h, a]
+                    for i in range(M):
+                        applied[a, lo + i] += w * H2[t, h, lo + i]
+        for j in range(n):
+            for i in range(N):
+                Z[t + 1, j, i] = 0.0
+            for c in range(n):
+                w = A[j, c]
+                if w != 0.0:
+                    for i in range(N):
+                        Z[t + 1, j, i] += w * Z[t, c, i]
+            for a in range(du):
+                w = B[j, a]
+                if w != 0.0:
+                    for i in range(N):
+                        Z[t + 1, j, i] += w * applied[a, i]
+
+
+@numba.njit(cache=True, fastmath=True)
+def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, gZ,
+                       gK, gk, gS, gW1, gb1, gW2, gb2, gW3, gb3, gsigma):
+    """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = Bᵀ λ_{t+1} = dL/d(applied force):
+    μ_t = gU_t + φ_t,  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t + J_g(ξ_t)ᵀ φ_t,
+    and the policy's, the MLPs' and σ's gradients accumulated over samples (gradients arrays
+    must come zeroed)."""
+    T, du, n = K.shape
+    N = Z.shape[2]
+    L = W1.shape[0]
+    M = N // L
+    h1, h2 = W1.shape[2], W2.shape[2]
+    lam = np.zeros((n, N))
+    lam_next = np.zeros((n, N))
+    phi = np.zeros((du, N))
+    mu = np.empty((du, N))
+    d2 = np.empty((h2, M))
+    d1 = np.empty((h1, M))
+    xh = np.empty((n, M))
+    for t in range(T - 1, -1, -1):
+        last = t + 1 == T
+        for a in range(du):
+            for i in range(N):
+                phi[a, i] = 0.0
+            if not last:
+                for j in range(n):
+                    c = B[j, a]
+                    if c != 0.0:
+                        for i in range(N):
+                            phi[a, i] += c * lam_next[j, i]
+            for i in range(N):
+                mu[a, i] = gZ[t, n + a, i] + phi[a, i]
+            acc = 0.0
+            for i in range(N):
+                acc += mu[a, i]
+            gk[t, a] = acc
+            for j in range(n):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * Z[t, j, i]
+                gK[t, a, j] = -acc
+            for j in range(du):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * eps[t, j, i]
+                gS[t, a, j] = acc
+        for j in range(n):
+            for i in range(N):
+                lam[j, i] = gZ[t, j, i]
+            if not last:
+                for c in range(n):
+                    w = A[c, j]
+                    if w != 0.0:
+                        for i in range(N):
+                            lam[j, i] += w * lam_next[c, i]
+            for a in range(du):
+                c = K[t, a, j]
+                for i in range(N):
+                    lam[j, i] -= c * mu[a, i]
+        if not last:
+            for m in range(L):
+                lo = m * M
+                # σ_m and the output layer.
+                for a in range(du):
+                    acc = 0.0
+                    for i in range(M):
+                        acc += phi[a, lo + i] * eta[t, a, lo + i]
+                    gsigma[m] += acc
+                    acc = 0.0
+                    for i in range(M):
+                        acc += phi[a, lo + i]
+                    gb3[m, 0, a] += acc
+                    for h in range(h2):
+                        acc = 0.0
+                        for i in range(M):
+                            acc += H2[t, h, lo + i] * phi[a, lo + i]
+                        gW3[m, h, a] += acc
+                for h in range(h2):
+                    for i in range(M):
+                        d2[h, i] = 0.0
+                    for a in range(du):
+                        w = W3[m, h, a]
+                        for i in range(M):
+                            d2[h, i] += w * phi[a, lo + i]
+                    acc = 0.0
+                    for i in range(M):
+                        v = H2[t, h, lo + i]
+                        d2[h, i] *= 1.0 - v * v
+                        acc += d2[h, i]
+                    gb2[m, 0, h] += acc
+                    for g in range(h1):
+                        acc = 0.0
+                        for i in range(M):
+                            acc += H1[t, g, lo + i] * d2[h, i]
+                        gW2[m, g, h] += acc
+                for g in range(h1):
+                    for i in range(M):
+                        d1[g, i] = 0.0
+                    for h in range(h2):
+                        w = W2[m, g, h]
+                        for i in range(M):
+                            d1[g, i] += w * d2[h, i]
+                    acc = 0.0
+                    for i in range(M):
+                        v = H1[t, g, lo + i]
+                        d1[g, i] *= 1.0 - v * v
+                        acc += d1[g, i]
+                    gb1[m, 0, g] += acc
+                for c in range(n):
+                    for i in range(M):
+                        xh[c, i] = (Z[t, c, lo + i] - mean[c]) / scale[c]
+                    for g in range(h1):
+                        acc = 0.0
+                        w = W1[m, c, g]
+                        for i in range(M):
+                            acc += xh[c, i] * d1[g, i]
+                            lam[c, lo + i] += w * d1[g, i] / scale[c]
+                        gW1[m, c, g] += acc
+        lam, lam_next = lam_next, lam
+
+
+class EnsembleRollout(torch.autograd.Function):
+    """Differentiable in K, k, S (the policy), W1, b1, W2, b2, W3, b3 and σ (the ensemble);
+    the initial states, noise, A, B and the input normalization are constants."""
+
+    @staticmethod
+    def forward(ctx, K, k, S, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta, A, B, mean, scale):
+        arrays = [_np(x) for x in (K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0)]
+        K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_ = arrays
+        eps_, eta_ = _np(eps), _np(eta)
+        T, du, N = eps_.shape
+        n = A_.shape[0]
+        Z = np.empty((T, n + du, N))
+        H1 = np.zeros((T, W1_.shape[2], N))
+        H2 = np.zeros((T, W2_.shape[2], N))
+        _ensemble_forward(K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_,
+                          eps_, eta_, Z, H1, H2)
+        ctx.arrays = (K_, A_, B_, mean_, scale_, W1_, W2_, W3_, Z, H1, H2, eps_, eta_, b1_, b2_, b3_, sigma_)
+        return torch.from_numpy(Z)
+
+    @staticmethod
+    def backward(ctx, grad_Z):
+        K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, b1, b2, b3, sigma = ctx.arrays
+        T, du, n = K.shape
+        gK, gk, gS = np.zeros_like(K), np.zeros((T, du)), np.zeros((T, du, du))
+        grads = [np.zeros_like(x) for x in (W1, b1, W2, b2, W3, b3, sigma)]
+        _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, _np(grad_Z),
+                           gK, gk, gS, *grads)
+        t = torch.from_numpy
+        return (t(gK), t(gk), t(gS), *(t(g) for g in grads), None, None, None, None, None, None, None)
+
+
+def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
+    """Trajectories (T, n + d_u, L·M) of u_t = −K_t ξ_t + k_t + S_t ε_t through the members of a
+    PerturbedPointMassEnsemble with two hidden layers; xi0 (n, L·M), eps/eta (T, d_u, L·M)."""
+    if len(ensemble.weights) != 3:
+        raise ValueError("ensemble: the compiled rollout supports two hidden layers")
+    W1, W2, W3 = ensemble.weights
+    b1, b2, b3 = ensemble.biases
+    return EnsembleRollout.apply(K, k, S, W1, b1, W2, b2, W3, b3, ensemble.force_noise_std,
+                                 torch.as_tensor(xi0, dtype=torch.float64), eps, eta,
+                                 torch.as_tensor(ensemble.A), torch.as_tensor(ensemble.B),
+                                 ensemble.state_mean, ensemble.state_scale)
