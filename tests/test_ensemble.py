@@ -110,3 +110,49 @@ def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients():
     np.testing.assert_allclose(Z_fast.numpy(), Z.detach().numpy(), rtol=1e-10, atol=1e-12)
     for a, b in zip(*grads):
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-8, atol=1e-10)
+
+
+class FakeRobot:
+    """A 'real system' for Algorithm 2 without Drake: the 3 kg point mass with a hidden constant
+    push (6 N along x) and force noise, executed from the policy's tables; the first execution
+    of every batch is reported as stopped (unstable), to check that it is counted and skipped."""
+
+    def __init__(self, demos):
+        self.demos, self.calls = demos, 0
+
+    def __call__(self, policy, starts, seeds, discriminator):
+        from gamp_drake.systems.hardware import ExecutionRecord
+        self.calls += 1
+        T = self.demos.n_steps
+        real = DoubleIntegrator(3, self.demos.dt, mass=3.0)
+        with torch.no_grad():
+            K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.step_phase(T)))
+        records = []
+        for i, (p0, seed) in enumerate(zip(starts, seeds)):
+            rng = np.random.default_rng(seed)
+            x = np.concatenate([p0, np.zeros(3)])
+            states, controls = [], []
+            for t in range(T):
+                u = k[t] - K[t] @ x + S[t] @ rng.standard_normal(3)
+                states.append(x)
+                controls.append(u)
+                x = real.step(x, u + np.array([6.0, 0.0, 0.0]) + 0.5 * rng.standard_normal(3))
+            records.append(ExecutionRecord(np.array(states), np.array(controls), self.demos.dt, 1.0,
+                                           "joint speed limit exceeded" if i == 0 else None, -1.0))
+        return records
+
+
+def test_algorithm2_loop_learns_the_real_system():
+    from gamp_drake.training import Algorithm2, Algorithm2Config
+    demos = demos_3d()
+    robot = FakeRobot(demos)
+    loop = Algorithm2(demos, robot, Algorithm2Config(n_members=3, n_executions=6, policy_seconds=1.0,
+                                                     dynamics_seconds=3.0, n_basis=8))
+    first = loop.iterate()
+    assert robot.calls == 1 and first["n_executions"] == 6 and first["n_used"] == 5
+    assert first["stopped"] == ["joint speed limit exceeded"] and first["log_dq_mean"] == -1.0
+    assert first["model_vs_real_bd_after"] < 0.7 * first["model_vs_real_bd_before"]
+    for key in ("real", "gains", "seconds", "policy_iterations", "dynamics_iterations", "force_noise_std"):
+        assert key in first
+    second = loop.iterate()
+    assert second["iteration"] == 1 and len(loop.executions) == 2

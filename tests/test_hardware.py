@@ -154,3 +154,26 @@ def test_panda_demo_cli(tmp_path):
     from gamp_drake.data import Demonstrations
     executions = Demonstrations.load(tmp_path / "executions.npz")
     assert executions.state.shape == (2, 200, 6)
+
+
+@pytest.mark.slow
+def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
+    """Algorithm 2 on the Drake Panda with tiny budgets: JSON structure, plots, Meshcat HTML."""
+    import json
+    from gamp_drake.experiments.cli import main
+    out = tmp_path / "pd"
+    assert main(["panda-draw", "--out", str(out), "--data-dir", str(data_dir), "--env", "push",
+                 "--iterations", "2", "--ensemble", "2", "--executions", "3", "--policy-seconds", "60",
+                 "--dynamics-seconds", "60", "--policy-iterations", "5", "--dynamics-iterations", "5",
+                 "--single-inits", "1", "--no-progress"]) == 0
+    result = json.loads((out / "results.json").read_text())
+    assert len(result["iterations"]) == 2
+    for it in result["iterations"]:
+        assert it["n_executions"] == 3 and set(it["real"]) == {"mse", "bd"}
+        assert it["model_vs_real_bd_before"] > 0 and it["model_vs_real_bd_after"] > 0
+        assert {"kp_mean", "kv_mean"} <= set(it["gains"]) and it["seconds"] > 0
+        assert len(it["log_dq"]) == 3 and all(np.isfinite(it["log_dq"]))
+    assert len(result["single_model"]["runs"]) == 1
+    assert result["single_model"]["first_execution_bd_median"] > 0
+    for name in ("push_loop.png", "push_gains.png", "push_iteration_0.html", "push_iteration_1.html"):
+        assert (out / name).stat().st_size > 10_000

@@ -53,6 +53,8 @@ def _panda_draw(args) -> int:
                              iterations=args.iterations, ensemble=args.ensemble,
                              n_executions=args.executions, policy_seconds=args.policy_seconds,
                              dynamics_seconds=args.dynamics_seconds, single_model_inits=args.single_inits,
+                             policy_iterations=args.policy_iterations,
+                             dynamics_iterations=args.dynamics_iterations,
                              record_html=not args.no_html, seed=args.seed)
     run_panda_draw(config, args.out, progress=not args.no_progress)
     return 0
@@ -121,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executions", type=int, default=10)
     p.add_argument("--policy-seconds", type=float, default=10.0)
     p.add_argument("--dynamics-seconds", type=float, default=10.0)
+    p.add_argument("--policy-iterations", type=int, default=None, help="optional cap (with the seconds)")
+    p.add_argument("--dynamics-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--single-inits", type=int, default=3, help="initializations of the single-model comparison")
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--seed", type=int, default=0)

@@ -41,6 +41,8 @@ class PandaDrawConfig:
     n_executions: int = 10
     policy_seconds: float = 10.0
     dynamics_seconds: float = 10.0
+    policy_iterations: int | None = None
+    dynamics_iterations: int | None = None
     single_model_inits: int = 3
     single_model_iterations: int = 1
     scale: float = 0.5
@@ -57,7 +59,8 @@ class PandaDrawConfig:
     def algorithm(self, n_members: int, seed: int) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, n_executions=self.n_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
-                                seed=seed)
+                                policy_iterations=self.policy_iterations,
+                                dynamics_iterations=self.dynamics_iterations, seed=seed)
 
 
 def load_task(config: PandaDrawConfig):

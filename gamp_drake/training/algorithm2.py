@@ -26,6 +26,8 @@ class Algorithm2Config:
     n_executions: int = 10           # M executions per iteration
     policy_seconds: float = 10.0     # (a) Algorithm 1 over the L members
     dynamics_seconds: float = 10.0   # (d) dynamics update, policy frozen
+    policy_iterations: int | None = None    # optional caps on (a) and (d) (reproducible runs)
+    dynamics_iterations: int | None = None
     mass: float = 3.0
     hidden: tuple[int, ...] = (20, 20)
     perturbation_std: float = 5.0    # initial perturbation forces (N, std over the demos)
@@ -101,7 +103,8 @@ class Algorithm2:
         start = time.perf_counter()
         # (a) policy update over the ensemble; q_samples restarts: the models changed.
         self.policy_trainer.q_samples = None
-        self.policy_trainer.train(seconds=cfg.policy_seconds, progress=progress)
+        self.policy_trainer.train(iterations=cfg.policy_iterations, seconds=cfg.policy_seconds,
+                                  progress=progress)
         gains = self.policy.gains_summary(self.demos.n_steps)
         # (b) executions from random demo initial states (random arm configurations inside).
         picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
@@ -136,7 +139,7 @@ class Algorithm2:
         dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
                             replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
                             generator=generator, parameters=self.ensemble.parameters())
-        dyn.train(seconds=cfg.dynamics_seconds, progress=progress)
+        dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress)
         figures["model_vs_real_bd_after"] = bhattacharyya_distance(
             executions.state, self.model_samples(exec_init, seed=self.iteration))
         figures["dynamics_iterations"] = dyn.iteration
