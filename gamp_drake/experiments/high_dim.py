@@ -40,7 +40,7 @@ class HighDimConfig:
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (150, 150)
-    covariance: str = "expm"
+    covariance: str = "cholesky"   # expm of 32 × 32 batches is 70 % of an iteration at d = 32
     init_log_std: float = -1.0
     n_rollouts: int = 10
     horizon_factor: int = 2

@@ -37,8 +37,10 @@ class Algorithm2Config:
     n_model_samples: int = 10        # per member, for the model-vs-real figures
     policy: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
         n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
+    # The dynamics update: measured on G (free), lr 0.05 reached model-vs-real BD ratios of
+    # 0.84 and 0.59 in two iterations, lr 0.01 0.89 and 0.64.
     dynamics: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
-        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
+        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.05))
     seed: int = 0
 
     def __post_init__(self):
