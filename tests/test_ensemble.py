@@ -156,3 +156,22 @@ def test_algorithm2_loop_learns_the_real_system():
         assert key in first
     second = loop.iterate()
     assert second["iteration"] == 1 and len(loop.executions) == 2
+
+
+def test_surface_spring_damper_holds_a_pressing_point_mass():
+    """The model's table: a point mass pressed down with 8 N settles 8/k below the surface,
+    and the generator falls back to the torch loop (the compiled rollout has no surface)."""
+    demos = demos_3d()
+    ens = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=0.0,
+                                     surface=(0.4, 1e4, 200.0))
+    x = torch.tensor([[[0.1, 0.0, 0.4, 0.0, 0.0, 0.0]]], dtype=torch.float64).expand(2, 1, 6)
+    press = torch.tensor([0.0, 0.0, -8.0], dtype=torch.float64).expand(2, 1, 3)
+    with torch.no_grad():
+        for _ in range(300):
+            x = ens.step(x, press)
+    np.testing.assert_allclose(x[..., 2].numpy(), 0.4 - 8.0 / 1e4, atol=1e-5)
+    assert abs(float(x[0, 0, 5])) < 1e-4
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
+    assert not EnsembleTrajectoryGenerator(policy, ens, GaussianInitialState.fit(demos), 10).compiled
+    with pytest.raises(ValueError, match="surface"):
+        PerturbedPointMassEnsemble(1, 2, 0.01, 3.0, surface=(0.4, 1e4, 200.0))

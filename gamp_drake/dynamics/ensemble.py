@@ -24,13 +24,21 @@ class PerturbedPointMassEnsemble(nn.Module):
 
     def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
                  hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
-                 force_noise_std: float = 1.0, seed: int = 0):
+                 force_noise_std: float = 1.0, surface=None, seed: int = 0):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
         if not (dt > 0 and mass > 0):
             raise ValueError(f"dt, mass: expected > 0, got {dt}, {mass}")
         self.n_members, self.dim, self.dt, self.mass = int(n_members), int(dim), float(dt), float(mass)
+        # Optional known contact: a horizontal surface at height h below which a spring-damper
+        # pushes up, f_z = max(0, k (h − z) − d ż) (the table under the pen; friction is left
+        # to the learned perturbation). (h, k, d) or None.
+        if surface is not None:
+            if dim != 3 or len(surface) != 3 or surface[1] <= 0 or surface[2] < 0:
+                raise ValueError(f"surface: expected (height, stiffness > 0, damping ≥ 0) in 3-D, got {surface}")
+            surface = tuple(float(v) for v in surface)
+        self.surface = surface
         self.hidden = tuple(hidden)
         eye = np.eye(dim)
         self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])
@@ -86,13 +94,22 @@ class PerturbedPointMassEnsemble(nn.Module):
                 h = torch.tanh(h)
         return h
 
+    def surface_force(self, state):
+        """The surface's contact force (L, N, dim) (zero without a surface)."""
+        h, k, d = self.surface
+        fz = torch.relu(k * (h - state[..., 2]) - d * state[..., 5]) * (state[..., 2] < h)
+        return torch.stack([torch.zeros_like(fz), torch.zeros_like(fz), fz], -1)
+
     def step(self, state, force):
         """ξ_{t+1} (L, N, 2·dim) from ξ_t (L, N, 2·dim) and the applied force (L, N, dim)."""
-        return state @ self._A_t + (force + self.perturbation(state)) @ self._B_t
+        total = force + self.perturbation(state)
+        if self.surface is not None:
+            total = total + self.surface_force(state)
+        return state @ self._A_t + total @ self._B_t
 
     def member(self, j: int) -> "PerturbedPointMassEnsemble":
         """A one-member ensemble holding copies of member j's parameters."""
-        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden)
+        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface)
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
                 dst.copy_(src[j:j + 1])
@@ -103,4 +120,4 @@ class PerturbedPointMassEnsemble(nn.Module):
 
     def to_dict(self) -> dict:
         return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
-                "hidden": list(self.hidden)}
+                "hidden": list(self.hidden), "surface": self.surface}

@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "refined from executions")
     p.add_argument("--out", required=True, help="output folder (results.json, plots, Meshcat HTML)")
     p.add_argument("--letter", default="G")
-    p.add_argument("--env", default="free", choices=["free", "push", "obstacle"])
+    p.add_argument("--env", default="free", choices=["free", "push", "obstacle", "paper"])
     p.add_argument("--data-dir", help="folder of PbDlib letter .mat files (default $GAMP_DATA_DIR)")
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--ensemble", type=int, default=5, help="ensemble size L")

@@ -9,7 +9,10 @@ random arm configurations (a process pool), and the ensemble is refitted to the 
 repeat. The same loop with a single model, from several initializations, is the comparison.
 Environments: free; push (two 10 N pushes of 0.2 s on the hand per execution, random times and
 directions); obstacle (letter U; a free 1 kg block on the table across the letter's lower part,
-which the pen must push).
+which the pen must push); paper (the letter on the table: the pen tip touches the paper and must
+press with a constant 8 N normal force, added to the demos' commands since a demonstration of the
+path carries no force; the torch model holds the table as a stiff spring-damper and the ensemble
+has to learn the tip's friction on the paper).
 """
 
 from __future__ import annotations
@@ -26,9 +29,10 @@ from ..systems.hardware import reference_tip_position
 from ..training import Algorithm2, Algorithm2Config
 from .common import write_json
 
-ENVIRONMENTS = ("free", "push", "obstacle")
+ENVIRONMENTS = ("free", "push", "obstacle", "paper")
 HEIGHT_ABOVE_TABLE = 0.05
-BOX_HEIGHT = 0.06  # models/box.sdf
+PRESS_FORCE = 8.0                   # N, normal force on the paper (not in the demos)
+SURFACE_MODEL = (1e4, 200.0)        # the torch model's table: stiffness (N/m), damping (N s/m)
 
 
 @dataclass
@@ -56,23 +60,32 @@ class PandaDrawConfig:
         if self.iterations < 1 or self.ensemble < 1:
             raise ValueError("iterations ≥ 1 and ensemble ≥ 1 expected")
 
-    def algorithm(self, n_members: int, seed: int) -> Algorithm2Config:
-        return Algorithm2Config(n_members=n_members, n_executions=self.n_executions,
+    def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
+        return Algorithm2Config(n_members=n_members, surface=surface, n_executions=self.n_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
                                 policy_iterations=self.policy_iterations,
                                 dynamics_iterations=self.dynamics_iterations, seed=seed)
 
 
 def load_task(config: PandaDrawConfig):
-    """(demos in 3-D, ExecutionSetup) for the config's letter and environment."""
+    """(demos in 3-D, ExecutionSetup, the model's surface or None) for the config's letter and
+    environment."""
     data_dir = config.data_dir or default_data_dir()
     if data_dir is None:
         raise FileNotFoundError("data_dir: panda-draw needs the PbDlib letters (--data-dir or GAMP_DATA_DIR)")
     letter = "U" if config.environment == "obstacle" else config.letter
     demos2d = load_letters(data_dir, letter)[letter]
     tip = reference_tip_position()
-    demos = letters_in_plane(demos2d, tip + np.array([0.0, 0.0, HEIGHT_ABOVE_TABLE]), scale=config.scale,
-                             name=f"{letter}_panda")
+    on_paper = config.environment == "paper"
+    demos = letters_in_plane(demos2d, tip + np.array([0.0, 0.0, 0.0 if on_paper else HEIGHT_ABOVE_TABLE]),
+                             scale=config.scale, name=f"{letter}_panda")
+    surface = None
+    if on_paper:
+        control = demos.control.copy()
+        control[..., 2] -= PRESS_FORCE
+        demos = type(demos)(state=demos.state, control=control, dt=demos.dt, name=demos.name,
+                            metadata={**demos.metadata, "press_force": PRESS_FORCE})
+        surface = (float(tip[2]), *SURFACE_MODEL)  # the tip centre's height when touching
     box = None
     if config.environment == "obstacle":
         mean = demos.positions.mean(0)
@@ -80,7 +93,7 @@ def load_task(config: PandaDrawConfig):
         centre = mean[low].mean(0)
         table = tip[2] - 0.005  # the table surface (pen-tip radius below the tip at Q_REFERENCE)
         box = (float(centre[0]), float(centre[1]), float(table), 0.0)
-    return demos, ExecutionSetup(environment=config.environment, box_pose=box)
+    return demos, ExecutionSetup(environment=config.environment, box_pose=box), surface
 
 
 def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, progress: bool, log,
@@ -117,7 +130,7 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
     torch.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    demos, setup = load_task(config)
+    demos, setup, surface = load_task(config)
     meshcat = None
     if config.record_html:
         from pydrake.geometry import Meshcat
@@ -134,13 +147,14 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
         export_html(meshcat, out / f"{config.environment}_iteration_{i}.html")
 
     log(f"panda-draw {demos.name} in {config.environment}: ensemble of {config.ensemble}")
-    loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed), config.iterations,
+    loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface), config.iterations,
                                config.processes, progress, log, record if config.record_html else None)
     results = {"config": asdict(config), "iterations": loop.history, "single_model": {"runs": []}}
     singles = []
     for k in range(config.single_model_inits):
         log(f"single model, initialization {k}")
-        single, _ = run_loop(demos, setup, config.algorithm(1, config.seed + 1 + k), config.single_model_iterations,
+        single, _ = run_loop(demos, setup, config.algorithm(1, config.seed + 1 + k, surface),
+                             config.single_model_iterations,
                              config.processes, progress, log)
         results["single_model"]["runs"].append({"seed": config.seed + 1 + k, "iterations": single.history})
         singles.append(single)

@@ -86,7 +86,7 @@ class PushDisturbance(LeafSystem):
 class ExecutionSetup:
     """What every execution of one environment shares."""
 
-    environment: str = "free"         # free | push | obstacle
+    environment: str = "free"         # free | push | obstacle | paper (same scene; the letter on it)
     duration: float = 2.0
     contact: str = "point"
     box_pose: tuple | None = None     # (x, y, z, yaw) of the free box (obstacle)
@@ -95,8 +95,8 @@ class ExecutionSetup:
     max_joint_speed: float = float(2.0 * np.max(VELOCITY_LIMIT))
 
     def __post_init__(self):
-        if self.environment not in ("free", "push", "obstacle"):
-            raise ValueError(f"environment: expected free, push or obstacle, got {self.environment!r}")
+        if self.environment not in ("free", "push", "obstacle", "paper"):
+            raise ValueError(f"environment: expected free, push, obstacle or paper, got {self.environment!r}")
 
 
 def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=None,
