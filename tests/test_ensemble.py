@@ -159,8 +159,8 @@ def test_algorithm2_loop_learns_the_real_system():
 
 
 def test_surface_spring_damper_holds_a_pressing_point_mass():
-    """The model's table: a point mass pressed down with 8 N settles 8/k below the surface,
-    and the generator falls back to the torch loop (the compiled rollout has no surface)."""
+    """The model's table: a point mass pressed down with 8 N settles 8/k below the surface; the
+    compiled rollout (and its adjoint) with the surface equals the torch loop."""
     demos = demos_3d()
     ens = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=0.0,
                                      surface=(0.4, 1e4, 200.0))
@@ -171,7 +171,28 @@ def test_surface_spring_damper_holds_a_pressing_point_mass():
             x = ens.step(x, press)
     np.testing.assert_allclose(x[..., 2].numpy(), 0.4 - 8.0 / 1e4, atol=1e-5)
     assert abs(float(x[0, 0, 5])) < 1e-4
-    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
-    assert not EnsembleTrajectoryGenerator(policy, ens, GaussianInitialState.fit(demos), 10).compiled
+    torch.manual_seed(0)
+    ctrl = demos.control.copy()
+    ctrl[..., 2] -= 8.0
+    pressed = Demonstrations(state=demos.state, control=ctrl, dt=demos.dt)
+    policy = TimeFeedbackPolicy.from_demonstrations(pressed, n_basis=8)
+    surf = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=3.0,
+                                      surface=(0.41, 1e4, 200.0), seed=4)
+    init = GaussianInitialState.fit(demos)
+    fast = EnsembleTrajectoryGenerator(policy, surf, init, 40)
+    slow = EnsembleTrajectoryGenerator(policy, surf, init, 40, compiled=False)
+    noise = fast.noise(2, 3, torch.Generator().manual_seed(1))
+    params = [DynamicsParameters()] * 2
+    out = []
+    for gen in (fast, slow):
+        for p in list(policy.parameters()) + list(surf.parameters()):
+            p.grad = None
+        Z = gen.rollout_time_major(params, noise)
+        (Z[:, 2] ** 2).sum().backward()
+        out.append((Z.detach().clone(), [p.grad.clone() for p in list(policy.parameters()) + list(surf.parameters())]))
+    assert (out[0][0][:, 2] < 0.41).any()  # in contact for part of the rollout
+    np.testing.assert_allclose(out[0][0].numpy(), out[1][0].numpy(), rtol=1e-10, atol=1e-12)
+    for a, b in zip(out[0][1], out[1][1]):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-7, atol=1e-9)
     with pytest.raises(ValueError, match="surface"):
         PerturbedPointMassEnsemble(1, 2, 0.01, 3.0, surface=(0.4, 1e4, 200.0))

@@ -17,9 +17,11 @@ from .rollout import _np
 
 @numba.njit(cache=True, fastmath=True)
 def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta,
-                      Z, H1, H2):
+                      surface, Z, H1, H2):
     """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t; ξ_{t+1} = A ξ_t + B (u_t + g_j(ξ_t) + σ_j η_t),
     g_j(ξ) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ξ̂ + b1) + b2) + b3, ξ̂ = (ξ − mean) / scale.
+    surface = (h, k, d, on): with on > 0, the contact force max(0, k (h − z) − d ż) for z < h is
+    added along the third axis (a table under a 3-D point mass).
     Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations for the adjoint."""
     T, du, N = eps.shape
     n = A.shape[0]
@@ -74,6 +76,12 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     w = W3[m, h, a]
                     for i in range(M):
                         applied[a, lo + i] += w * H2[t, h, lo + i]
+        if surface[3] > 0:
+            for i in range(N):
+                z, zdot = Z[t, 2, i], Z[t, 5, i]
+                f = surface[1] * (surface[0] - z) - surface[2] * zdot
+                if z < surface[0] and f > 0:
+                    applied[2, i] += f
         for j in range(n):
             for i in range(N):
                 Z[t + 1, j, i] = 0.0
@@ -90,7 +98,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
 
 
 @numba.njit(cache=True, fastmath=True)
-def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, gZ,
+def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, surface, gZ,
                        gK, gk, gS, gW1, gb1, gW2, gb2, gW3, gb3, gsigma):
     """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = Bᵀ λ_{t+1} = dL/d(applied force):
     μ_t = gU_t + φ_t,  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t + J_g(ξ_t)ᵀ φ_t,
@@ -148,6 +156,13 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, gZ
                 c = K[t, a, j]
                 for i in range(N):
                     lam[j, i] -= c * mu[a, i]
+        if not last and surface[3] > 0:  # the active contact's ∂f/∂z = −k, ∂f/∂ż = −d
+            for i in range(N):
+                z, zdot = Z[t, 2, i], Z[t, 5, i]
+                f = surface[1] * (surface[0] - z) - surface[2] * zdot
+                if z < surface[0] and f > 0:
+                    lam[2, i] -= surface[1] * phi[2, i]
+                    lam[5, i] -= surface[2] * phi[2, i]
         if not last:
             for m in range(L):
                 lo = m * M
@@ -215,7 +230,7 @@ class EnsembleRollout(torch.autograd.Function):
     the initial states, noise, A, B and the input normalization are constants."""
 
     @staticmethod
-    def forward(ctx, K, k, S, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta, A, B, mean, scale):
+    def forward(ctx, K, k, S, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta, A, B, mean, scale, surface):
         arrays = [_np(x) for x in (K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0)]
         K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_ = arrays
         eps_, eta_ = _np(eps), _np(eta)
@@ -225,8 +240,9 @@ class EnsembleRollout(torch.autograd.Function):
         H1 = np.zeros((T, W1_.shape[2], N))
         H2 = np.zeros((T, W2_.shape[2], N))
         _ensemble_forward(K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_,
-                          eps_, eta_, Z, H1, H2)
+                          eps_, eta_, surface, Z, H1, H2)
         ctx.arrays = (K_, A_, B_, mean_, scale_, W1_, W2_, W3_, Z, H1, H2, eps_, eta_, b1_, b2_, b3_, sigma_)
+        ctx.surface = surface
         return torch.from_numpy(Z)
 
     @staticmethod
@@ -235,10 +251,10 @@ class EnsembleRollout(torch.autograd.Function):
         T, du, n = K.shape
         gK, gk, gS = np.zeros_like(K), np.zeros((T, du)), np.zeros((T, du, du))
         grads = [np.zeros_like(x) for x in (W1, b1, W2, b2, W3, b3, sigma)]
-        _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, _np(grad_Z),
+        _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, ctx.surface, _np(grad_Z),
                            gK, gk, gS, *grads)
         t = torch.from_numpy
-        return (t(gK), t(gk), t(gS), *(t(g) for g in grads), None, None, None, None, None, None, None)
+        return (t(gK), t(gk), t(gS), *(t(g) for g in grads), None, None, None, None, None, None, None, None)
 
 
 def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
@@ -246,9 +262,10 @@ def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
     PerturbedPointMassEnsemble with two hidden layers; xi0 (n, L·M), eps/eta (T, d_u, L·M)."""
     if len(ensemble.weights) != 3:
         raise ValueError("ensemble: the compiled rollout supports two hidden layers")
+    surface = np.zeros(4) if ensemble.surface is None else np.array([*ensemble.surface, 1.0])
     W1, W2, W3 = ensemble.weights
     b1, b2, b3 = ensemble.biases
     return EnsembleRollout.apply(K, k, S, W1, b1, W2, b2, W3, b3, ensemble.force_noise_std,
                                  torch.as_tensor(xi0, dtype=torch.float64), eps, eta,
                                  torch.as_tensor(ensemble.A), torch.as_tensor(ensemble.B),
-                                 ensemble.state_mean, ensemble.state_scale)
+                                 ensemble.state_mean, ensemble.state_scale, surface)

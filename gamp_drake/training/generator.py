@@ -75,10 +75,9 @@ class EnsembleTrajectoryGenerator:
         self.phase = policy.step_phase(self.n_steps)
         self.basis = policy.basis_matrix(self.phase)
         self.freeze_policy = freeze_policy
-        # The compiled rollout and adjoint (two hidden layers, no surface); the torch loop is the
-        # reference and the general path.
-        self.compiled = (compiled and len(getattr(ensemble, "weights", ())) == 3
-                         and getattr(ensemble, "surface", None) is None)
+        # The compiled rollout and adjoint (two hidden layers); the torch loop is the reference
+        # and the general path.
+        self.compiled = compiled and len(getattr(ensemble, "weights", ())) == 3
 
     def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
