@@ -177,3 +177,20 @@ def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
     assert result["single_model"]["first_execution_bd_median"] > 0
     for name in ("push_loop.png", "push_gains.png", "push_iteration_0.html", "push_iteration_1.html"):
         assert (out / name).stat().st_size > 10_000
+
+
+def test_free_box_rests_on_the_table_where_placed():
+    """A free scene model placed at X_W (its base frame) keeps its parsed body offset: the box
+    rests on the table instead of sinking half into it."""
+    from pydrake.math import RigidTransform
+    from pydrake.systems.analysis import Simulator
+    from gamp_drake.policies import LinearGaussianController
+    tip = reference_tip_position()
+    policy = LinearGaussianController(np.zeros((30, 3, 6)), np.zeros((30, 3)), np.zeros((30, 3, 3)))
+    table = tip[2] - 0.005
+    hw = build_hardware_diagram(policy, 0.3, box_pose=RigidTransform([tip[0] + 0.15, 0.2, table]))
+    sim = Simulator(hw.diagram)
+    sim.AdvanceTo(0.3)
+    pc = hw.plant.GetMyContextFromRoot(sim.get_context())
+    centre = hw.plant.EvalBodyPoseInWorld(pc, hw.plant.GetBodyByName("box")).translation()
+    np.testing.assert_allclose(centre, [tip[0] + 0.15, 0.2, table + 0.03], atol=1e-3)

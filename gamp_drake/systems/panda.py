@@ -75,6 +75,8 @@ def add_scene_model(plant: MultibodyPlant, name: str, X_W: RigidTransform | None
     if weld:
         plant.WeldFrames(plant.world_frame(), body.body_frame(), X_W or RigidTransform())
     elif X_W is not None:
-        plant.SetDefaultFloatingBaseBodyPose(body, X_W)
+        # X_W places the model frame; the body sits at its parsed pose in that frame (e.g. the
+        # box's centre 3 cm above its base), not at X_W itself.
+        plant.SetDefaultFloatingBaseBodyPose(body, X_W @ plant.GetDefaultFloatingBaseBodyPose(body))
     return model
 
