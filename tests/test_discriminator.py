@@ -60,6 +60,10 @@ def test_relative_reg_is_a_fraction_of_each_coordinates_variance():
     z = rng.standard_normal((50, 20, 2)) * np.array([0.01, 10.0])
     reg = relative_reg(z, 0.1)
     np.testing.assert_allclose(reg / np.array([1e-4, 100.0]) / 0.1, 1.0, rtol=0.3)
+    # A constant coordinate (a planar letter's height) gets a floor, not zero.
+    flat = np.concatenate([z, np.full((50, 20, 1), 0.4)], -1)
+    reg = relative_reg(flat, 0.1)
+    assert reg[2] == pytest.approx(0.1 * 1e-3 * flat[..., 1].var(axis=0).mean(), rel=1e-12)
 
 
 def test_fit_errors():

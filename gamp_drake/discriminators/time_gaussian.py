@@ -296,11 +296,12 @@ class TimeGaussian:
 def relative_reg(z, fraction: float):
     """Per-coordinate floor: `fraction` × the time-averaged variance of each coordinate of z
     (N, T, D). Unit-free, so positions (m), velocities (m/s) and forces (N) get comparable floors.
-    Coordinates the demos never vary (e.g. the height of a planar letter) get 1e-3 of the
-    largest coordinate's variance instead of a zero floor."""
+    Coordinates the demos (numerically) never vary, e.g. the height of a planar letter, would
+    get a zero floor: they take 1e-3 of the largest coordinate's variance instead."""
     z = np.asarray(z, float)
     var = z.var(axis=0).mean(axis=0)
-    return fraction * np.maximum(var, 1e-3 * var.max())
+    degenerate = var <= 1e-12 * var.max()
+    return fraction * np.where(degenerate, 1e-3 * var.max(), var)
 
 
 def trajectory_features(state, control):
