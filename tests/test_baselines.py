@@ -160,3 +160,37 @@ def test_behaviour_cloning_increases_likelihood(letter_g):
     policy = TimeFeedbackPolicy.from_demonstrations(letter_g, n_basis=20)
     history = fit_behaviour_cloning(policy, letter_g, iterations=100)
     assert history[-1] < history[0] - 1.0
+
+
+def test_contextual_promp_conditions_the_weights_on_the_context():
+    """Trajectories that depend linearly on a 2-D context, y(t; c) = a(t) + c₁ b(t) + c₂ e(t):
+    conditioning on an unseen context recovers its trajectory, and the conditional covariance
+    is the Schur complement (smaller than the marginal)."""
+    from gamp_drake.baselines import ContextualProMP
+    from gamp_drake.data import Demonstrations
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 80)
+    a = np.stack([np.sin(2 * t), t ** 2], -1)
+    b = np.stack([0.3 * t, np.cos(3 * t)], -1)
+    e = np.stack([t * (1 - t), 0.2 * t], -1)
+    contexts = rng.uniform(-1, 1, (12, 2))
+    pos = np.stack([a + c[0] * b + c[1] * e + 1e-4 * rng.standard_normal(a.shape) for c in contexts])
+    demos = Demonstrations.from_positions(pos, 0.01, context=contexts)
+    model = ContextualProMP.fit(demos, n_basis=12)
+    assert model.context_dim == 2 and model.n_weights == 24
+    new = np.array([0.4, -0.7])
+    promp = model.condition(new)
+    from gamp_drake.policies import phase_of_steps
+    phase = phase_of_steps(80)
+    truth = a + new[0] * b + new[1] * e
+    # Against the truth seen through the same basis (the basis' own fitting error aside).
+    projected = ProMP(model.basis, 2, demos.time_span, model.basis.fit(phase, truth, reg=1e-10).T.ravel(),
+                      np.eye(24)).mean_trajectory(phase)
+    np.testing.assert_allclose(promp.mean_trajectory(phase), projected, atol=2e-4)
+    np.testing.assert_allclose(promp.mean_trajectory(phase), truth, atol=5e-3)
+    marginal = ProMP.fit(demos, n_basis=12)
+    assert np.trace(promp.weight_cov) < 0.01 * np.trace(marginal.weight_cov)
+    with pytest.raises(ValueError, match="context: expected shape"):
+        model.condition(np.zeros(3))
+    with pytest.raises(ValueError, match="demos.context"):
+        ContextualProMP.fit(Demonstrations.from_positions(pos, 0.01))

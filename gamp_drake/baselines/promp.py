@@ -114,6 +114,53 @@ class ProMP:
         return LinearGaussianController(K, k, S, name="promp")
 
 
+class ContextualProMP:
+    """A joint Gaussian over [w, c]: a ProMP's weights and the demonstrations' context (e.g. the
+    6-DoF pose of an object), fitted on demos that carry a context. Conditioning on a new context
+    gives a ProMP (Gaussian conditioning, a linear regression of the weights on the context):
+        μ_w|c = μ_w + Σ_wc Σ_cc⁻¹ (c − μ_c),   Σ_w|c = Σ_ww − Σ_wc Σ_cc⁻¹ Σ_cw.
+    """
+
+    def __init__(self, basis: NormalizedGaussianBasis, dim: int, duration: float, mean, cov):
+        self.basis, self.dim, self.duration = basis, int(dim), float(duration)
+        self.mean, self.cov = np.asarray(mean, float), np.asarray(cov, float)
+        self.n_weights = self.dim * basis.n_basis
+        if self.mean.ndim != 1 or self.mean.shape[0] <= self.n_weights or self.cov.shape != (self.mean.shape[0],) * 2:
+            raise ValueError(f"mean/cov: expected ({self.n_weights} + context,) and a square covariance, got "
+                             f"{self.mean.shape} and {self.cov.shape}")
+
+    @property
+    def context_dim(self) -> int:
+        return self.mean.shape[0] - self.n_weights
+
+    @classmethod
+    def fit(cls, demos, n_basis: int = 30, reg: float = 1e-6, context_reg: float = 1e-6,
+            basis=None) -> "ContextualProMP":
+        """Ridge weights per demonstration (as ProMP.fit) stacked with each demo's context; their
+        sample mean and covariance, + reg·I on the weights and context_reg·I on the context."""
+        if demos.context is None:
+            raise ValueError("demos.context: a contextual ProMP needs demonstrations with a context")
+        basis = basis or NormalizedGaussianBasis(n_basis)
+        phase = phase_of_steps(demos.n_steps)
+        weights = np.stack([basis.fit(phase, y, reg=1e-10).T.ravel() for y in demos.positions])
+        joint = np.concatenate([weights, demos.context], 1)
+        cov = np.cov(joint, rowvar=False, bias=True)
+        cov += np.diag(np.r_[np.full(weights.shape[1], reg), np.full(demos.context.shape[1], context_reg)])
+        return cls(basis, demos.state_dim // 2, demos.time_span, joint.mean(0), cov)
+
+    def condition(self, context) -> ProMP:
+        """The ProMP of the weights given the context (c,)."""
+        c = np.asarray(context, float)
+        if c.shape != (self.context_dim,):
+            raise ValueError(f"context: expected shape ({self.context_dim},), got {c.shape}")
+        n = self.n_weights
+        S_ww, S_wc, S_cc = self.cov[:n, :n], self.cov[:n, n:], self.cov[n:, n:]
+        gain = scipy.linalg.solve(S_cc, S_wc.T, assume_a="pos").T  # Σ_wc Σ_cc⁻¹
+        mean = self.mean[:n] + gain @ (c - self.mean[n:])
+        cov = S_ww - gain @ S_wc.T
+        return ProMP(self.basis, self.dim, self.duration, mean, 0.5 * (cov + cov.T))
+
+
 def _block(phi, dim: int) -> np.ndarray:
     """(T, n_basis) → (T, dim, dim·n_basis) with φ on the dimension-major block diagonal."""
     T, nb = phi.shape

@@ -40,7 +40,11 @@ class HighDimConfig:
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (150, 150)
-    covariance: str = "cholesky"   # expm of 32 × 32 batches is 70 % of an iteration at d = 32
+    # "auto": Σ = expm(A) up to d = 16, the log-Cholesky factor above, where torch's matrix_exp
+    # of 32 × 32 batches took 70 % of an iteration (113 instead of ~660 iterations in 50 s).
+    # Measured: with the log-Cholesky factor at d = 2 one letter (I) ended with a final-state
+    # std of 0.25 and a diverged rollout, against 0.10 and none with expm.
+    covariance: str = "auto"
     init_log_std: float = -1.0
     n_rollouts: int = 10
     horizon_factor: int = 2
@@ -57,6 +61,8 @@ class HighDimConfig:
             raise ValueError(f"dims: expected even dimensions ≥ 2 (concatenated 2-D letters), got {self.dims}")
         if list(self.eval_times_s) != sorted(self.eval_times_s) or not self.eval_times_s or self.eval_times_s[0] <= 0:
             raise ValueError(f"eval_times_s: expected increasing positive times, got {self.eval_times_s}")
+        if self.covariance not in ("auto", "expm", "cholesky"):
+            raise ValueError(f"covariance: expected 'auto', 'expm' or 'cholesky', got {self.covariance!r}")
         if self.n_concatenations < 1 or self.n_rollouts < 2:
             raise ValueError("n_concatenations ≥ 1 and n_rollouts ≥ 2 expected")
 
@@ -117,7 +123,8 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
             dynamics = DoubleIntegrator(dim, demos.dt)
             seed = config.seed + 1000 * dim + c
             torch.manual_seed(seed)
-            policy = MLPGaussianPolicy(2 * dim, dim, hidden=config.hidden, covariance=config.covariance,
+            covariance = config.covariance if config.covariance != "auto" else ("expm" if dim <= 16 else "cholesky")
+            policy = MLPGaussianPolicy(2 * dim, dim, hidden=config.hidden, covariance=covariance,
                                        init_log_std=config.init_log_std).normalize_to_demonstrations(demos)
             fit_behaviour_cloning(policy, demos, iterations=10 ** 9, learning_rate=config.imitation_learning_rate,
                                   seconds=config.imitation_seconds, batch_size=config.imitation_batch, seed=seed)
