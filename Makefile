@@ -22,6 +22,9 @@ test: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_generator.py
+	$(BIN)/python benchmarks/bench_gmm.py
+	$(BIN)/python benchmarks/bench_drake.py
+	$(BIN)/python benchmarks/bench_algorithm2.py --full
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
