@@ -38,10 +38,11 @@ class Algorithm2Config:
     n_model_samples: int = 10        # per member, for the model-vs-real figures
     policy: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
         n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
-    # The dynamics update: measured on G (free), lr 0.05 reached model-vs-real BD ratios of
-    # 0.84 and 0.59 in two iterations, lr 0.01 0.89 and 0.64.
+    # The dynamics update: measured on G (free), two iterations each, model-vs-real BD ratios
+    # 0.89, 0.64 (lr 0.01), 0.84, 0.59 (0.05), 0.64, 0.44 (0.15); without q_data shrinkage
+    # (lr 0.15) 0.93, 1.08.
     dynamics: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
-        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.05))
+        n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.15))
     seed: int = 0
 
     def __post_init__(self):
