@@ -76,21 +76,25 @@ def test_dynamics_update_fits_the_ensemble_to_executions():
         return abs(s[..., -1, 0].mean() - executions.state[:, -1, 0].mean())
 
     gap0 = final_x_gap()
-    trainer.train(iterations=60, progress=False)
+    trainer.train(iterations=150, progress=False)
     gap1 = final_x_gap()
-    assert gap1 < 0.5 * gap0, (gap0, gap1)
+    assert gap1 < 0.3 * gap0, (gap0, gap1)
     for p, q in zip(policy.parameters(), before):
         assert torch.equal(p.detach(), q)  # the policy stayed frozen
 
 
-def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients():
+@pytest.mark.parametrize("inputs", ["state", "state_command"])
+def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients(inputs):
     """The numba rollout and adjoint equal the per-step torch graph: trajectories and the
-    gradients of a loss with respect to the policy and to every ensemble parameter."""
+    gradients of a loss with respect to the policy and to every ensemble parameter, for a
+    perturbation of the state and of the state and the command."""
     demos = demos_3d()
     torch.manual_seed(0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
     ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
-                                     force_noise_std=0.7, seed=2)
+                                     force_noise_std=0.7, inputs=inputs, reference_commands=demos.control,
+                                     seed=2)
+    assert ens.weights[0].shape[1] == (9 if inputs == "state_command" else 6)
     init = GaussianInitialState.fit(demos)
     params = [DynamicsParameters(init_position_noise_std=0.01)] * 3
     fast = EnsembleTrajectoryGenerator(policy, ens, init, 30)

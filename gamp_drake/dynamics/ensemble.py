@@ -24,7 +24,8 @@ class PerturbedPointMassEnsemble(nn.Module):
 
     def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
                  hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
-                 force_noise_std: float = 1.0, surface=None, seed: int = 0):
+                 force_noise_std: float = 1.0, surface=None, inputs: str = "state",
+                 reference_commands=None, seed: int = 0):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
@@ -39,13 +40,20 @@ class PerturbedPointMassEnsemble(nn.Module):
                 raise ValueError(f"surface: expected (height, stiffness > 0, damping ≥ 0) in 3-D, got {surface}")
             surface = tuple(float(v) for v in surface)
         self.surface = surface
+        # inputs="state": g_j(ξ), the issue's model; "state_command": g_j(ξ, u), which can also
+        # express a mismatched, anisotropic response to the command (a real arm's task-space
+        # inertia is not 3 kg along every axis).
+        if inputs not in ("state", "state_command"):
+            raise ValueError(f"inputs: expected 'state' or 'state_command', got {inputs!r}")
+        self.inputs = inputs
         self.hidden = tuple(hidden)
         eye = np.eye(dim)
         self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])
         self.B = np.vstack([dt ** 2 / (2 * mass) * eye, dt / mass * eye])
         self._A_t, self._B_t = torch.as_tensor(self.A.T), torch.as_tensor(self.B.T)
         g = torch.Generator().manual_seed(seed)
-        widths = (2 * dim,) + self.hidden + (dim,)
+        n_in = 2 * dim + (dim if inputs == "state_command" else 0)
+        widths = (n_in,) + self.hidden + (dim,)
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for a, b in zip(widths[:-1], widths[1:]):
@@ -55,10 +63,11 @@ class PerturbedPointMassEnsemble(nn.Module):
         # The aleatoric part: i.i.d. Gaussian force noise per member, learned with the rest.
         self.log_force_noise_std = nn.Parameter(torch.full((n_members,), float(np.log(max(force_noise_std, 1e-6))),
                                                            dtype=torch.float64))
-        self.register_buffer("state_mean", torch.zeros(2 * dim, dtype=torch.float64))
-        self.register_buffer("state_scale", torch.ones(2 * dim, dtype=torch.float64))
+        # Standardization of the MLP's input [ξ] or [ξ, u].
+        self.register_buffer("input_mean", torch.zeros(n_in, dtype=torch.float64))
+        self.register_buffer("input_scale", torch.ones(n_in, dtype=torch.float64))
         if reference_states is not None:
-            self.calibrate(reference_states, perturbation_std)
+            self.calibrate(reference_states, perturbation_std, reference_commands)
 
     @property
     def state_dim(self) -> int:
@@ -68,14 +77,23 @@ class PerturbedPointMassEnsemble(nn.Module):
     def control_dim(self) -> int:
         return self.dim
 
-    def calibrate(self, reference_states, perturbation_std: float) -> "PerturbedPointMassEnsemble":
-        """Standardize inputs by reference_states (..., 2·dim) and rescale each member's output
-        layer to `perturbation_std` N of perturbation over them (0: no perturbation)."""
+    def calibrate(self, reference_states, perturbation_std: float,
+                  reference_commands=None) -> "PerturbedPointMassEnsemble":
+        """Standardize inputs by reference_states (..., 2·dim) (and reference_commands (..., dim)
+        with inputs="state_command") and rescale each member's output layer to
+        `perturbation_std` N of perturbation over them (0: no perturbation)."""
         x = torch.as_tensor(np.asarray(reference_states, float)).reshape(-1, 2 * self.dim)
+        u = None
+        if self.inputs == "state_command":
+            if reference_commands is None:
+                raise ValueError("reference_commands: inputs='state_command' standardizes the commands too")
+            u = torch.as_tensor(np.asarray(reference_commands, float)).reshape(-1, self.dim)
         with torch.no_grad():
-            self.state_mean.copy_(x.mean(0))
-            self.state_scale.copy_(x.std(0).clamp_min(1e-6))
-            g = self.perturbation(x.expand(self.n_members, -1, -1))
+            z = x if u is None else torch.cat([x, u], -1)
+            self.input_mean.copy_(z.mean(0))
+            self.input_scale.copy_(z.std(0).clamp_min(1e-6))
+            g = self.perturbation(x.expand(self.n_members, -1, -1),
+                                  None if u is None else u.expand(self.n_members, -1, -1))
             std = g.std(dim=(1, 2)).clamp_min(1e-12).reshape(-1, 1, 1)
             self.weights[-1].mul_(perturbation_std / std)
             self.biases[-1].mul_(perturbation_std / std)
@@ -85,9 +103,15 @@ class PerturbedPointMassEnsemble(nn.Module):
     def force_noise_std(self) -> torch.Tensor:
         return torch.exp(self.log_force_noise_std)
 
-    def perturbation(self, state):
-        """g_j(ξ) (L, N, dim) for states (L, N, 2·dim) (member j on row j)."""
-        h = (torch.as_tensor(state, dtype=torch.float64) - self.state_mean) / self.state_scale
+    def perturbation(self, state, command=None):
+        """g_j(ξ) or g_j(ξ, u) (L, N, dim) for states (L, N, 2·dim) and commands (L, N, dim)
+        (member j on row j)."""
+        z = torch.as_tensor(state, dtype=torch.float64)
+        if self.inputs == "state_command":
+            if command is None:
+                raise ValueError("command: this ensemble's perturbation depends on the command")
+            z = torch.cat([z, torch.as_tensor(command, dtype=torch.float64)], -1)
+        h = (z - self.input_mean) / self.input_scale
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = torch.baddbmm(b, h, w)
             if i < len(self.weights) - 1:
@@ -100,24 +124,26 @@ class PerturbedPointMassEnsemble(nn.Module):
         fz = torch.relu(k * (h - state[..., 2]) - d * state[..., 5]) * (state[..., 2] < h)
         return torch.stack([torch.zeros_like(fz), torch.zeros_like(fz), fz], -1)
 
-    def step(self, state, force):
-        """ξ_{t+1} (L, N, 2·dim) from ξ_t (L, N, 2·dim) and the applied force (L, N, dim)."""
-        total = force + self.perturbation(state)
+    def step(self, state, force, command=None):
+        """ξ_{t+1} (L, N, 2·dim) from ξ_t (L, N, 2·dim) and the applied force (L, N, dim);
+        command (default: the force) is what a command-dependent perturbation reads."""
+        total = force + self.perturbation(state, force if command is None else command)
         if self.surface is not None:
             total = total + self.surface_force(state)
         return state @ self._A_t + total @ self._B_t
 
     def member(self, j: int) -> "PerturbedPointMassEnsemble":
         """A one-member ensemble holding copies of member j's parameters."""
-        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface)
+        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface,
+                                            inputs=self.inputs)
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
                 dst.copy_(src[j:j + 1])
             single.log_force_noise_std.copy_(self.log_force_noise_std[j:j + 1])
-            single.state_mean.copy_(self.state_mean)
-            single.state_scale.copy_(self.state_scale)
+            single.input_mean.copy_(self.input_mean)
+            single.input_scale.copy_(self.input_scale)
         return single
 
     def to_dict(self) -> dict:
         return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
-                "hidden": list(self.hidden), "surface": self.surface}
+                "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs}

@@ -19,7 +19,8 @@ from .rollout import _np
 def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta,
                       surface, Z, H1, H2):
     """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t; ξ_{t+1} = A ξ_t + B (u_t + g_j(ξ_t) + σ_j η_t),
-    g_j(ξ) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ξ̂ + b1) + b2) + b3, ξ̂ = (ξ − mean) / scale.
+    g_j(z) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ẑ + b1) + b2) + b3, ẑ = (z − mean) / scale, z = ξ_t or
+    [ξ_t, u_t] (W1's input width says which).
     surface = (h, k, d, on): with on > 0, the contact force max(0, k (h − z) − d ż) for z < h is
     added along the third axis (a table under a 3-D point mass).
     Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations for the adjoint."""
@@ -27,8 +28,8 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
     n = A.shape[0]
     L = W1.shape[0]
     M = N // L
-    h1, h2 = W1.shape[2], W2.shape[2]
-    xh = np.empty((n, M))
+    n_in, h1, h2 = W1.shape[1], W1.shape[2], W2.shape[2]  # n_in = n ([ξ]) or n + d_u ([ξ, u])
+    xh = np.empty((n_in, M))
     applied = np.empty((du, N))
     Z[0, :n] = xi0
     for t in range(T):
@@ -48,13 +49,13 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
             break
         for m in range(L):
             lo = m * M
-            for c in range(n):
+            for c in range(n_in):  # Z's rows are [ξ_t; u_t]: the MLP's input is its first n_in
                 for i in range(M):
                     xh[c, i] = (Z[t, c, lo + i] - mean[c]) / scale[c]
             for h in range(h1):
                 for i in range(M):
                     H1[t, h, lo + i] = b1[m, 0, h]
-                for c in range(n):
+                for c in range(n_in):
                     w = W1[m, c, h]
                     for i in range(M):
                         H1[t, h, lo + i] += w * xh[c, i]
@@ -100,22 +101,24 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
 @numba.njit(cache=True, fastmath=True)
 def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, surface, gZ,
                        gK, gk, gS, gW1, gb1, gW2, gb2, gW3, gb3, gsigma):
-    """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = Bᵀ λ_{t+1} = dL/d(applied force):
-    μ_t = gU_t + φ_t,  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t + J_g(ξ_t)ᵀ φ_t,
+    """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = Bᵀ λ_{t+1} = dL/d(applied force)
+    and (d_ξ, d_u) = J_gᵀ φ_t, g's input gradient:
+    μ_t = gU_t + φ_t + d_u,  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t + d_ξ (+ the contact's terms),
     and the policy's, the MLPs' and σ's gradients accumulated over samples (gradients arrays
     must come zeroed)."""
     T, du, n = K.shape
     N = Z.shape[2]
     L = W1.shape[0]
     M = N // L
-    h1, h2 = W1.shape[2], W2.shape[2]
+    n_in, h1, h2 = W1.shape[1], W1.shape[2], W2.shape[2]
     lam = np.zeros((n, N))
     lam_next = np.zeros((n, N))
     phi = np.zeros((du, N))
     mu = np.empty((du, N))
+    dz = np.zeros((n_in, N))  # J_gᵀ φ over g's input [ξ] or [ξ, u]
     d2 = np.empty((h2, M))
     d1 = np.empty((h1, M))
-    xh = np.empty((n, M))
+    xh = np.empty((n_in, M))
     for t in range(T - 1, -1, -1):
         last = t + 1 == T
         for a in range(du):
@@ -127,42 +130,9 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
                     if c != 0.0:
                         for i in range(N):
                             phi[a, i] += c * lam_next[j, i]
+        for c in range(n_in):
             for i in range(N):
-                mu[a, i] = gZ[t, n + a, i] + phi[a, i]
-            acc = 0.0
-            for i in range(N):
-                acc += mu[a, i]
-            gk[t, a] = acc
-            for j in range(n):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * Z[t, j, i]
-                gK[t, a, j] = -acc
-            for j in range(du):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * eps[t, j, i]
-                gS[t, a, j] = acc
-        for j in range(n):
-            for i in range(N):
-                lam[j, i] = gZ[t, j, i]
-            if not last:
-                for c in range(n):
-                    w = A[c, j]
-                    if w != 0.0:
-                        for i in range(N):
-                            lam[j, i] += w * lam_next[c, i]
-            for a in range(du):
-                c = K[t, a, j]
-                for i in range(N):
-                    lam[j, i] -= c * mu[a, i]
-        if not last and surface[3] > 0:  # the active contact's ∂f/∂z = −k, ∂f/∂ż = −d
-            for i in range(N):
-                z, zdot = Z[t, 2, i], Z[t, 5, i]
-                f = surface[1] * (surface[0] - z) - surface[2] * zdot
-                if z < surface[0] and f > 0:
-                    lam[2, i] -= surface[1] * phi[2, i]
-                    lam[5, i] -= surface[2] * phi[2, i]
+                dz[c, i] = 0.0
         if not last:
             for m in range(L):
                 lo = m * M
@@ -212,16 +182,56 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
                         d1[g, i] *= 1.0 - v * v
                         acc += d1[g, i]
                     gb1[m, 0, g] += acc
-                for c in range(n):
+                for c in range(n_in):
                     for i in range(M):
                         xh[c, i] = (Z[t, c, lo + i] - mean[c]) / scale[c]
                     for g in range(h1):
                         acc = 0.0
-                        w = W1[m, c, g]
+                        w = W1[m, c, g] / scale[c]
                         for i in range(M):
                             acc += xh[c, i] * d1[g, i]
-                            lam[c, lo + i] += w * d1[g, i] / scale[c]
+                            dz[c, lo + i] += w * d1[g, i]
                         gW1[m, c, g] += acc
+        for a in range(du):
+            for i in range(N):
+                mu[a, i] = gZ[t, n + a, i] + phi[a, i]
+            if n_in > n:
+                for i in range(N):
+                    mu[a, i] += dz[n + a, i]
+            acc = 0.0
+            for i in range(N):
+                acc += mu[a, i]
+            gk[t, a] = acc
+            for j in range(n):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * Z[t, j, i]
+                gK[t, a, j] = -acc
+            for j in range(du):
+                acc = 0.0
+                for i in range(N):
+                    acc += mu[a, i] * eps[t, j, i]
+                gS[t, a, j] = acc
+        for j in range(n):
+            for i in range(N):
+                lam[j, i] = gZ[t, j, i] + dz[j, i]
+            if not last:
+                for c in range(n):
+                    w = A[c, j]
+                    if w != 0.0:
+                        for i in range(N):
+                            lam[j, i] += w * lam_next[c, i]
+            for a in range(du):
+                c = K[t, a, j]
+                for i in range(N):
+                    lam[j, i] -= c * mu[a, i]
+        if not last and surface[3] > 0:  # the active contact's ∂f/∂z = −k, ∂f/∂ż = −d
+            for i in range(N):
+                z, zdot = Z[t, 2, i], Z[t, 5, i]
+                f = surface[1] * (surface[0] - z) - surface[2] * zdot
+                if z < surface[0] and f > 0:
+                    lam[2, i] -= surface[1] * phi[2, i]
+                    lam[5, i] -= surface[2] * phi[2, i]
         lam, lam_next = lam_next, lam
 
 
@@ -259,7 +269,8 @@ class EnsembleRollout(torch.autograd.Function):
 
 def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
     """Trajectories (T, n + d_u, L·M) of u_t = −K_t ξ_t + k_t + S_t ε_t through the members of a
-    PerturbedPointMassEnsemble with two hidden layers; xi0 (n, L·M), eps/eta (T, d_u, L·M)."""
+    PerturbedPointMassEnsemble with two hidden layers (perturbation of the state, or of the
+    state and the command); xi0 (n, L·M), eps/eta (T, d_u, L·M)."""
     if len(ensemble.weights) != 3:
         raise ValueError("ensemble: the compiled rollout supports two hidden layers")
     surface = np.zeros(4) if ensemble.surface is None else np.array([*ensemble.surface, 1.0])
@@ -268,4 +279,4 @@ def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
     return EnsembleRollout.apply(K, k, S, W1, b1, W2, b2, W3, b3, ensemble.force_noise_std,
                                  torch.as_tensor(xi0, dtype=torch.float64), eps, eta,
                                  torch.as_tensor(ensemble.A), torch.as_tensor(ensemble.B),
-                                 ensemble.state_mean, ensemble.state_scale, surface)
+                                 ensemble.input_mean, ensemble.input_scale, surface)

@@ -47,6 +47,7 @@ class PandaDrawConfig:
     dynamics_seconds: float = 10.0
     policy_iterations: int | None = None
     dynamics_iterations: int | None = None
+    model_inputs: str = "state"     # the perturbation's inputs: "state" or "state_command"
     single_model_inits: int = 3
     single_model_iterations: int = 1
     scale: float = 0.5
@@ -61,7 +62,7 @@ class PandaDrawConfig:
             raise ValueError("iterations ≥ 1 and ensemble ≥ 1 expected")
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
-        return Algorithm2Config(n_members=n_members, surface=surface, n_executions=self.n_executions,
+        return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs, n_executions=self.n_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
                                 policy_iterations=self.policy_iterations,
                                 dynamics_iterations=self.dynamics_iterations, seed=seed)

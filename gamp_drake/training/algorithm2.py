@@ -33,6 +33,7 @@ class Algorithm2Config:
     perturbation_std: float = 5.0    # initial perturbation forces (N, std over the demos)
     force_noise_std: float = 1.0     # initial learned force noise (N)
     surface: tuple | None = None     # (height, stiffness, damping): a known table in the model
+    perturbation_inputs: str = "state"  # "state" (the model) or "state_command"
     n_basis: int = 30
     kp_init: float = 300.0           # N/m on the 3 kg model (ω ≈ 10 rad/s)
     n_model_samples: int = 10        # per member, for the model-vs-real figures
@@ -75,7 +76,9 @@ class Algorithm2:
         self.rng = np.random.default_rng(cfg.seed)
         self.ensemble = PerturbedPointMassEnsemble(cfg.n_members, demos.state_dim // 2, demos.dt, cfg.mass,
                                                    cfg.hidden, cfg.perturbation_std, demos.state,
-                                                   cfg.force_noise_std, surface=cfg.surface, seed=cfg.seed)
+                                                   cfg.force_noise_std, surface=cfg.surface,
+                                                   inputs=cfg.perturbation_inputs,
+                                                   reference_commands=demos.control, seed=cfg.seed)
         self.policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
         self.initial_state = GaussianInitialState.fit(demos)
         self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)

@@ -109,7 +109,7 @@ class EnsembleTrajectoryGenerator:
             rows.append(torch.cat([xi, u], -1))
             if t + 1 < self.n_steps:
                 eta = noise.force[t].T.reshape(L, M, du).double()
-                xi = self.dynamics.step(xi, u + sigma * eta)
+                xi = self.dynamics.step(xi, u + sigma * eta, command=u)
         # (T, L, M, n + d_u) → (T, n + d_u, L·M), dynamics-major as in the linear rollout.
         return torch.stack(rows).permute(0, 3, 1, 2).reshape(self.n_steps, -1, L * M)
 
