@@ -15,7 +15,7 @@ import torch
 
 from gamp_drake.baselines import ProMP
 from gamp_drake.data import load_lasa
-from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, GaussianInitialState
+from gamp_drake.dynamics import DoubleIntegrator, GaussianInitialState
 from gamp_drake.experiments.letters import PAPER_ENVIRONMENTS, LettersConfig, build_gamp
 from gamp_drake.metrics import distribution_metrics
 from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram

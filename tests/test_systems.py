@@ -127,7 +127,6 @@ def test_product_of_policies_in_drake_equals_the_torch_rollout():
     from gamp_drake.policies import ProductOfPolicies
     from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
     from gamp_drake.taskspaces import FixedFrameMap, ObjectFrameMap, planar_pose_context
-    from gamp_drake.training import rollout_time_independent
     torch.manual_seed(3)
     R = np.array([[0.0, -1.0], [1.0, 0.0]])
     policy = ProductOfPolicies.with_mlp_experts([FixedFrameMap(R, np.array([0.1, 0.2])), ObjectFrameMap(2)], 2,
