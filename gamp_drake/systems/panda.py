@@ -20,6 +20,7 @@ Q_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.897
 Q_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 VELOCITY_LIMIT = np.array([2.175] * 4 + [2.61] * 3)
 TORQUE_LIMIT = np.array([87.0] * 4 + [12.0] * 3)
+ACCELERATION_LIMIT = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])  # rad/s², datasheet
 #: A comfortable configuration with the pen pointing down.
 Q_REFERENCE = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, np.pi / 4])
 
