@@ -18,7 +18,7 @@ A user would record them by kinesthetic teaching; here a scripted expert stands 
   duration scaled by exp(N(0, 0.15²)), renormalized to end on the last sample, (T − 1)·dt =
   4.48 s), joint trajectory through the way-points by a
   cubic spline with zero velocity at both ends, plus a smooth joint-space deviation (three
-  sinusoids per joint, amplitudes ≤ 0.01 rad, vanishing at both ends).
+  sinusoids per joint, each of amplitude ≤ 0.01 rad, vanishing at both ends).
 - Sampled at dt = 0.02 s (T = 225): state [q, q̇] (14), control q̈ (7), analytic derivatives;
   metadata holds the box poses and each demo's way-point times (a segmentation for free).
 Deterministic given the seed.
