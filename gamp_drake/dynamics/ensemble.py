@@ -7,6 +7,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .double_integrator import DoubleIntegrator
+
 
 class PerturbedPointMassEnsemble(nn.Module):
     """L models of a point mass m in `dim` dimensions, ξ = [p, ṗ], command f (force):
@@ -47,9 +49,8 @@ class PerturbedPointMassEnsemble(nn.Module):
             raise ValueError(f"inputs: expected 'state' or 'state_command', got {inputs!r}")
         self.inputs = inputs
         self.hidden = tuple(hidden)
-        eye = np.eye(dim)
-        self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])
-        self.B = np.vstack([dt ** 2 / (2 * mass) * eye, dt / mass * eye])
+        nominal = DoubleIntegrator(dim, dt, mass)  # the point mass: its exact ZOH A, B
+        self.A, self.B = nominal.A, nominal.B
         self._A_t, self._B_t = torch.as_tensor(self.A.T), torch.as_tensor(self.B.T)
         g = torch.Generator().manual_seed(seed)
         n_in = 2 * dim + (dim if inputs == "state_command" else 0)

@@ -12,7 +12,7 @@ import numba
 import numpy as np
 import torch
 
-from .rollout import _np
+from .rollout import _linear_step, _np, _policy_command
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -33,18 +33,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
     applied = np.empty((du, N))
     Z[0, :n] = xi0
     for t in range(T):
-        for a in range(du):
-            for i in range(N):
-                Z[t, n + a, i] = k[t, a]
-            for j in range(n):
-                c = K[t, a, j]
-                for i in range(N):
-                    Z[t, n + a, i] -= c * Z[t, j, i]
-            for j in range(du):
-                c = S[t, a, j]
-                if c != 0.0:
-                    for i in range(N):
-                        Z[t, n + a, i] += c * eps[t, j, i]
+        _policy_command(K, k, S, eps, Z, t, n)
         if t + 1 == T:
             break
         for m in range(L):
@@ -83,19 +72,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                 f = surface[1] * (surface[0] - z) - surface[2] * zdot
                 if z < surface[0] and f > 0:
                     applied[2, i] += f
-        for j in range(n):
-            for i in range(N):
-                Z[t + 1, j, i] = 0.0
-            for c in range(n):
-                w = A[j, c]
-                if w != 0.0:
-                    for i in range(N):
-                        Z[t + 1, j, i] += w * Z[t, c, i]
-            for a in range(du):
-                w = B[j, a]
-                if w != 0.0:
-                    for i in range(N):
-                        Z[t + 1, j, i] += w * applied[a, i]
+        _linear_step(A, B, Z, applied, t)
 
 
 @numba.njit(cache=True, fastmath=True)

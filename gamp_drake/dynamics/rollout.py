@@ -23,45 +23,60 @@ import torch
 # independent samples, so they vectorize instead of waiting on one accumulator.
 
 @numba.njit(cache=True)
+def _policy_command(K, k, S, eps, Z, t, n):
+    """Z[t, n:] = k_t − K_t Z[t, :n] + S_t ε_t: the linear-Gaussian command at step t, written
+    into Z (indexed in place: slices would lose the contiguous layout that lets the sample loops
+    vectorize). Shared by the linear and the ensemble rollouts."""
+    du, N = eps.shape[1], eps.shape[2]
+    for a in range(du):
+        for i in range(N):
+            Z[t, n + a, i] = k[t, a]
+        for j in range(n):
+            c = K[t, a, j]
+            for i in range(N):
+                Z[t, n + a, i] -= c * Z[t, j, i]
+        for j in range(du):
+            c = S[t, a, j]
+            if c != 0.0:
+                for i in range(N):
+                    Z[t, n + a, i] += c * eps[t, j, i]
+
+
+@numba.njit(cache=True)
+def _linear_step(A, B, Z, applied, t):
+    """Z[t + 1, :n] = A Z[t, :n] + B applied (the ZOH step of the point mass)."""
+    n, du = B.shape
+    N = applied.shape[1]
+    for j in range(n):
+        for i in range(N):
+            Z[t + 1, j, i] = 0.0
+        for m in range(n):
+            c = A[j, m]
+            if c != 0.0:
+                for i in range(N):
+                    Z[t + 1, j, i] += c * Z[t, m, i]
+        for a in range(du):
+            c = B[j, a]
+            if c != 0.0:
+                for i in range(N):
+                    Z[t + 1, j, i] += c * applied[a, i]
+
+
+@numba.njit(cache=True)
 def _rollout_forward(K, k, S, A, B, xi0, eps, eta, sigma_f, Z):
     """X[0] = ξ0; U[t] = k_t − K_t X[t] + S_t ε_t; X[t+1] = A X[t] + B (U[t] + σ_f η_t).
     Z (T, n + d_u, N) holds [X; U]; eps/eta (T, d_u, N), sigma_f (N,)."""
     T, du, N = eps.shape
     n = A.shape[0]
-    # X = Z[:, :n] and U = Z[:, n:], indexed in Z itself: slices would lose the contiguous
-    # layout that lets the sample loops vectorize.
     applied = np.empty((du, N))
     Z[0, :n] = xi0
     for t in range(T):
-        for a in range(du):
-            for i in range(N):
-                Z[t, n + a, i] = k[t, a]
-            for j in range(n):
-                c = K[t, a, j]
-                for i in range(N):
-                    Z[t, n + a, i] -= c * Z[t, j, i]
-            for j in range(du):
-                c = S[t, a, j]
-                if c != 0.0:
-                    for i in range(N):
-                        Z[t, n + a, i] += c * eps[t, j, i]
+        _policy_command(K, k, S, eps, Z, t, n)
         if t + 1 < T:
             for a in range(du):
                 for i in range(N):
                     applied[a, i] = Z[t, n + a, i] + sigma_f[i] * eta[t, a, i]
-            for j in range(n):
-                for i in range(N):
-                    Z[t + 1, j, i] = 0.0
-                for m in range(n):
-                    c = A[j, m]
-                    if c != 0.0:
-                        for i in range(N):
-                            Z[t + 1, j, i] += c * Z[t, m, i]
-                for a in range(du):
-                    c = B[j, a]
-                    if c != 0.0:
-                        for i in range(N):
-                            Z[t + 1, j, i] += c * applied[a, i]
+            _linear_step(A, B, Z, applied, t)
 
 
 @numba.njit(cache=True, fastmath=True)
