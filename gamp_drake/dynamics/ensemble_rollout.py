@@ -12,7 +12,7 @@ import numba
 import numpy as np
 import torch
 
-from .rollout import _linear_step, _np, _policy_command
+from .rollout import _linear_step, _np, _policy_command, _policy_gradients, _state_adjoint
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -175,33 +175,11 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
             if n_in > n:
                 for i in range(N):
                     mu[a, i] += dz[n + a, i]
-            acc = 0.0
-            for i in range(N):
-                acc += mu[a, i]
-            gk[t, a] = acc
-            for j in range(n):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * Z[t, j, i]
-                gK[t, a, j] = -acc
-            for j in range(du):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * eps[t, j, i]
-                gS[t, a, j] = acc
+        _policy_gradients(mu, Z, eps, t, gK, gk, gS)
+        _state_adjoint(A, K, gZ, mu, lam_next, lam, t, last)
         for j in range(n):
             for i in range(N):
-                lam[j, i] = gZ[t, j, i] + dz[j, i]
-            if not last:
-                for c in range(n):
-                    w = A[c, j]
-                    if w != 0.0:
-                        for i in range(N):
-                            lam[j, i] += w * lam_next[c, i]
-            for a in range(du):
-                c = K[t, a, j]
-                for i in range(N):
-                    lam[j, i] -= c * mu[a, i]
+                lam[j, i] += dz[j, i]
         if not last and surface[3] > 0:  # the active contact's ∂f/∂z = −k, ∂f/∂ż = −d
             for i in range(N):
                 z, zdot = Z[t, 2, i], Z[t, 5, i]

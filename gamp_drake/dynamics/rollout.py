@@ -80,6 +80,48 @@ def _rollout_forward(K, k, S, A, B, xi0, eps, eta, sigma_f, Z):
 
 
 @numba.njit(cache=True, fastmath=True)
+def _policy_gradients(mu, Z, eps, t, gK, gk, gS):
+    """dk_t = Σ μ_t, dK_t = −Σ μ_t ξ_tᵀ, dS_t = Σ μ_t ε_tᵀ (sums over samples), μ_t = dL/du_t."""
+    du, N = mu.shape
+    n = gK.shape[2]
+    for a in range(du):
+        acc = 0.0
+        for i in range(N):
+            acc += mu[a, i]
+        gk[t, a] = acc
+        for j in range(n):
+            acc = 0.0
+            for i in range(N):
+                acc += mu[a, i] * Z[t, j, i]
+            gK[t, a, j] = -acc
+        for j in range(du):
+            acc = 0.0
+            for i in range(N):
+                acc += mu[a, i] * eps[t, j, i]
+            gS[t, a, j] = acc
+
+
+@numba.njit(cache=True, fastmath=True)
+def _state_adjoint(A, K, gZ, mu, lam_next, lam, t, last):
+    """λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t (the λ_{t+1} term absent at the last step)."""
+    n, N = lam.shape
+    du = mu.shape[0]
+    for j in range(n):
+        for i in range(N):
+            lam[j, i] = gZ[t, j, i]
+        if not last:
+            for m in range(n):
+                c = A[m, j]
+                if c != 0.0:
+                    for i in range(N):
+                        lam[j, i] += c * lam_next[m, i]
+        for a in range(du):
+            c = K[t, a, j]
+            for i in range(N):
+                lam[j, i] -= c * mu[a, i]
+
+
+@numba.njit(cache=True, fastmath=True)
 def _rollout_backward(K, A, B, Z, eps, gZ, gK, gk, gS, gxi0):
     """Adjoint of _rollout_forward. With λ_t = dL/dξ_t and μ_t = dL/du_t (totals):
     μ_t = gU_t + Bᵀ λ_{t+1},  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t,
@@ -100,33 +142,8 @@ def _rollout_backward(K, A, B, Z, eps, gZ, gK, gk, gS, gxi0):
                     if c != 0.0:
                         for i in range(N):
                             mu[a, i] += c * lam_next[j, i]
-            acc = 0.0
-            for i in range(N):
-                acc += mu[a, i]
-            gk[t, a] = acc
-            for j in range(n):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * Z[t, j, i]
-                gK[t, a, j] = -acc
-            for j in range(du):
-                acc = 0.0
-                for i in range(N):
-                    acc += mu[a, i] * eps[t, j, i]
-                gS[t, a, j] = acc
-        for j in range(n):
-            for i in range(N):
-                lam[j, i] = gZ[t, j, i]
-            if t + 1 < T:
-                for m in range(n):
-                    c = A[m, j]
-                    if c != 0.0:
-                        for i in range(N):
-                            lam[j, i] += c * lam_next[m, i]
-            for a in range(du):
-                c = K[t, a, j]
-                for i in range(N):
-                    lam[j, i] -= c * mu[a, i]
+        _policy_gradients(mu, Z, eps, t, gK, gk, gS)
+        _state_adjoint(A, K, gZ, mu, lam_next, lam, t, t + 1 == T)
         lam, lam_next = lam_next, lam
     gxi0[:] = lam_next
 
