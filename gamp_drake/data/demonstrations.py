@@ -42,6 +42,13 @@ class Demonstrations:
         validate(self)
 
     # Shapes -------------------------------------------------------------------------------
+    def step_context(self):
+        """The context repeated over the steps (n_demos, n_steps, c) as a read-only view, or
+        None: what a time-independent policy or a task map sees at every step of a demo."""
+        if self.context is None:
+            return None
+        return np.broadcast_to(self.context[:, None], (self.n_demos, self.n_steps, self.context.shape[1]))
+
     @property
     def n_demos(self) -> int:
         return self.state.shape[0]

@@ -12,7 +12,8 @@ import numba
 import numpy as np
 import torch
 
-from .rollout import _linear_step, _np, _policy_command, _policy_gradients, _state_adjoint
+from .rollout import (_force_adjoint, _linear_step, _np, _policy_command, _policy_gradients,
+                      _state_adjoint)
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -98,15 +99,7 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
     xh = np.empty((n_in, M))
     for t in range(T - 1, -1, -1):
         last = t + 1 == T
-        for a in range(du):
-            for i in range(N):
-                phi[a, i] = 0.0
-            if not last:
-                for j in range(n):
-                    c = B[j, a]
-                    if c != 0.0:
-                        for i in range(N):
-                            phi[a, i] += c * lam_next[j, i]
+        _force_adjoint(B, lam_next, phi, last)
         for c in range(n_in):
             for i in range(N):
                 dz[c, i] = 0.0

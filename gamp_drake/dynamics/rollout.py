@@ -80,6 +80,22 @@ def _rollout_forward(K, k, S, A, B, xi0, eps, eta, sigma_f, Z):
 
 
 @numba.njit(cache=True, fastmath=True)
+def _force_adjoint(B, lam_next, out, last):
+    """out = Bᵀ λ_{t+1} (dL/d applied force; zero at the last step)."""
+    n, du = B.shape
+    N = out.shape[1]
+    for a in range(du):
+        for i in range(N):
+            out[a, i] = 0.0
+        if not last:
+            for j in range(n):
+                c = B[j, a]
+                if c != 0.0:
+                    for i in range(N):
+                        out[a, i] += c * lam_next[j, i]
+
+
+@numba.njit(cache=True, fastmath=True)
 def _policy_gradients(mu, Z, eps, t, gK, gk, gS):
     """dk_t = Σ μ_t, dK_t = −Σ μ_t ξ_tᵀ, dS_t = Σ μ_t ε_tᵀ (sums over samples), μ_t = dL/du_t."""
     du, N = mu.shape
@@ -133,15 +149,10 @@ def _rollout_backward(K, A, B, Z, eps, gZ, gK, gk, gS, gxi0):
     lam_next = np.zeros((n, N))
     mu = np.empty((du, N))
     for t in range(T - 1, -1, -1):
+        _force_adjoint(B, lam_next, mu, t + 1 == T)
         for a in range(du):
             for i in range(N):
-                mu[a, i] = gZ[t, n + a, i]
-            if t + 1 < T:
-                for j in range(n):
-                    c = B[j, a]
-                    if c != 0.0:
-                        for i in range(N):
-                            mu[a, i] += c * lam_next[j, i]
+                mu[a, i] += gZ[t, n + a, i]
         _policy_gradients(mu, Z, eps, t, gK, gk, gS)
         _state_adjoint(A, K, gZ, mu, lam_next, lam, t, t + 1 == T)
         lam, lam_next = lam_next, lam

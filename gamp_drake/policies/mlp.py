@@ -69,7 +69,7 @@ class MLPGaussianPolicy(nn.Module):
         if self.context_dim:
             if demos.context is None:
                 raise ValueError("demos.context: this policy takes a context; the demos have none")
-            x = np.concatenate([x, np.broadcast_to(demos.context[:, None], x.shape[:2] + (self.context_dim,))], -1)
+            x = np.concatenate([x, demos.step_context()], -1)
         return self.set_normalization(x, demos.control)
 
     def _outputs(self, state, context):

@@ -54,9 +54,7 @@ class ProductOfPolicies(nn.Module):
     def normalize_to_demonstrations(self, demos) -> "ProductOfPolicies":
         """Standardize each expert by the demos seen in its task space: inputs [y_p, ẏ_p],
         outputs ÿ_p = J_p ẍ + J̇_p ẋ (ẍ = u, or u / mass under force control)."""
-        context = None
-        if demos.context is not None:
-            context = torch.as_tensor(demos.context).unsqueeze(1).expand(-1, demos.n_steps, -1)
+        context = None if demos.context is None else torch.tensor(demos.step_context())
         state = torch.as_tensor(demos.state)
         acc = torch.as_tensor(demos.control) / (self.mass if self.control == "force" else 1.0)
         x, xdot = state[..., :self.control_dim], state[..., self.control_dim:]

@@ -29,7 +29,7 @@ def fit_behaviour_cloning(policy, demos, iterations: int = 200, learning_rate: f
         if getattr(policy, "context_dim", 0):
             if demos.context is None:
                 raise ValueError("demos.context: this policy takes a context; the demos have none")
-            context = torch.as_tensor(demos.context).unsqueeze(1).expand(-1, demos.n_steps, -1)
+            context = torch.tensor(demos.step_context())
         if batch_size is None:
             log_prob = lambda: policy.log_prob(state, control, context)
         else:

@@ -60,6 +60,10 @@ class ChunkedConfig:
         return asdict(self)
 
 
+def _as_tensor(x):
+    return None if x is None else torch.tensor(np.asarray(x), dtype=torch.float64)
+
+
 def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, context=None,
                              noise_scale: float = 1.0, generator: torch.Generator | None = None,
                              force_noise_std: float = 0.0):
@@ -72,7 +76,7 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     eta = torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
     sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
     # A copy: contexts often arrive as read-only broadcast views.
-    ctx = None if context is None else torch.tensor(np.asarray(context), dtype=torch.float64)
+    ctx = _as_tensor(context)
     return rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics,
                           torch.as_tensor(initial_state, dtype=torch.float64), eps, sigma, eta)
 
@@ -111,16 +115,11 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         """[y_p, ẏ_p] (..., D_p) for each discriminator space."""
         return [z for z, _ in task_space_states(self.maps, state, context)]
 
-    def _demo_context(self):
-        if self.demos.context is None:
-            return None
-        return torch.as_tensor(self.demos.context).unsqueeze(1).expand(-1, self.demos.n_steps, -1)
-
     def fit_q_data(self) -> list[BatchedGMM]:
         cfg = self.config
         generator = torch.Generator().manual_seed(cfg.seed)
         self.q_data, self.q_regs = [], []
-        for z in self.features(torch.as_tensor(self.demos.state), self._demo_context()):
+        for z in self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context())):
             points = z.reshape(-1, z.shape[-1]).numpy()
             reg = cfg.q_reg * points.var(0)
             self.q_regs.append(reg)

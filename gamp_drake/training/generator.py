@@ -55,7 +55,7 @@ class TrajectoryGenerator:
         return states.numpy().copy(), controls.numpy().copy()
 
 
-class EnsembleTrajectoryGenerator:
+class EnsembleTrajectoryGenerator(TrajectoryGenerator):
     """TrajectoryGenerator's interface for a time-dependent linear-Gaussian policy driving the L
     members of a learned-dynamics ensemble (e.g. PerturbedPointMassEnsemble): sample group j of
     a batch runs through member j, with member j's learned force noise σ_j (the parameter sets
@@ -66,22 +66,11 @@ class EnsembleTrajectoryGenerator:
 
     def __init__(self, policy, ensemble, initial_state, n_steps: int, freeze_policy: bool = False,
                  compiled: bool = True):
-        if policy.state_dim != ensemble.state_dim or policy.control_dim != ensemble.control_dim:
-            raise ValueError(
-                f"policy: state/control dims ({policy.state_dim}, {policy.control_dim}) do not "
-                f"match the ensemble ({ensemble.state_dim}, {ensemble.control_dim})")
-        self.policy, self.dynamics, self.initial_state = policy, ensemble, initial_state
-        self.n_steps = int(n_steps)
-        self.phase = policy.step_phase(self.n_steps)
-        self.basis = policy.basis_matrix(self.phase)
+        super().__init__(policy, ensemble, initial_state, n_steps)
         self.freeze_policy = freeze_policy
         # The compiled rollout and adjoint (two hidden layers); the torch loop is the reference
         # and the general path.
         self.compiled = compiled and len(getattr(ensemble, "weights", ())) == 3
-
-    def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
-        return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
-                                   self.dynamics.control_dim, generator)
 
     def rollout_time_major(self, params, noise: RolloutNoise):
         L = self.dynamics.n_members
@@ -112,6 +101,3 @@ class EnsembleTrajectoryGenerator:
                 xi = self.dynamics.step(xi, u + sigma * eta, command=u)
         # (T, L, M, n + d_u) → (T, n + d_u, L·M), dynamics-major as in the linear rollout.
         return torch.stack(rows).permute(0, 3, 1, 2).reshape(self.n_steps, -1, L * M)
-
-    rollout = TrajectoryGenerator.rollout
-    sample = TrajectoryGenerator.sample
