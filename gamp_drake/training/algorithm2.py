@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from ..data import Demonstrations
-from ..discriminators import TimeGaussian, relative_reg
+from ..discriminators import TimeGaussian
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
 from ..policies import TimeFeedbackPolicy
@@ -101,9 +101,8 @@ class Algorithm2:
         """(q_data, q_samples) for the DiscriminatorSystem that monitors the executions:
         q_samples fitted on the current model's samples (all members pooled)."""
         z = self.model_samples(seed=self.config.seed + 17)
-        reg = relative_reg(self.demos.state, self.config.policy.q_reg)
-        q_data = TimeGaussian.fit(self.demos.state, reg=reg, shrinkage=self.config.policy.q_data_shrinkage)
-        return q_data, TimeGaussian.fit(z, reg=reg)
+        # q_data is the policy trainer's (fitted once on the demos, same features and floor).
+        return self.policy_trainer.q_data, TimeGaussian.fit(z, reg=self.policy_trainer.q_reg)
 
     def iterate(self, progress: bool = False) -> dict:
         cfg = self.config
