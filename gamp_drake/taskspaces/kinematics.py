@@ -50,6 +50,7 @@ class KinematicChain:
             fixed(joint.frame_on_child().GetFixedPoseInBodyFrame().inverse())
         fixed(frame.GetFixedPoseInBodyFrame())
         self.joint_names = tuple(revolute)
+        self._memo = None
         if joint_names is not None and tuple(joint_names) != self.joint_names:
             raise ValueError(f"joint_names: the chain to {self.frame_name!r} has {self.joint_names}")
 
@@ -92,6 +93,40 @@ class KinematicChain:
         R, p, axes, origins = self.forward(q)
         linear = torch.cross(axes, p.unsqueeze(-2) - origins, dim=-1)
         return torch.cat([axes, linear], dim=-1).transpose(-1, -2)
+
+
+    def velocity_terms(self, q, qdot):
+        """Pose, geometric Jacobian and bias acceleration in one pass (analytic, no autodiff):
+        R_WT (..., 3, 3), p_WT (..., 3), J (..., 6, n) as in `jacobian`, and J̇ q̇ (..., 6), the
+        frame's spatial acceleration [α; a] at q̈ = 0 (Drake's CalcBiasSpatialAcceleration).
+
+        With world axes a_i, origins o_i, Ω_i = Σ_{j<i} a_j q̇_j (the angular velocity of the
+        body that carries joint i) and w_j = a_j q̇_j: ȧ_i = Ω_i × a_i, ȯ_i = Ω_i × o_i −
+        Σ_{j<i} w_j × o_j, ṗ = Σ_j w_j × (p − o_j), and
+        J̇ q̇ = Σ_i q̇_i [ȧ_i; ȧ_i × (p − o_i) + a_i × (ṗ − ȯ_i)].
+        The last call's result is reused when called again with the same tensors (the task
+        maps of a product share one chain)."""
+        key = (q, qdot)
+        if self._memo is not None and self._memo[0][0] is q and self._memo[0][1] is qdot:
+            return self._memo[1]
+        R, p, axes, origins = self.forward(q)
+        qdot = torch.as_tensor(qdot, dtype=torch.float64)
+        w = axes * qdot.unsqueeze(-1)                         # (..., n, 3)
+        omega_before = torch.cumsum(w, -2) - w                # Ω_i
+        lever = p.unsqueeze(-2) - origins                     # p − o_i
+        linear = torch.cross(axes, lever, dim=-1)
+        J = torch.cat([axes, linear], dim=-1).transpose(-1, -2)
+        wo = torch.cross(w, origins, dim=-1)
+        origin_velocity = torch.cross(omega_before, origins, dim=-1) - (torch.cumsum(wo, -2) - wo)
+        tip_velocity = (linear * qdot.unsqueeze(-1)).sum(-2)
+        axis_rate = torch.cross(omega_before, axes, dim=-1)
+        angular = (axis_rate * qdot.unsqueeze(-1)).sum(-2)
+        lin = (torch.cross(axis_rate, lever, dim=-1)
+               + torch.cross(axes, tip_velocity.unsqueeze(-2) - origin_velocity, dim=-1))
+        bias = torch.cat([angular, (lin * qdot.unsqueeze(-1)).sum(-2)], -1)
+        out = (R, p, J, bias)
+        self._memo = (key, out)
+        return out
 
 
 def _axis_rotation(axis, angle):

@@ -32,6 +32,11 @@ class TaskMap:
         maps here are (the object is still during a movement)."""
         return None
 
+    def terms(self, x, xdot, context=None, with_bias: bool = True):
+        """(y, J, J̇ẋ or None) together: maps override it to share work between the three."""
+        bias = self.jacobian_dot_velocity(x, xdot, context) if with_bias else None
+        return self(x, context), self.jacobian(x, context), bias
+
 
 class IdentityMap(TaskMap):
     """y = x (joint space, or the end-effector space itself)."""
@@ -103,17 +108,18 @@ class ObjectFrameMap(TaskMap):
         return R.T.copy(), -R.T @ p
 
 
-def task_space_states(task_maps, state, context=None):
-    """[(z_p = [y_p, ẏ_p], J_p)] for state ξ = [x, ẋ] (..., 2d): y_p = T_p(x, c), ẏ_p = J_p ẋ.
+def task_space_states(task_maps, state, context=None, with_bias: bool = False):
+    """[(z_p = [y_p, ẏ_p], J_p)] for state ξ = [x, ẋ] (..., 2d): y_p = T_p(x, c), ẏ_p = J_p ẋ;
+    with_bias: [(z_p, J_p, J̇_p ẋ or None)] (acceleration control).
     Used by products of policies (the experts' inputs) and by per-space discriminators."""
     xi = torch.as_tensor(state, dtype=torch.float64)
     d = xi.shape[-1] // 2
     x, xdot = xi[..., :d], xi[..., d:]
     out = []
     for task_map in task_maps:
-        J = task_map.jacobian(x, context)
-        ydot = (J @ xdot.unsqueeze(-1)).squeeze(-1)
-        out.append((torch.cat([task_map(x, context), ydot], -1), J))
+        y, J, bias = task_map.terms(x, xdot, context, with_bias)
+        z = torch.cat([y, (J @ xdot.unsqueeze(-1)).squeeze(-1)], -1)
+        out.append((z, J, bias) if with_bias else (z, J))
     return out
 
 

@@ -1,7 +1,8 @@
 """End-effector pose task maps for products of policies on a robot: position and orientation
 (rotation vector relative to a reference orientation) of a frame, in the world or in the frame
-of an object whose pose comes from the context; Jacobians and J̇q̇ by automatic differentiation
-of the torch kinematics."""
+of an object whose pose comes from the context. Velocities: the angular velocity (analytic
+Jacobian and J̇q̇ from the chain, the fast default) or the rotation vector's own derivative
+(automatic differentiation of the torch kinematics)."""
 
 from __future__ import annotations
 
@@ -31,15 +32,26 @@ class PoseMap(TaskMap):
     world, or with `in_object_frame` in the frame of an object with pose c = [p_o, vec(R_o)]
     (row-major, the ObjectFrameMap(3) layout): p = R_oᵀ (p_W − p_o), R = R_oᵀ R_W.
     reference_rotation (3, 3): the orientation where the rotation vector is zero (choose it near
-    the task's orientations: the log map is regular away from angle π)."""
+    the task's orientations: the log map is regular away from angle π).
+
+    velocity: "angular" — ẏ = J q̇ = [ṗ, ω] with ω the angular velocity in the reference
+    frame's axes ((R_o R_ref)ᵀ ω_W), the tangent-space velocity of Cartesian impedance control
+    (the rotation vector's derivative to first order); J and J̇q̇ analytic, from the chain.
+    "rotation_vector" — J = ∂y/∂q exactly, J̇q̇ by nested forward-mode derivatives (about 40×
+    slower; for checks and for maps whose ẏ must be the derivative of y)."""
 
     dim = 6
+    VELOCITIES = ("angular", "rotation_vector")
 
-    def __init__(self, chain, reference_rotation=None, in_object_frame: bool = False):
+    def __init__(self, chain, reference_rotation=None, in_object_frame: bool = False,
+                 velocity: str = "angular"):
+        if velocity not in self.VELOCITIES:
+            raise ValueError(f"velocity: expected one of {self.VELOCITIES}, got {velocity!r}")
         self.chain = chain
         self.R_ref = torch.as_tensor(np.eye(3) if reference_rotation is None else reference_rotation,
                                      dtype=torch.float64)
         self.in_object_frame = bool(in_object_frame)
+        self.velocity = velocity
 
     @property
     def context_dim(self) -> int:
@@ -69,14 +81,56 @@ class PoseMap(TaskMap):
         out = vmap(fn)(flat_q, c, *flat_extra)
         return out.reshape(batch + out.shape[1:])
 
+    def _object(self, context, batch):
+        """(p_o (..., 3), R_o (..., 3, 3)) of the object, or None for the world map."""
+        if not self.in_object_frame:
+            return None
+        if context is None:
+            raise ValueError("context: this map needs the object pose [p (3), row-major R (9)]")
+        c = torch.as_tensor(context, dtype=torch.float64)
+        if c.shape[-1] != 12:
+            raise ValueError(f"context: expected (..., 12) = position and row-major rotation, got {tuple(c.shape)}")
+        c = c.expand(batch + (12,))
+        return c[..., :3], c[..., 3:].reshape(batch + (3, 3))
+
+    def _angular_terms(self, x, xdot, context):
+        q = torch.as_tensor(x, dtype=torch.float64)
+        R, p, J, bias = self.chain.velocity_terms(q, torch.zeros_like(q) if xdot is None else xdot)
+        obj = self._object(context, q.shape[:-1])
+        # Rows [linear; angular] (the chain's are [ω; v]); positions in the object's axes,
+        # angular rates in the reference frame's.
+        R_lin = None if obj is None else obj[1].transpose(-1, -2)
+        R_ang = self.R_ref.T if obj is None else self.R_ref.T @ obj[1].transpose(-1, -2)
+        rot = lambda M, v: M @ v if M is not None else v
+        if obj is not None:
+            p = (R_lin @ (p - obj[0]).unsqueeze(-1)).squeeze(-1)
+        y = torch.cat([p, rotation_log(R_ang @ R)], -1)
+        J = torch.cat([rot(R_lin, J[..., 3:, :]), R_ang @ J[..., :3, :]], -2)
+        bias = torch.cat([rot(R_lin, bias[..., 3:].unsqueeze(-1)).squeeze(-1),
+                          (R_ang @ bias[..., :3].unsqueeze(-1)).squeeze(-1)], -1)
+        return y, J, bias
+
+    def terms(self, x, xdot, context=None, with_bias: bool = True):
+        if self.velocity == "angular":
+            y, J, bias = self._angular_terms(x, xdot, context)
+            return y, J, bias if with_bias else None
+        return super().terms(x, xdot, context, with_bias)
+
     def __call__(self, x, context=None):
+        if self.velocity == "angular":
+            return self._angular_terms(x, None, context)[0]
         return self._batched(self._single, x, context)
 
     def jacobian(self, x, context=None):
+        if self.velocity == "angular":
+            return self._angular_terms(x, None, context)[1]
         return self._batched(jacrev(self._single, argnums=0), x, context)
 
     def jacobian_dot_velocity(self, x, xdot, context=None):
-        """J̇ q̇: the second derivative of y along q̇ (nested forward-mode derivatives)."""
+        """J̇ q̇: analytic ("angular"), or the second derivative of y along q̇ (nested
+        forward-mode derivatives, "rotation_vector")."""
+        if self.velocity == "angular":
+            return self._angular_terms(x, xdot, context)[2]
         def second(q, c, v):
             first = lambda qq: jvp(lambda z: self._single(z, c), (qq,), (v,))[1]
             return jvp(first, (q,), (v,))[1]
