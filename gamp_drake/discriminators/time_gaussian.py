@@ -194,7 +194,7 @@ class TimeGaussian:
 
     # Fitting ------------------------------------------------------------------------------
     @classmethod
-    def fit(cls, z, reg=1e-6, shrinkage: float = 0.0) -> "TimeGaussian":
+    def fit(cls, z, reg=1e-6, shrinkage: float = 0.0, blocks=None) -> "TimeGaussian":
         """Closed-form maximum likelihood (regularized): z (N, T, D) → one model,
         (G, M, T, D) → G models.
 
@@ -207,6 +207,7 @@ class TimeGaussian:
         z_tm, batched = _time_major(z)
         model = cls.__new__(cls)
         model.batched, model.reg = batched, np.asarray(reg, np.float64)
+        model.blocks = _check_blocks(blocks, z_tm.shape[1])
         mean, cov = _moments(z_tm)
         if shrinkage > 0.0:
             diag = np.einsum("...ii->...i", cov)
@@ -241,6 +242,8 @@ class TimeGaussian:
         """Store time-major (T, G, ·) moments and precompute precisions and normalizers."""
         self._mean = np.ascontiguousarray(mean_tm)
         self._cov = np.ascontiguousarray(cov_tm)
+        if self.blocks is not None:
+            self._cov = self._cov * _block_mask(self.blocks)
         T, G, D, _ = self._cov.shape
         self._precision = np.empty_like(self._cov)
         half_logdet = np.empty((T, G))
@@ -286,11 +289,28 @@ class TimeGaussian:
         return self._mean.shape[0]
 
     def state_dict(self) -> dict:
-        return {"mean": self.mean.copy(), "cov": self.cov.copy(), "reg": self.reg.copy()}
+        return {"mean": self.mean.copy(), "cov": self.cov.copy(), "reg": self.reg.copy(),
+                "blocks": None if self.blocks is None else np.array(self.blocks)}
 
     @classmethod
     def from_state_dict(cls, data) -> "TimeGaussian":
-        return cls(np.asarray(data["mean"]), np.asarray(data["cov"]), np.asarray(data["reg"]))
+        blocks = data.get("blocks")
+        return cls(np.asarray(data["mean"]), np.asarray(data["cov"]), np.asarray(data["reg"]),
+                   None if blocks is None else tuple(int(b) for b in np.asarray(blocks)))
+
+
+def _check_blocks(blocks, dim: int):
+    if blocks is None:
+        return None
+    blocks = tuple(int(b) for b in blocks)
+    if any(b < 1 for b in blocks) or sum(blocks) != dim:
+        raise ValueError(f"blocks: expected positive widths summing to the feature width {dim}, got {blocks}")
+    return blocks
+
+
+def _block_mask(blocks) -> np.ndarray:
+    ids = np.repeat(np.arange(len(blocks)), blocks)
+    return (ids[:, None] == ids[None, :]).astype(np.float64)
 
 
 def relative_reg(z, fraction: float):

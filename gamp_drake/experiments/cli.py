@@ -60,6 +60,16 @@ def _panda_draw(args) -> int:
     return 0
 
 
+def _painting(args) -> int:
+    from .painting import PaintingConfig, run_painting
+    config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
+                            gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
+                            bc_iterations=args.bc_iterations, processes=args.processes,
+                            record_html=not args.no_html)
+    run_painting(config, args.out, progress=not args.no_progress)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gamp-drake", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -132,6 +142,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_panda_draw)
+
+    p = sub.add_parser("painting", help="the painting task on the Drake Panda: a product of policies in joint "
+                       "and two pose spaces against a ProMP conditioned on the box pose")
+    p.add_argument("--out", required=True, help="output folder (painting.json, plots, Meshcat HTML, checkpoint)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test-contexts", type=int, default=20, help="test box poses per σ_c column")
+    p.add_argument("--executions", type=int, default=10, help="executions per context")
+    p.add_argument("--gamp-seconds", type=float, default=90.0, help="budget of the adversarial phase")
+    p.add_argument("--gamp-iterations", type=int, default=None, help="optional cap (with the seconds)")
+    p.add_argument("--bc-iterations", type=int, default=150)
+    p.add_argument("--processes", type=int, default=2)
+    p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_painting)
     return parser
 
 

@@ -5,9 +5,9 @@ from .linear_gaussian import LinearGaussianController
 from .mlp import MLPGaussianPolicy, MLPSnapshot
 from .product import (CONTROL_MODES, GaussianExpert, control_map, product_log_prob,
                       product_of_experts, sample_product)
-from .task_product import ProductOfPolicies
+from .task_product import ProductOfPolicies, TimeProductOfPolicies, TimeProductSnapshot
 from .time_feedback import TimeFeedbackPolicy
 
 __all__ = ["NormalizedGaussianBasis", "phase_of_steps", "LinearGaussianController", "MLPGaussianPolicy", "MLPSnapshot",
            "CONTROL_MODES", "GaussianExpert", "control_map", "ProductOfPolicies", "product_log_prob", "product_of_experts", "sample_product",
-           "TimeFeedbackPolicy"]
+           "TimeFeedbackPolicy", "TimeProductOfPolicies", "TimeProductSnapshot"]

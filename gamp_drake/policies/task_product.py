@@ -16,6 +16,7 @@ from torch import nn
 from ..taskspaces.maps import task_space_states
 from .mlp import MLPGaussianPolicy
 from .product import GaussianExpert, control_map, product_log_prob, product_of_experts, sample_product
+from .time_feedback import TimeFeedbackPolicy
 
 
 class ProductOfPolicies(nn.Module):
@@ -145,3 +146,126 @@ class ProductSnapshot:
     def __call__(self, time, state, noise, context=None) -> np.ndarray:
         mean, L = self.gaussian(state, context)
         return mean + np.linalg.solve(L.T, np.asarray(noise, float))
+
+
+class TimeProductOfPolicies(nn.Module):
+    """π(u | ξ, t, c) ∝ Π_p N(J_p u + J̇_p ẋ; −K_p(t) z_p + k_p(t), S_p(t) S_p(t)ᵀ) for
+    acceleration control (u = ẍ of a double integrator in x), with z_p = [y_p, ẏ_p] the state
+    in task space p: a product of the paper's eq. (15) time-dependent feedback Gaussians
+    (TimeFeedbackPolicy of width d_p = task_maps[p].dim), fused in closed form (eqs. 3–4).
+
+    A joint-space expert (IdentityMap), an end-effector pose expert in the world
+    (PoseMap) and one in an object's frame (PoseMap(in_object_frame=True), the object's pose in
+    the context) give a policy that adapts to the object's pose: each expert's noise Σ_p(t) says
+    how much it is trusted at each time.
+    """
+
+    def __init__(self, task_maps, experts, state_dim: int, context_dim: int = 0,
+                 prior_precision: float = 1e-9):
+        super().__init__()
+        if len(task_maps) != len(experts) or not task_maps:
+            raise ValueError(f"task_maps, experts: expected the same number (≥ 1), got "
+                             f"{len(task_maps)} and {len(experts)}")
+        for i, (m, e) in enumerate(zip(task_maps, experts)):
+            if e.dim != m.dim:
+                raise ValueError(f"experts[{i}]: width {e.dim} does not match task_maps[{i}].dim = {m.dim}")
+        durations = {round(e.duration, 9) for e in experts}
+        if len(durations) != 1:
+            raise ValueError(f"experts: expected one duration, got {sorted(durations)}")
+        self.task_maps = list(task_maps)
+        self.experts = nn.ModuleList(experts)
+        self.state_dim, self.control_dim, self.context_dim = state_dim, state_dim // 2, context_dim
+        self.duration = experts[0].duration
+        self.prior_precision = prior_precision
+
+    @classmethod
+    def from_demonstrations(cls, task_maps, demos, n_basis: int = 20, kp_init: float = 50.0,
+                            kv_init: float | None = None, **kwargs) -> "TimeProductOfPolicies":
+        """Each expert initialized (TimeFeedbackPolicy.from_demonstrations) on the demos mapped
+        into its space: states [y_p, ẏ_p], accelerations ÿ_p = J_p ẍ + J̇_p ẋ."""
+        from ..data import Demonstrations
+        context = None if demos.context is None else torch.tensor(demos.step_context())
+        state = torch.as_tensor(demos.state)
+        acc = torch.as_tensor(demos.control)
+        experts = []
+        with torch.no_grad():
+            for z, J, bias in task_space_states(task_maps, state, context, with_bias=True):
+                ydd = (J @ acc.unsqueeze(-1)).squeeze(-1) + (0 if bias is None else bias)
+                space = Demonstrations(state=z.numpy(), control=ydd.numpy(), dt=demos.dt)
+                experts.append(TimeFeedbackPolicy.from_demonstrations(
+                    space, n_basis=n_basis, kp_init=kp_init, kv_init=kv_init, **kwargs))
+        return cls(task_maps, experts, demos.state_dim,
+                   context_dim=0 if demos.context is None else demos.context.shape[1])
+
+    def step_phase(self, n_steps: int) -> np.ndarray:
+        return self.experts[0].step_phase(n_steps)
+
+    def phase(self, times) -> np.ndarray:
+        return self.experts[0].phase(times)
+
+    def terms(self, phase):
+        """Per expert (K (T, d_p, 2d_p), k (T, d_p), S (T, d_p, d_p)) at the phases; evaluate
+        once per rollout and index a step with `at`."""
+        return [e.linear_gaussian(phase) for e in self.experts]
+
+    @staticmethod
+    def at(terms, t: int):
+        return [(K[t], k[t], S[t]) for K, k, S in terms]
+
+    def gaussian(self, state, terms, context=None):
+        """Mean (..., d_u) and Cholesky factor of the precision of the product for states
+        (..., n) with per-expert terms broadcastable to them (one step from `at`, or all steps
+        (T, ·) against states (..., T, n))."""
+        experts = []
+        for (z, J, bias), (K, k, S) in zip(task_space_states(self.task_maps, state, context, with_bias=True),
+                                           terms):
+            mean = k - (K @ z.unsqueeze(-1)).squeeze(-1)
+            A, b = control_map("acceleration", J, bias)
+            experts.append(GaussianExpert(mean, S.expand(mean.shape + mean.shape[-1:]), A, b))
+        return product_of_experts(experts, self.prior_precision)
+
+    def sample(self, state, noise, terms, context=None):
+        mean, L = self.gaussian(state, terms, context)
+        return sample_product(mean, L, torch.as_tensor(noise, dtype=torch.float64))
+
+    def log_prob(self, state, control, phase, context=None):
+        """log π(u_t | ξ_t, t, c) for (..., T, ·) arrays → (..., T)."""
+        mean, L = self.gaussian(state, self.terms(phase), context)
+        return product_log_prob(torch.as_tensor(control, dtype=torch.float64), mean, L)
+
+    def gains_summary(self, n_steps: int) -> dict:
+        return {f"expert_{i}": e.gains_summary(n_steps) for i, e in enumerate(self.experts)}
+
+    def config(self) -> dict:
+        return {"kind": "TimeProductOfPolicies", "experts": [e.config() for e in self.experts],
+                "state_dim": self.state_dim, "context_dim": self.context_dim}
+
+    def snapshot(self, period: float, duration: float | None = None) -> "TimeProductSnapshot":
+        return TimeProductSnapshot(self, period, duration)
+
+
+class TimeProductSnapshot:
+    """A TimeProductOfPolicies for per-step evaluation inside Drake systems: the experts' terms
+    tabulated at the update times t_j = j · period, and the task maps evaluated by the same torch
+    code (one batch-of-one call per update; at the policy's 50 Hz that is a fraction of the
+    simulation's cost, and it keeps the two paths identical)."""
+
+    def __init__(self, policy: TimeProductOfPolicies, period: float, duration: float | None = None):
+        duration = policy.duration if duration is None else float(duration)
+        n = int(round(duration / period)) + 1
+        with torch.no_grad():
+            self.terms = [tuple(x.clone() for x in term)
+                          for term in policy.terms(policy.phase(np.arange(n) * period))]
+        self.policy, self.period, self.n_updates = policy, float(period), n
+        self.state_dim, self.control_dim, self.context_dim = policy.state_dim, policy.control_dim, policy.context_dim
+
+    def index(self, time: float) -> int:
+        return min(int(time / self.period + 1e-9), self.n_updates - 1)
+
+    def __call__(self, time, state, noise, context=None) -> np.ndarray:
+        with torch.no_grad():
+            u = self.policy.sample(torch.as_tensor(np.asarray(state, float)),
+                                   torch.as_tensor(np.asarray(noise, float)),
+                                   TimeProductOfPolicies.at(self.terms, self.index(time)),
+                                   None if context is None else torch.as_tensor(np.asarray(context, float)))
+        return u.numpy()

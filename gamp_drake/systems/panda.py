@@ -65,19 +65,21 @@ def filter_self_collisions(plant: MultibodyPlant, model: ModelInstanceIndex, sce
 
 
 def add_scene_model(plant: MultibodyPlant, name: str, X_W: RigidTransform | None = None,
-                    weld: bool = True) -> ModelInstanceIndex:
-    """Add models/<name>.sdf (table, paper, paint_container, box); weld its first body at X_W
-    unless weld is False (a free body, e.g. a box to push)."""
+                    weld: bool = True, parent=None) -> ModelInstanceIndex:
+    """Add models/<name>.sdf (table, paper, paint_container, box, brush); weld it with its model
+    frame at X_W unless weld is False (a free body, e.g. a box to push). parent: the frame to
+    weld to (default: the world), e.g. a robot's tool frame."""
     path = MODELS_DIR / f"{name}.sdf"
     if not path.is_file():
         raise FileNotFoundError(f"scene model {name!r} not found in {MODELS_DIR}")
     (model,) = Parser(plant, name).AddModels(str(path))
     body = plant.get_body(plant.GetBodyIndices(model)[0])
+    # X_W places the model frame; the body sits at its parsed pose in that frame (e.g. the box's
+    # centre 3 cm above its base), not at X_W itself.
+    X_WB = (X_W or RigidTransform()) @ plant.GetDefaultFloatingBaseBodyPose(body)
     if weld:
-        plant.WeldFrames(plant.world_frame(), body.body_frame(), X_W or RigidTransform())
+        plant.WeldFrames(parent or plant.world_frame(), body.body_frame(), X_WB)
     elif X_W is not None:
-        # X_W places the model frame; the body sits at its parsed pose in that frame (e.g. the
-        # box's centre 3 cm above its base), not at X_W itself.
-        plant.SetDefaultFloatingBaseBodyPose(body, X_W @ plant.GetDefaultFloatingBaseBodyPose(body))
+        plant.SetDefaultFloatingBaseBodyPose(body, X_WB)
     return model
 

@@ -7,7 +7,7 @@ import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..policies import (LinearGaussianController, MLPGaussianPolicy, ProductOfPolicies,
-                        TimeFeedbackPolicy)
+                        TimeFeedbackPolicy, TimeProductOfPolicies)
 
 
 class LinearGaussianSnapshot:
@@ -50,15 +50,9 @@ class PolicySystem(LeafSystem):
     def __init__(self, policy, period: float = 1e-3, duration: float | None = None,
                  hold: bool = True):
         super().__init__()
-        if isinstance(policy, (MLPGaussianPolicy, ProductOfPolicies)):
-            self.snapshot = policy.snapshot()  # time-independent
-        else:
-            duration = duration if duration is not None else getattr(policy, "duration", None)
-            if duration is None:
-                raise ValueError("duration: give the movement's duration for this policy")
-            self.snapshot = LinearGaussianSnapshot(policy, period, duration)
+        self.period, self.hold, self.duration = float(period), bool(hold), duration
+        self.snapshot = self._snapshot(policy)
         n, du = self.snapshot.state_dim, self.snapshot.control_dim
-        self.period, self.hold = float(period), bool(hold)
         self.state_port = self.DeclareVectorInputPort("state", n)
         self.noise_port = self.DeclareVectorInputPort("noise", du)
         context_dim = getattr(self.snapshot, "context_dim", 0)
@@ -70,6 +64,26 @@ class PolicySystem(LeafSystem):
             self.DeclareStateOutputPort("command", self._command)
         else:
             self.DeclareVectorOutputPort("command", du, self._calc_command)
+
+    def _snapshot(self, policy):
+        if isinstance(policy, (MLPGaussianPolicy, ProductOfPolicies)):
+            return policy.snapshot()  # time-independent
+        if isinstance(policy, TimeProductOfPolicies):
+            return policy.snapshot(self.period, self.duration)
+        duration = self.duration if self.duration is not None else getattr(policy, "duration", None)
+        if duration is None:
+            raise ValueError("duration: give the movement's duration for this policy")
+        return LinearGaussianSnapshot(policy, self.period, duration)
+
+    def set_policy(self, policy) -> None:
+        """Swap the policy between runs of a built diagram (e.g. one sampled trajectory tracker
+        per execution); it must have the same state, command and context sizes."""
+        snapshot = self._snapshot(policy)
+        old = self.snapshot
+        if (snapshot.state_dim, snapshot.control_dim, getattr(snapshot, "context_dim", 0)) != \
+                (old.state_dim, old.control_dim, getattr(old, "context_dim", 0)):
+            raise ValueError("policy: expected the same state, command and context sizes as the diagram's")
+        self.snapshot = snapshot
 
     def _evaluate(self, context) -> np.ndarray:
         extra = () if self.context_port is None else (self.context_port.Eval(context),)

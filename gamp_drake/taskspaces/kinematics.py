@@ -49,6 +49,7 @@ class KinematicChain:
                                  f"joints, got {kind}")
             fixed(joint.frame_on_child().GetFixedPoseInBodyFrame().inverse())
         fixed(frame.GetFixedPoseInBodyFrame())
+        self._steps = _merge_fixed(self._steps)
         self.joint_names = tuple(revolute)
         self._memo = None
         if joint_names is not None and tuple(joint_names) != self.joint_names:
@@ -72,13 +73,14 @@ class KinematicChain:
         for step in self._steps:
             if step[0] == "fixed":
                 _, Rl, pl = step
-                p = p + (R @ pl.unsqueeze(-1)).squeeze(-1)
+                p = p + R @ pl
                 R = R @ Rl
             else:
-                axis = step[1]
-                axes.append((R @ axis.unsqueeze(-1)).squeeze(-1))
+                _, axis, K, K2 = step
+                axes.append(R @ axis)
                 origins.append(p)
-                R = R @ _axis_rotation(axis, q[..., k])
+                s, c = torch.sin(q[..., k])[..., None, None], torch.cos(q[..., k])[..., None, None]
+                R = R + R @ (s * K + (1 - c) * K2)  # Rodrigues: R (I + sin K + (1 − cos) K²)
                 k += 1
         return R, p, torch.stack(axes, -2), torch.stack(origins, -2)
 
@@ -129,11 +131,19 @@ class KinematicChain:
         return out
 
 
-def _axis_rotation(axis, angle):
-    """Rodrigues: rotation by `angle` (...,) about the unit `axis` (3,)."""
-    x, y, z = axis
-    zero = torch.zeros((), dtype=angle.dtype)
-    K = torch.stack([torch.stack([zero, -z, y]), torch.stack([z, zero, -x]),
-                     torch.stack([-y, x, zero])])
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    return torch.eye(3, dtype=angle.dtype) + s * K + (1 - c) * (K @ K)
+def _merge_fixed(steps):
+    """Compose runs of fixed transforms into one (fewer batched products per evaluation) and
+    give each revolute step its axis's cross-product matrix K and K² (Rodrigues)."""
+    merged = []
+    for step in steps:
+        if step[0] == "fixed" and merged and merged[-1][0] == "fixed":
+            _, R0, p0 = merged[-1]
+            _, R1, p1 = step
+            merged[-1] = ("fixed", R0 @ R1, p0 + R0 @ p1)
+        elif step[0] == "revolute":
+            x, y, z = (float(a) for a in step[1])
+            K = torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=torch.float64)
+            merged.append(("revolute", step[1], K, K @ K))
+        else:
+            merged.append(step)
+    return merged

@@ -85,20 +85,31 @@ class RobustTrainer(TrainingLoop):
     def policy(self):
         return self.generator.policy
 
+    @property
+    def feature_blocks(self):
+        """Widths of independently modelled feature groups (a generator's task spaces), or None."""
+        return getattr(self.generator, "feature_blocks", None)
+
     def fit_q_data(self) -> TimeGaussian:
         z = self.demo_features()
         self.q_reg = relative_reg(z, self.config.q_reg)
-        self.q_data = TimeGaussian.fit(z, reg=self.q_reg, shrinkage=self.config.q_data_shrinkage)
+        self.q_data = TimeGaussian.fit(z, reg=self.q_reg, shrinkage=self.config.q_data_shrinkage,
+                                       blocks=self.feature_blocks)
         return self.q_data
 
     def features(self, trajectory):
-        """The discriminator's per-step features z_t (T, D, N) from rollouts (T, n + d_u, N)."""
+        """The discriminator's per-step features z_t (T, D, N) from rollouts (T, n + d_u, N):
+        the generator's own (task-space states) when it defines them, else config.features."""
+        if hasattr(self.generator, "features"):
+            return self.generator.features(trajectory)
         if self.config.features == "state":
             return trajectory[:, :self.generator.dynamics.state_dim]
         return trajectory
 
     def demo_features(self) -> np.ndarray:
         """The demonstrations' features, batch-major (n_demos, T, D)."""
+        if hasattr(self.generator, "demo_features"):
+            return self.generator.demo_features(self.demos)
         if self.config.features == "state":
             return self.demos.state
         return trajectory_features(self.demos.state, self.demos.control)
@@ -118,7 +129,7 @@ class RobustTrainer(TrainingLoop):
         q_samples^(j) models the samples of its own dynamics rather than a blend of past ones."""
         z = z.detach()
         if self.q_samples is None or restart:
-            self.q_samples = TimeGaussian.fit(z, reg=self.q_reg)
+            self.q_samples = TimeGaussian.fit(z, reg=self.q_reg, blocks=self.feature_blocks)
         else:
             self.q_samples.update(z, self.config.memory)
         return self.q_samples

@@ -21,9 +21,15 @@ def fit_behaviour_cloning(policy, demos, iterations: int = 200, learning_rate: f
     """
     state = torch.as_tensor(demos.state)
     control = torch.as_tensor(demos.control)
-    if hasattr(policy, "step_phase"):  # time-dependent: log π(u_t | ξ_t, t)
+    if hasattr(policy, "step_phase"):  # time-dependent: log π(u_t | ξ_t, t[, c])
         phase = policy.step_phase(demos.n_steps)
-        log_prob = lambda: policy.log_prob(state, control, phase)
+        if getattr(policy, "context_dim", 0):
+            if demos.context is None:
+                raise ValueError("demos.context: this policy takes a context; the demos have none")
+            context = torch.tensor(demos.step_context())
+            log_prob = lambda: policy.log_prob(state, control, phase, context)
+        else:
+            log_prob = lambda: policy.log_prob(state, control, phase)
     else:  # time-independent, with the demos' context if the policy takes one
         context = None
         if getattr(policy, "context_dim", 0):

@@ -20,7 +20,7 @@ class TrajectoryGenerator:
         self.policy, self.dynamics, self.initial_state = policy, dynamics, initial_state
         self.n_steps = int(n_steps)
         self.phase = policy.step_phase(self.n_steps)
-        self.basis = policy.basis_matrix(self.phase)
+        self.basis = policy.basis_matrix(self.phase) if hasattr(policy, "basis_matrix") else None
 
     def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
@@ -101,3 +101,67 @@ class EnsembleTrajectoryGenerator(TrajectoryGenerator):
                 xi = self.dynamics.step(xi, u + sigma * eta, command=u)
         # (T, L, M, n + d_u) → (T, n + d_u, L·M), dynamics-major as in the linear rollout.
         return torch.stack(rows).permute(0, 3, 1, 2).reshape(self.n_steps, -1, L * M)
+
+
+class ProductTrajectoryGenerator(TrajectoryGenerator):
+    """TrajectoryGenerator's interface for a TimeProductOfPolicies driving a double integrator
+    in x (acceleration control), one context per rollout: rollout m of every group runs with
+    contexts[m % n_contexts] (the demonstrations' object poses, so that the samples' contexts
+    follow the demos' and q_samples can be compared with q_data, which ignores the context).
+
+    The discriminator's features are the states in the task spaces of `discriminator_maps`
+    (default: the policy's), concatenated, with `feature_blocks` their widths: a TimeGaussian
+    with these blocks is the product of per-space densities of eq. (6).
+    The policy's product is nonlinear in the state, so the rollout is a torch step loop.
+    """
+
+    def __init__(self, policy, dynamics, initial_state, n_steps: int, contexts,
+                 discriminator_maps=None):
+        super().__init__(policy, dynamics, initial_state, n_steps)
+        self.contexts = torch.as_tensor(np.asarray(contexts, float))
+        if self.contexts.ndim != 2 or self.contexts.shape[1] != policy.context_dim:
+            raise ValueError(f"contexts: expected (n, {policy.context_dim}), got {tuple(self.contexts.shape)}")
+        self.discriminator_maps = list(discriminator_maps or policy.task_maps)
+        self.feature_blocks = tuple(2 * m.dim for m in self.discriminator_maps)
+        self._last_contexts = None
+
+    def rollout_contexts(self, n: int) -> torch.Tensor:
+        return self.contexts[torch.arange(n) % len(self.contexts)]
+
+    def rollout_time_major(self, params, noise: RolloutNoise):
+        from ..dynamics.rollout import rollout_policy
+        if len(params) != noise.n_dynamics:
+            raise ValueError(f"params: expected {noise.n_dynamics} parameter sets, got {len(params)}")
+        batch = stack_parameters(params)
+        L, M, n = len(params), noise.n_samples, noise.initial.shape[0]
+        xi0 = torch.as_tensor(self.initial_state.sample(noise.initial.T.reshape(L, M, n),
+                                                        batch["init_position_noise_std"])).reshape(L * M, n)
+        contexts = self.rollout_contexts(M).repeat(L, 1)
+        self._last_contexts = contexts
+        terms = self.policy.terms(self.phase)
+        sigma = torch.as_tensor(np.repeat(batch["force_noise_std"], M))
+        states, controls = rollout_policy(
+            lambda t, x, e: self.policy.sample(x, e, self.policy.at(terms, t), contexts),
+            self.dynamics, xi0, noise.policy.permute(0, 2, 1).double(), sigma,
+            noise.force.permute(0, 2, 1).double())
+        return torch.cat([states, controls], -1).permute(0, 2, 1)  # (T, n + d_u, N)
+
+    def task_features(self, states, contexts):
+        """[z_1, …, z_P] concatenated for states (..., n) with contexts broadcastable to them."""
+        from ..taskspaces.maps import task_space_states
+        return torch.cat([z for z, _ in task_space_states(self.discriminator_maps, states, contexts)], -1)
+
+    def features(self, trajectory):
+        """(T, D, N) task-space features of the last rollout (T, n + d_u, N) (its contexts)."""
+        T, _, N = trajectory.shape
+        if self._last_contexts is None or len(self._last_contexts) != N:
+            raise ValueError("trajectory: features need the contexts of the rollout that made it")
+        states = trajectory[:, :self.dynamics.state_dim].permute(0, 2, 1)  # (T, N, n)
+        ctx = self._last_contexts.unsqueeze(0).expand(T, N, -1)
+        return self.task_features(states, ctx).permute(0, 2, 1)
+
+    def demo_features(self, demos) -> np.ndarray:
+        """(n_demos, T, D) task-space features of the demonstrations (with their contexts)."""
+        with torch.no_grad():
+            return self.task_features(torch.as_tensor(demos.state),
+                                      torch.tensor(demos.step_context())).numpy()

@@ -1,0 +1,300 @@
+"""`gamp-drake painting`: adaptation on the Panda (paper, section 4.1 and its Bhattacharyya table).
+
+The brush dips in a fixed paint container and wipes the top face of a box whose pose (6-DoF)
+changes (data/painting.py generates 7 demonstrations, T = 225 at dt = 0.02 s). GAMP learns a
+product of three eq.-(15) time-dependent feedback policies for acceleration control of the
+joints (state [q, q̇] ∈ R¹⁴, command q̈ ∈ R⁷, double-integrator model): in joint space, in the
+tool's pose in the world, and in the tool's pose in the box frame (position + rotation vector
+relative to the tool pointing down, angular-velocity rates, Jacobians and J̇q̇ from the torch
+kinematics). Discriminator: a Gaussian per time step in each of the three spaces, multiplied
+(eq. 6: one block-diagonal TimeGaussian). Initialization: behaviour cloning of the product.
+Baseline: a ProMP over the joint trajectories conditioned on the box pose (joint Gaussian
+over weights and context), its trajectories tracked by a joint PD + feed-forward acceleration.
+Both run in the hardware-equivalent diagram (systems/painting.py: inverse dynamics, the box
+held still at the context pose). Metric: Bhattacharyya distance between Gaussians of the final
+tool pose in the box frame, the 7 demonstrations vs the executions at a context; contexts: the
+training ones and test ones drawn from the Gaussian of the demonstrated box poses with its
+standard deviation scaled by σ_c (the same standard-normal draws for every σ_c and method).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data.painting import box_context, build_painting_dataset
+from .common import write_json
+
+SIGMA_LABELS = {1.0: "sigma_1", math.sqrt(2.0): "sigma_1.41", 2.0: "sigma_2"}
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # the tool's z axis pointing down: the rotation-vector origin
+
+
+@dataclass
+class PaintingConfig:
+    """Settings of the painting experiment (defaults: the issue's protocol)."""
+
+    n_demos: int = 7
+    seed: int = 0
+    n_test_contexts: int = 20
+    sigma_scales: tuple = (1.0, math.sqrt(2.0), 2.0)
+    n_executions: int = 10
+    # GAMP: the product of three eq.-15 experts, BC initialization, then Algorithm 1.
+    n_basis: int = 20
+    kp_init: float = 50.0
+    kp_max: float = 400.0             # bounds keep the discrete closed loop stable at dt = 0.02 s
+    kv_max: float = 40.0
+    full_noise: bool = False          # diagonal Σ_p(t): full factors overfit 7 demos (test BD ×2)
+    bc_iterations: int = 150
+    bc_learning_rate: float = 0.05
+    gamp_seconds: float = 90.0        # wall-clock budget of the adversarial phase
+    gamp_iterations: int | None = None
+    n_samples: int = 28               # rollouts per iteration (four per demonstrated box pose)
+    learning_rate: float = 0.001
+    q_reg: float = 0.01
+    q_data_shrinkage: float = 0.3
+    # ProMP baseline.
+    promp_basis: int = 20
+    promp_gains: tuple = (100.0, 20.0)  # joint PD (1/s², 1/s) around each sampled trajectory
+    # Metric: covariance floor of the final-pose Gaussians ((m², rad²): 2 mm, 0.01 rad).
+    bd_reg: tuple = (4e-6, 1e-4)
+    processes: int = 2
+    record_html: bool = True
+
+    def __post_init__(self):
+        for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name}: expected ≥ 2, got {getattr(self, name)}")
+        if self.n_test_contexts < 0:
+            raise ValueError(f"n_test_contexts: expected ≥ 0, got {self.n_test_contexts}")
+        if any(not s > 0 for s in self.sigma_scales):
+            raise ValueError(f"sigma_scales: expected positive scales, got {self.sigma_scales}")
+
+
+def painting_task_maps():
+    """Joint space, the tool pose in the world, the tool pose in the box frame."""
+    from pydrake.multibody.plant import MultibodyPlant
+    from ..systems.painting import add_brush
+    from ..systems.panda import add_panda
+    from ..taskspaces import KinematicChain
+    from ..taskspaces.maps import IdentityMap
+    from ..taskspaces.pose import PoseMap
+    plant = MultibodyPlant(0.0)
+    panda = add_panda(plant)
+    add_brush(plant, panda)
+    plant.Finalize()
+    chain = KinematicChain(plant, panda.frames["pen_tip"])
+    return [IdentityMap(7), PoseMap(chain, TOOL_DOWN), PoseMap(chain, TOOL_DOWN, in_object_frame=True)]
+
+
+def final_box_poses(states, contexts) -> np.ndarray:
+    """Final tool pose in the box frame [p, rotation vector] (n, 6) of [q, q̇] trajectories
+    (n, T, 14) with their contexts (n, 12)."""
+    box_map = painting_task_maps()[2]
+    q = torch.as_tensor(np.asarray(states)[:, -1, :7])
+    with torch.no_grad():
+        return box_map(q, torch.as_tensor(np.asarray(contexts, float))).numpy()
+
+
+def final_pose_bd(reference, samples, reg) -> float:
+    """Bhattacharyya distance between Gaussians (biased covariance + diag(reg)) of final poses."""
+    from ..gaussian import bhattacharyya
+    reg = np.repeat(np.asarray(reg, float), 3)
+    fit = lambda x: (x.mean(0), np.cov(x, rowvar=False, bias=True) + np.diag(reg))
+    return float(bhattacharyya(*fit(np.asarray(reference)), *fit(np.asarray(samples))))
+
+
+def draw_test_contexts(demos, config: PaintingConfig) -> dict:
+    """{label: (n_test, 12)}: box poses from N(mean, (σ_c · std)²) of the demonstrated poses."""
+    poses = np.asarray(demos.metadata["box_poses"], float)
+    mean, std = poses.mean(0), poses.std(0, ddof=1)
+    draws = np.random.default_rng([config.seed, 7]).standard_normal((config.n_test_contexts, 6))
+    out = {}
+    for scale in config.sigma_scales:
+        label = SIGMA_LABELS.get(scale, f"sigma_{scale:.2f}")
+        out[label] = np.array([box_context(mean + scale * std * d) for d in draws])
+    return out
+
+
+def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
+    """(policy, figures): BC of the product, then Algorithm 1 with the per-space discriminator."""
+    from ..dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
+    from ..policies import TimeProductOfPolicies
+    from ..training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning
+    torch.manual_seed(config.seed)
+    start = time.perf_counter()
+    policy = TimeProductOfPolicies.from_demonstrations(painting_task_maps(), demos, n_basis=config.n_basis,
+                                                       kp_init=config.kp_init, kp_max=config.kp_max,
+                                                       kv_max=config.kv_max, full_noise=config.full_noise)
+    nll = fit_behaviour_cloning(policy, demos, iterations=config.bc_iterations,
+                                learning_rate=config.bc_learning_rate)
+    bc_seconds = time.perf_counter() - start
+    dynamics = DoubleIntegrator(7, demos.dt)
+    initial = GaussianInitialState.fit(demos)
+    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
+    trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
+                            Algorithm1Config(n_dynamics=1, n_samples=config.n_samples,
+                                             learning_rate=config.learning_rate, q_reg=config.q_reg,
+                                             q_data_shrinkage=config.q_data_shrinkage, seed=config.seed),
+                            generator=generator)
+    trainer.progress_label = "GAMP (painting)"
+    trainer.train(iterations=config.gamp_iterations, seconds=config.gamp_seconds, progress=progress)
+    seconds = time.perf_counter() - start
+    log(f"painting: GAMP trained in {seconds:.1f} s (BC {bc_seconds:.1f} s, NLL {nll[0]:.1f} → {nll[-1]:.2f}; "
+        f"{trainer.iteration} adversarial iterations, loss {trainer.history['loss'][0]:.2f} → "
+        f"{trainer.history['loss'][-1]:.2f})")
+    return policy, {"train_seconds": seconds, "bc_seconds": bc_seconds, "bc_nll": [nll[0], nll[-1]],
+                    "gamp_iterations": trainer.iteration, "gamp_loss": trainer.history["loss"]}
+
+
+def promp_tracker(promp, n_steps: int, dt: float, gains, rng: np.random.Generator, n_samples: int):
+    """n_samples joint PD + feed-forward trackers u = q̈* + K_p (q* − q) + K_v (q̇* − q̇) of
+    trajectories sampled from a ProMP (a weight draw each): LinearGaussianControllers (S = 0)."""
+    from ..policies import LinearGaussianController, phase_of_steps
+    phase = phase_of_steps(n_steps)
+    kp, kv = gains
+    d = promp.dim
+    K = np.tile(np.hstack([kp * np.eye(d), kv * np.eye(d)]), (n_steps, 1, 1))
+    out = []
+    for q in promp.sample_trajectories(phase, n_samples, rng):
+        qd = np.gradient(q, dt, axis=0)
+        qdd = np.gradient(qd, dt, axis=0)
+        out.append(LinearGaussianController(K, qdd + kp * q + kv * qd, np.zeros((n_steps, d, d)), name="promp"))
+    return out
+
+
+def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: PaintingConfig,
+             duration: float) -> tuple[dict, dict]:
+    """Run the executions of every context column; (rows {column: {mean, std, per_context}},
+    failure counts {column: {executions, failed, reasons}})."""
+    from ..systems.painting import execute_painting_many
+    rows, failures = {}, {}
+    for column, ctx in contexts.items():
+        policies, seeds = make_jobs(column, ctx)
+        runs = execute_painting_many(policies, ctx, seeds, duration, processes=config.processes)
+        bds, n_fail, reasons = [], 0, []
+        for c, executions in zip(ctx, runs):
+            n_fail += sum(e.failure is not None for e in executions)
+            reasons += [e.failure for e in executions if e.failure is not None]
+            # Executions that ran to the end but left a joint limit still have a final pose:
+            # they stay in the metric (and are counted as failures); stopped ones cannot.
+            usable = [e for e in executions if len(e.state) == demo_final["n_steps"]]
+            if len(usable) < 2:
+                bds.append(float("nan"))
+                continue
+            final = final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0))
+            bds.append(final_pose_bd(demo_final["poses"], final, config.bd_reg))
+        bds = np.array(bds)
+        finite = np.isfinite(bds).any()
+        rows[column] = {"mean": float(np.nanmean(bds)) if finite else float("nan"),
+                        "std": float(np.nanstd(bds)) if finite else float("nan"),
+                        "per_context": bds.tolist(), "contexts_without_metric": int((~np.isfinite(bds)).sum())}
+        failures[column] = {"executions": int(sum(len(e) for e in runs)), "failed": n_fail,
+                            "reasons": sorted(set(reasons))[:10]}
+    return rows, failures
+
+
+def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) -> dict:
+    from ..baselines.promp import ContextualProMP
+    from ..training import save_checkpoint
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    demos = build_painting_dataset(config.n_demos, seed=config.seed)
+    duration = demos.n_steps * demos.dt
+    demo_final = {"poses": final_box_poses(demos.state, demos.context), "n_steps": demos.n_steps}
+    contexts = {"train": demos.context, **draw_test_contexts(demos, config)}
+
+    policy, training = train_gamp(demos, config, progress, log)
+    save_checkpoint(out / "painting_gamp.pt", policy, config, extra={"train_seconds": training["train_seconds"]})
+    joint = ContextualProMP.fit(demos, n_basis=config.promp_basis)
+    rng = np.random.default_rng([config.seed, 11])
+
+    def seeds(column, ctx):
+        base = 1000 * (list(contexts).index(column) + 1)
+        return [[base + 10 * i + k for k in range(config.n_executions)] for i in range(len(ctx))]
+
+    gamp_jobs = lambda column, ctx: ([policy] * len(ctx), seeds(column, ctx))
+    promp_jobs = lambda column, ctx: ([promp_tracker(joint.condition(c), demos.n_steps, demos.dt, config.promp_gains,
+                                                     rng, config.n_executions) for c in ctx], seeds(column, ctx))
+
+    results, failures = {}, {}
+    for method, jobs in (("promp", promp_jobs), ("gamp", gamp_jobs)):
+        start = time.perf_counter()
+        results[method], failures[method] = evaluate(method, jobs, contexts, demo_final, config, duration)
+        log(f"painting: {method} executions in {time.perf_counter() - start:.0f} s")
+    summary = {"rows": {m: {c: {"mean": v["mean"], "std": v["std"]} for c, v in r.items()} for m, r in results.items()},
+               "train_seconds": training["train_seconds"],
+               "per_context": {m: {c: v["per_context"] for c, v in r.items()} for m, r in results.items()},
+               "failures": failures, "training": {k: v for k, v in training.items() if k != "gamp_loss"},
+               "config": asdict(config)}
+    write_json(out / "painting.json", summary)
+    np.savez(out / "painting_losses.npz", gamp_loss=np.array(training["gamp_loss"]))
+    log(format_table(summary))
+    plot_final_poses(out / "painting_final_poses.png", policy, joint, demos, contexts, demo_final, config, duration)
+    if config.record_html:
+        record_html(out, policy, contexts, duration, config)
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    columns = list(next(iter(summary["rows"].values())))
+    head = "| method | " + " | ".join(columns) + " |"
+    lines = [head, "|" + "---|" * (len(columns) + 1)]
+    for method, row in summary["rows"].items():
+        lines.append(f"| {method} | " + " | ".join(f"{row[c]['mean']:.2f} ± {row[c]['std']:.2f}" for c in columns) + " |")
+    fails = ", ".join(f"{m} {sum(f['failed'] for f in fs.values())}/{sum(f['executions'] for f in fs.values())}"
+                      for m, fs in summary["failures"].items())
+    return "\n".join(lines) + f"\nfailed executions: {fails}; GAMP training {summary['train_seconds']:.1f} s"
+
+
+def plot_final_poses(path, policy, joint, demos, contexts, demo_final, config, duration) -> None:
+    """Final tool positions in the box frame (x, y seen from above; z against x), demos against
+    executions at the first context of each column, per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from ..systems.painting import execute_painting
+    rng = np.random.default_rng([config.seed, 13])
+    columns = list(contexts)
+    fig, axes = plt.subplots(2, len(columns), figsize=(3.2 * len(columns), 6.2), squeeze=False)
+    demo = demo_final["poses"] * 1000.0
+    for j, column in enumerate(columns):
+        c = contexts[column][0]
+        seeds = [90_000 + k for k in range(config.n_executions)]
+        runs = {"gamp": execute_painting(policy, c, seeds, duration),
+                "promp": execute_painting(promp_tracker(joint.condition(c), demos.n_steps, demos.dt,
+                                                        config.promp_gains, rng, config.n_executions), c, seeds, duration)}
+        for i, (method, color) in enumerate((("promp", "tab:orange"), ("gamp", "tab:green"))):
+            ax = axes[i, j]
+            ax.scatter(demo[:, 0], demo[:, 1], color="tab:blue", s=18, label="demos")
+            usable = [e for e in runs[method] if len(e.state) == demos.n_steps]
+            if usable:
+                final = final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0)) * 1000.0
+                ax.scatter(final[:, 0], final[:, 1], color=color, s=18, marker="x", label=method)
+            ax.set_title(f"{method}, {column}", fontsize=9)
+            ax.set_xlabel("x in box frame (mm)")
+            ax.set_ylabel("y in box frame (mm)")
+            ax.legend(fontsize=7)
+    fig.suptitle("final tool position in the box frame (first context of each column)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def record_html(out: Path, policy, contexts, duration: float, config: PaintingConfig) -> None:
+    """Meshcat recordings of GAMP executions at a training and at a σ_c = 2 context."""
+    from pydrake.geometry import Meshcat
+    from ..systems.painting import execute_painting
+    from ..systems.visualization import export_html
+    targets = [("train", contexts["train"][0])]
+    wide = [c for c in contexts if c.startswith("sigma_")]
+    if wide:
+        targets.append((wide[-1], contexts[wide[-1]][0]))
+    for label, c in targets:
+        meshcat = Meshcat()
+        execute_painting(policy, c, [80_000], duration, meshcat=meshcat)
+        export_html(meshcat, out / f"painting_gamp_{label}.html")
