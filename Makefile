@@ -25,6 +25,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_gmm.py
 	$(BIN)/python benchmarks/bench_drake.py
 	$(BIN)/python benchmarks/bench_algorithm2.py --full
+	$(BIN)/python benchmarks/bench_painting.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

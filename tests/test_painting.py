@@ -155,7 +155,8 @@ def test_final_pose_metric_and_test_contexts(demos):
 
 def test_painting_experiment_end_to_end(tmp_path):
     cfg = PaintingConfig(n_demos=3, n_test_contexts=1, n_executions=2, sigma_scales=(2.0,), n_basis=8,
-                         bc_iterations=5, gamp_iterations=1, n_samples=3, processes=2)
+                         bc_iterations=5, gamp_iterations=1, n_samples=3, processes=2,
+                         evaluate_imitation=False)
     summary = run_painting(cfg, tmp_path, progress=False, log=lambda *_: None)
     data = json.loads((tmp_path / "painting.json").read_text())
     assert set(data["rows"]) == {"promp", "gamp"}
@@ -178,6 +179,7 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     seen = {}
     monkeypatch.setattr(painting, "run_painting", lambda config, out, progress: seen.update(config=config, out=out))
     assert main(["painting", "--out", str(tmp_path), "--seed", "3", "--test-contexts", "5", "--executions", "4",
-                 "--gamp-seconds", "12", "--no-html", "--no-progress"]) == 0
+                 "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress"]) == 0
     cfg = seen["config"]
-    assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html) == (3, 5, 4, 12.0, False)
+    assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
+            cfg.evaluate_imitation) == (3, 5, 4, 12.0, False, False)

@@ -65,7 +65,7 @@ def _painting(args) -> int:
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
                             bc_iterations=args.bc_iterations, processes=args.processes,
-                            record_html=not args.no_html)
+                            record_html=not args.no_html, evaluate_imitation=not args.no_imitation)
     run_painting(config, args.out, progress=not args.no_progress)
     return 0
 
@@ -151,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executions", type=int, default=10, help="executions per context")
     p.add_argument("--gamp-seconds", type=float, default=90.0, help="budget of the adversarial phase")
     p.add_argument("--gamp-iterations", type=int, default=None, help="optional cap (with the seconds)")
-    p.add_argument("--bc-iterations", type=int, default=150)
+    p.add_argument("--bc-iterations", type=int, default=300)
+    p.add_argument("--no-imitation", action="store_true", help="skip executing the BC initialization")
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--no-progress", action="store_true")

@@ -49,7 +49,7 @@ class PaintingConfig:
     kp_max: float = 400.0             # bounds keep the discrete closed loop stable at dt = 0.02 s
     kv_max: float = 40.0
     full_noise: bool = False          # diagonal Σ_p(t): full factors overfit 7 demos (test BD ×2)
-    bc_iterations: int = 150
+    bc_iterations: int = 300          # diagonal noise: 250–400 fit best (600 overfits the 7 demos)
     bc_learning_rate: float = 0.05
     gamp_seconds: float = 90.0        # wall-clock budget of the adversarial phase
     gamp_iterations: int | None = None
@@ -64,6 +64,7 @@ class PaintingConfig:
     bd_reg: tuple = (4e-6, 1e-4)
     processes: int = 2
     record_html: bool = True
+    evaluate_imitation: bool = True   # also execute the BC initialization (the "imitation" row)
 
     def __post_init__(self):
         for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
@@ -121,7 +122,9 @@ def draw_test_contexts(demos, config: PaintingConfig) -> dict:
 
 
 def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
-    """(policy, figures): BC of the product, then Algorithm 1 with the per-space discriminator."""
+    """(policy, its BC initialization, figures): BC of the product, then Algorithm 1 with the
+    per-space discriminator."""
+    import copy
     from ..dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
     from ..policies import TimeProductOfPolicies
     from ..training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning
@@ -133,6 +136,7 @@ def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
     nll = fit_behaviour_cloning(policy, demos, iterations=config.bc_iterations,
                                 learning_rate=config.bc_learning_rate)
     bc_seconds = time.perf_counter() - start
+    imitation = copy.deepcopy(policy)
     dynamics = DoubleIntegrator(7, demos.dt)
     initial = GaussianInitialState.fit(demos)
     generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
@@ -147,7 +151,7 @@ def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
     log(f"painting: GAMP trained in {seconds:.1f} s (BC {bc_seconds:.1f} s, NLL {nll[0]:.1f} → {nll[-1]:.2f}; "
         f"{trainer.iteration} adversarial iterations, loss {trainer.history['loss'][0]:.2f} → "
         f"{trainer.history['loss'][-1]:.2f})")
-    return policy, {"train_seconds": seconds, "bc_seconds": bc_seconds, "bc_nll": [nll[0], nll[-1]],
+    return policy, imitation, {"train_seconds": seconds, "bc_seconds": bc_seconds, "bc_nll": [nll[0], nll[-1]],
                     "gamp_iterations": trainer.iteration, "gamp_loss": trainer.history["loss"]}
 
 
@@ -168,11 +172,12 @@ def promp_tracker(promp, n_steps: int, dt: float, gains, rng: np.random.Generato
 
 
 def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: PaintingConfig,
-             duration: float) -> tuple[dict, dict]:
+             duration: float) -> tuple[dict, dict, dict]:
     """Run the executions of every context column; (rows {column: {mean, std, per_context}},
-    failure counts {column: {executions, failed, reasons}})."""
+    failure counts {column: {executions, failed, reasons}}, the first context's final poses
+    and number of stopped runs per column, for the plot)."""
     from ..systems.painting import execute_painting_many
-    rows, failures = {}, {}
+    rows, failures, first = {}, {}, {}
     for column, ctx in contexts.items():
         policies, seeds = make_jobs(column, ctx)
         runs = execute_painting_many(policies, ctx, seeds, duration, processes=config.processes)
@@ -183,11 +188,11 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
             # Executions that ran to the end but left a joint limit still have a final pose:
             # they stay in the metric (and are counted as failures); stopped ones cannot.
             usable = [e for e in executions if len(e.state) == demo_final["n_steps"]]
-            if len(usable) < 2:
-                bds.append(float("nan"))
-                continue
-            final = final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0))
-            bds.append(final_pose_bd(demo_final["poses"], final, config.bd_reg))
+            final = (final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0))
+                     if usable else np.zeros((0, 6)))
+            if column not in first:
+                first[column] = (final, len(executions) - len(usable))
+            bds.append(final_pose_bd(demo_final["poses"], final, config.bd_reg) if len(usable) >= 2 else float("nan"))
         bds = np.array(bds)
         finite = np.isfinite(bds).any()
         rows[column] = {"mean": float(np.nanmean(bds)) if finite else float("nan"),
@@ -195,7 +200,7 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
                         "per_context": bds.tolist(), "contexts_without_metric": int((~np.isfinite(bds)).sum())}
         failures[column] = {"executions": int(sum(len(e) for e in runs)), "failed": n_fail,
                             "reasons": sorted(set(reasons))[:10]}
-    return rows, failures
+    return rows, failures, first
 
 
 def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) -> dict:
@@ -208,7 +213,7 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) 
     demo_final = {"poses": final_box_poses(demos.state, demos.context), "n_steps": demos.n_steps}
     contexts = {"train": demos.context, **draw_test_contexts(demos, config)}
 
-    policy, training = train_gamp(demos, config, progress, log)
+    policy, imitation, training = train_gamp(demos, config, progress, log)
     save_checkpoint(out / "painting_gamp.pt", policy, config, extra={"train_seconds": training["train_seconds"]})
     joint = ContextualProMP.fit(demos, n_basis=config.promp_basis)
     rng = np.random.default_rng([config.seed, 11])
@@ -218,13 +223,18 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) 
         return [[base + 10 * i + k for k in range(config.n_executions)] for i in range(len(ctx))]
 
     gamp_jobs = lambda column, ctx: ([policy] * len(ctx), seeds(column, ctx))
+    imitation_jobs = lambda column, ctx: ([imitation] * len(ctx), seeds(column, ctx))
     promp_jobs = lambda column, ctx: ([promp_tracker(joint.condition(c), demos.n_steps, demos.dt, config.promp_gains,
                                                      rng, config.n_executions) for c in ctx], seeds(column, ctx))
 
-    results, failures = {}, {}
-    for method, jobs in (("promp", promp_jobs), ("gamp", gamp_jobs)):
+    results, failures, finals = {}, {}, {}
+    methods = [("promp", promp_jobs), ("gamp", gamp_jobs)]
+    if config.evaluate_imitation:
+        methods.append(("imitation", imitation_jobs))
+    for method, jobs in methods:
         start = time.perf_counter()
-        results[method], failures[method] = evaluate(method, jobs, contexts, demo_final, config, duration)
+        results[method], failures[method], finals[method] = evaluate(method, jobs, contexts, demo_final, config,
+                                                                     duration)
         log(f"painting: {method} executions in {time.perf_counter() - start:.0f} s")
     summary = {"rows": {m: {c: {"mean": v["mean"], "std": v["std"]} for c, v in r.items()} for m, r in results.items()},
                "train_seconds": training["train_seconds"],
@@ -234,7 +244,7 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) 
     write_json(out / "painting.json", summary)
     np.savez(out / "painting_losses.npz", gamp_loss=np.array(training["gamp_loss"]))
     log(format_table(summary))
-    plot_final_poses(out / "painting_final_poses.png", policy, joint, demos, contexts, demo_final, config, duration)
+    plot_final_poses(out / "painting_final_poses.png", finals, demo_final)
     if config.record_html:
         record_html(out, policy, contexts, duration, config)
     return summary
@@ -251,31 +261,27 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines) + f"\nfailed executions: {fails}; GAMP training {summary['train_seconds']:.1f} s"
 
 
-def plot_final_poses(path, policy, joint, demos, contexts, demo_final, config, duration) -> None:
-    """Final tool positions in the box frame (x, y seen from above; z against x), demos against
-    executions at the first context of each column, per method."""
+def plot_final_poses(path, finals, demo_final) -> None:
+    """Final tool positions in the box frame (x, y seen from above), the demonstrations against
+    the executions at the first context of each column, one row per method."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ..systems.painting import execute_painting
-    rng = np.random.default_rng([config.seed, 13])
-    columns = list(contexts)
-    fig, axes = plt.subplots(2, len(columns), figsize=(3.2 * len(columns), 6.2), squeeze=False)
+    methods = list(finals)
+    columns = list(finals[methods[0]])
+    fig, axes = plt.subplots(len(methods), len(columns), figsize=(3.2 * len(columns), 3.1 * len(methods)),
+                             squeeze=False)
     demo = demo_final["poses"] * 1000.0
-    for j, column in enumerate(columns):
-        c = contexts[column][0]
-        seeds = [90_000 + k for k in range(config.n_executions)]
-        runs = {"gamp": execute_painting(policy, c, seeds, duration),
-                "promp": execute_painting(promp_tracker(joint.condition(c), demos.n_steps, demos.dt,
-                                                        config.promp_gains, rng, config.n_executions), c, seeds, duration)}
-        for i, (method, color) in enumerate((("promp", "tab:orange"), ("gamp", "tab:green"))):
+    colors = {"promp": "tab:orange", "gamp": "tab:green", "imitation": "tab:purple"}
+    for i, method in enumerate(methods):
+        for j, column in enumerate(columns):
+            final, stopped = finals[method][column]
             ax = axes[i, j]
             ax.scatter(demo[:, 0], demo[:, 1], color="tab:blue", s=18, label="demos")
-            usable = [e for e in runs[method] if len(e.state) == demos.n_steps]
-            if usable:
-                final = final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0)) * 1000.0
-                ax.scatter(final[:, 0], final[:, 1], color=color, s=18, marker="x", label=method)
-            ax.set_title(f"{method}, {column}", fontsize=9)
+            if len(final):
+                ax.scatter(final[:, 0] * 1000.0, final[:, 1] * 1000.0, color=colors.get(method, "tab:red"), s=18,
+                           marker="x", label=method)
+            ax.set_title(f"{method}, {column}" + (f" ({stopped} stopped)" if stopped else ""), fontsize=9)
             ax.set_xlabel("x in box frame (mm)")
             ax.set_ylabel("y in box frame (mm)")
             ax.legend(fontsize=7)

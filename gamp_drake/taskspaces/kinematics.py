@@ -55,6 +55,12 @@ class KinematicChain:
         if joint_names is not None and tuple(joint_names) != self.joint_names:
             raise ValueError(f"joint_names: the chain to {self.frame_name!r} has {self.joint_names}")
 
+    def __getstate__(self):
+        # The memo holds the last call's tensors (maybe part of an autograd graph): not state.
+        state = dict(self.__dict__)
+        state["_memo"] = None
+        return state
+
     @property
     def n_joints(self) -> int:
         return len(self.joint_names)

@@ -1,0 +1,71 @@
+"""Timed figures of the painting task (`gamp-drake painting`); prints one JSON object.
+
+bc_iteration_ms: one behaviour-cloning step of the three-expert product on the 7 demos
+(1,575 states); gamp_iteration_ms: one adversarial iteration (28 rollouts of T = 225 through
+the product, the block-diagonal discriminator, backward); rollout_ms / backward_ms: its parts;
+execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
+plant; the diagram reused across executions, as the evaluation does) and promp_execution_s the
+same for a ProMP tracker; train_seconds_estimate: BC (300 steps) + the 90 s adversarial budget
+is what the CLI spends (the issue's target: ≤ 120 s).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    from gamp_drake.baselines.promp import ContextualProMP
+    from gamp_drake.data.painting import build_painting_dataset
+    from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
+    from gamp_drake.experiments.painting import PaintingConfig, painting_task_maps, promp_tracker
+    from gamp_drake.policies import TimeProductOfPolicies
+    from gamp_drake.systems.painting import execute_painting
+    from gamp_drake.training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning
+    cfg = PaintingConfig()
+    demos = build_painting_dataset(cfg.n_demos, seed=0)
+    policy = TimeProductOfPolicies.from_demonstrations(painting_task_maps(), demos, n_basis=cfg.n_basis,
+                                                       kp_init=cfg.kp_init, kp_max=cfg.kp_max, kv_max=cfg.kv_max,
+                                                       full_noise=cfg.full_noise)
+    start = time.perf_counter()
+    fit_behaviour_cloning(policy, demos, iterations=20, learning_rate=cfg.bc_learning_rate)
+    figures = {"bc_iteration_ms": round((time.perf_counter() - start) / 20 * 1e3, 1)}
+    dynamics = DoubleIntegrator(7, demos.dt)
+    initial = GaussianInitialState.fit(demos)
+    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
+    trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
+                            Algorithm1Config(n_dynamics=1, n_samples=cfg.n_samples, learning_rate=cfg.learning_rate,
+                                             q_data_shrinkage=cfg.q_data_shrinkage), generator=generator)
+    trainer.train(iterations=1, progress=False)
+    start = time.perf_counter()
+    trainer.train(iterations=5, progress=False)
+    figures["gamp_iteration_ms"] = round((time.perf_counter() - start) / 5 * 1e3, 1)
+    noise = generator.noise(1, cfg.n_samples, torch.Generator().manual_seed(0))
+    start = time.perf_counter()
+    trajectory = generator.rollout_time_major([DynamicsParameters()], noise)
+    figures["rollout_ms"] = round((time.perf_counter() - start) * 1e3, 1)
+    start = time.perf_counter()
+    generator.features(trajectory).sum().backward()
+    figures["backward_ms"] = round((time.perf_counter() - start) * 1e3, 1)
+    duration = demos.n_steps * demos.dt
+    execute_painting(policy, demos.context[0], [0], duration)  # warm-up
+    start = time.perf_counter()
+    execute_painting(policy, demos.context[0], [1, 2, 3], duration)
+    figures["execution_s"] = round((time.perf_counter() - start) / 3, 3)
+    joint = ContextualProMP.fit(demos, n_basis=cfg.promp_basis)
+    trackers = promp_tracker(joint.condition(demos.context[0]), demos.n_steps, demos.dt, cfg.promp_gains,
+                             np.random.default_rng(0), 3)
+    start = time.perf_counter()
+    execute_painting(trackers, demos.context[0], [1, 2, 3], duration)
+    figures["promp_execution_s"] = round((time.perf_counter() - start) / 3, 3)
+    figures["train_seconds_estimate"] = round(cfg.bc_iterations * figures["bc_iteration_ms"] / 1e3 + cfg.gamp_seconds, 1)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
