@@ -1,12 +1,12 @@
 """Timed figures of the painting task (`gamp-drake painting`); prints one JSON object.
 
-bc_iteration_ms: one behaviour-cloning step of the three-expert product on the 7 demos
-(1,575 states); gamp_iteration_ms: one adversarial iteration (28 rollouts of T = 225 through
+bc_seconds: the CLI's behaviour cloning (300 steps of the three-expert product on the 7 demos,
+1,575 states); gamp_iteration_ms: one adversarial iteration (28 rollouts of T = 225 through
 the product, the block-diagonal discriminator, backward); rollout_ms / backward_ms: its parts;
 execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
 plant; the diagram reused across executions, as the evaluation does) and promp_execution_s the
-same for a ProMP tracker; train_seconds_estimate: BC (300 steps) + the 90 s adversarial budget
-is what the CLI spends (the issue's target: ≤ 120 s).
+same for a ProMP tracker; train_seconds_estimate: bc_seconds + the 90 s adversarial budget, what
+the CLI spends (the issue's target: ≤ 120 s). Torch keeps its default threads, as in the CLI.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import torch
 
 
 def main() -> None:
-    torch.set_num_threads(1)
     from gamp_drake.baselines.promp import ContextualProMP
     from gamp_drake.data.painting import build_painting_dataset
     from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
@@ -33,8 +32,8 @@ def main() -> None:
                                                        kp_init=cfg.kp_init, kp_max=cfg.kp_max, kv_max=cfg.kv_max,
                                                        full_noise=cfg.full_noise)
     start = time.perf_counter()
-    fit_behaviour_cloning(policy, demos, iterations=20, learning_rate=cfg.bc_learning_rate)
-    figures = {"bc_iteration_ms": round((time.perf_counter() - start) / 20 * 1e3, 1)}
+    fit_behaviour_cloning(policy, demos, iterations=cfg.bc_iterations, learning_rate=cfg.bc_learning_rate)
+    figures = {"bc_seconds": round(time.perf_counter() - start, 2)}
     dynamics = DoubleIntegrator(7, demos.dt)
     initial = GaussianInitialState.fit(demos)
     generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
@@ -63,7 +62,7 @@ def main() -> None:
     start = time.perf_counter()
     execute_painting(trackers, demos.context[0], [1, 2, 3], duration)
     figures["promp_execution_s"] = round((time.perf_counter() - start) / 3, 3)
-    figures["train_seconds_estimate"] = round(cfg.bc_iterations * figures["bc_iteration_ms"] / 1e3 + cfg.gamp_seconds, 1)
+    figures["train_seconds_estimate"] = round(figures["bc_seconds"] + cfg.gamp_seconds, 1)
     print(json.dumps(figures))
 
 
