@@ -183,3 +183,11 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     cfg = seen["config"]
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
             cfg.evaluate_imitation) == (3, 5, 4, 12.0, False, False)
+
+
+@pytest.mark.slow
+def test_painting_tutorial_runs_top_to_bottom(monkeypatch):
+    import runpy
+    from pathlib import Path
+    monkeypatch.setenv("TUTORIAL_ITERATIONS", "1")
+    runpy.run_path(str(Path(__file__).resolve().parents[1] / "notebooks" / "02_painting_product_of_policies.py"))
