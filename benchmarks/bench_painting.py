@@ -56,7 +56,7 @@ def main() -> None:
     start = time.perf_counter()
     execute_painting(policy, demos.context[0], [1, 2, 3], duration)
     figures["execution_s"] = round((time.perf_counter() - start) / 3, 3)
-    joint = ContextualProMP.fit(demos, n_basis=cfg.promp_basis)
+    joint = ContextualProMP.fit(demos, n_basis=cfg.promp_basis, context_reg=cfg.promp_context_reg)
     trackers = promp_tracker(joint.condition(demos.context[0]), demos.n_steps, demos.dt, cfg.promp_gains,
                              np.random.default_rng(0), 3)
     start = time.perf_counter()
