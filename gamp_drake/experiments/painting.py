@@ -19,6 +19,7 @@ standard deviation scaled by σ_c (the same standard-normal draws for every σ_c
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -94,13 +95,18 @@ def painting_task_maps():
     return [IdentityMap(7), PoseMap(chain, TOOL_DOWN), PoseMap(chain, TOOL_DOWN, in_object_frame=True)]
 
 
+@functools.lru_cache(maxsize=1)
+def _box_pose_map():
+    # Built once per process: the metric runs for every context of every method.
+    return painting_task_maps()[2]
+
+
 def final_box_poses(states, contexts) -> np.ndarray:
     """Final tool pose in the box frame [p, rotation vector] (n, 6) of [q, q̇] trajectories
     (n, T, 14) with their contexts (n, 12)."""
-    box_map = painting_task_maps()[2]
-    q = torch.as_tensor(np.asarray(states)[:, -1, :7])
+    q = torch.as_tensor(np.asarray(states)[:, -1, :7].copy())
     with torch.no_grad():
-        return box_map(q, torch.as_tensor(np.asarray(contexts, float))).numpy()
+        return _box_pose_map()(q, torch.as_tensor(np.asarray(contexts, float))).numpy()
 
 
 def final_pose_bd(reference, samples, reg) -> float:
