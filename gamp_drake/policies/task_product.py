@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..taskspaces.maps import task_space_states
+from ..taskspaces.maps import task_space_accelerations, task_space_states
 from .mlp import MLPGaussianPolicy
 from .product import GaussianExpert, control_map, product_log_prob, product_of_experts, sample_product
 from .time_feedback import TimeFeedbackPolicy
@@ -56,14 +56,11 @@ class ProductOfPolicies(nn.Module):
         """Standardize each expert by the demos seen in its task space: inputs [y_p, ẏ_p],
         outputs ÿ_p = J_p ẍ + J̇_p ẋ (ẍ = u, or u / mass under force control)."""
         context = None if demos.context is None else torch.tensor(demos.step_context())
-        state = torch.as_tensor(demos.state)
         acc = torch.as_tensor(demos.control) / (self.mass if self.control == "force" else 1.0)
-        x, xdot = state[..., :self.control_dim], state[..., self.control_dim:]
         with torch.no_grad():
-            for (z, J), task_map, expert in zip(self.task_states(state, context), self.task_maps, self.experts):
-                ydd = (J @ acc.unsqueeze(-1)).squeeze(-1)
-                jdot = task_map.jacobian_dot_velocity(x, xdot, context)
-                expert.set_normalization(z, ydd if jdot is None else ydd + jdot)
+            for (z, ydd), expert in zip(task_space_accelerations(self.task_maps, demos.state, acc, context),
+                                        self.experts):
+                expert.set_normalization(z, ydd)
         return self
 
     def task_states(self, state, context=None):
@@ -72,16 +69,13 @@ class ProductOfPolicies(nn.Module):
 
     def experts_at(self, state, context=None) -> list[GaussianExpert]:
         experts = []
-        xi = torch.as_tensor(state, dtype=torch.float64)
-        x, xdot = xi[..., :self.control_dim], xi[..., self.control_dim:]
-        for (z, J), (task_map, expert) in zip(self.task_states(state, context),
-                                              zip(self.task_maps, self.experts)):
+        for (z, J, jdot), expert in zip(task_space_states(self.task_maps, state, context, with_bias=True),
+                                        self.experts):
             if hasattr(expert, "precision_factor"):  # no factorization of Σ_p needed
                 mean, root = expert.precision_factor(z)
                 chol = None
             else:
                 (mean, chol), root = expert(z), None
-            jdot = task_map.jacobian_dot_velocity(x, xdot, context)
             if self.control == "force":
                 M = self.mass * torch.eye(self.control_dim, dtype=torch.float64)
                 A, b = control_map("force", J, jdot, M.expand(J.shape[:-2] + M.shape))
@@ -185,12 +179,9 @@ class TimeProductOfPolicies(nn.Module):
         into its space: states [y_p, ẏ_p], accelerations ÿ_p = J_p ẍ + J̇_p ẋ."""
         from ..data import Demonstrations
         context = None if demos.context is None else torch.tensor(demos.step_context())
-        state = torch.as_tensor(demos.state)
-        acc = torch.as_tensor(demos.control)
         experts = []
         with torch.no_grad():
-            for z, J, bias in task_space_states(task_maps, state, context, with_bias=True):
-                ydd = (J @ acc.unsqueeze(-1)).squeeze(-1) + (0 if bias is None else bias)
+            for z, ydd in task_space_accelerations(task_maps, demos.state, demos.control, context):
                 space = Demonstrations(state=z.numpy(), control=ydd.numpy(), dt=demos.dt)
                 experts.append(TimeFeedbackPolicy.from_demonstrations(
                     space, n_basis=n_basis, kp_init=kp_init, kv_init=kv_init, **kwargs))

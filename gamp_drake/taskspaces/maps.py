@@ -123,6 +123,17 @@ def task_space_states(task_maps, state, context=None, with_bias: bool = False):
     return out
 
 
+def task_space_accelerations(task_maps, state, acceleration, context=None):
+    """[(z_p, ÿ_p)] for states ξ = [x, ẋ] and accelerations ẍ: ÿ_p = J_p ẍ + J̇_p ẋ, what each
+    expert of a product sees of (demonstrated) motions (initialization, normalization)."""
+    acc = torch.as_tensor(acceleration, dtype=torch.float64)
+    out = []
+    for z, J, bias in task_space_states(task_maps, state, context, with_bias=True):
+        ydd = (J @ acc.unsqueeze(-1)).squeeze(-1)
+        out.append((z, ydd if bias is None else ydd + bias))
+    return out
+
+
 def planar_pose_context(position, angle):
     """Context [p, vec(R(angle))] of a 2-D object pose, for ObjectFrameMap(2)."""
     position = torch.as_tensor(position, dtype=torch.float64)

@@ -10,7 +10,9 @@ import numpy as np
 import torch
 from torch.func import jacrev, jvp, vmap
 
-from .maps import TaskMap
+from .maps import ObjectFrameMap, TaskMap
+
+_OBJECT_FRAME = ObjectFrameMap(3)  # the context layout [p, row-major R] of an object pose
 
 
 def rotation_log(R):
@@ -70,12 +72,8 @@ class PoseMap(TaskMap):
         flat_q = q.reshape(-1, q.shape[-1])
         flat_extra = [torch.as_tensor(e, dtype=torch.float64).reshape(-1, q.shape[-1]) for e in extra]
         if self.in_object_frame:
-            if context is None:
-                raise ValueError("context: this map needs the object pose [p (3), row-major R (9)]")
-            c = torch.as_tensor(context, dtype=torch.float64)
-            if c.shape[-1] != 12:
-                raise ValueError(f"context: expected (..., 12) = position and row-major rotation, got {tuple(c.shape)}")
-            c = c.expand(batch + (12,)).reshape(-1, 12)
+            p_o, R_o = self._object(context, batch)
+            c = torch.cat([p_o, R_o.reshape(batch + (9,))], -1).reshape(-1, 12)
         else:
             c = torch.zeros(flat_q.shape[0], 12, dtype=torch.float64)
         out = vmap(fn)(flat_q, c, *flat_extra)
@@ -87,11 +85,8 @@ class PoseMap(TaskMap):
             return None
         if context is None:
             raise ValueError("context: this map needs the object pose [p (3), row-major R (9)]")
-        c = torch.as_tensor(context, dtype=torch.float64)
-        if c.shape[-1] != 12:
-            raise ValueError(f"context: expected (..., 12) = position and row-major rotation, got {tuple(c.shape)}")
-        c = c.expand(batch + (12,))
-        return c[..., :3], c[..., 3:].reshape(batch + (3, 3))
+        p_o, R_o = _OBJECT_FRAME.split(context)  # validates the 12-D layout
+        return p_o.expand(batch + (3,)), R_o.expand(batch + (3, 3))
 
     def _angular_terms(self, x, xdot, context):
         q = torch.as_tensor(x, dtype=torch.float64)
