@@ -83,18 +83,19 @@ def test_dynamics_update_fits_the_ensemble_to_executions():
         assert torch.equal(p.detach(), q)  # the policy stayed frozen
 
 
-@pytest.mark.parametrize("inputs", ["state", "state_command"])
-def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients(inputs):
+@pytest.mark.parametrize("inputs,learn_mass", [("state", False), ("state_command", False), ("state", True)])
+def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients(inputs, learn_mass):
     """The numba rollout and adjoint equal the per-step torch graph: trajectories and the
     gradients of a loss with respect to the policy and to every ensemble parameter, for a
-    perturbation of the state and of the state and the command."""
+    perturbation of the state, of the state and the command, and with learned per-axis masses."""
     demos = demos_3d()
     torch.manual_seed(0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
     ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
                                      force_noise_std=0.7, inputs=inputs, reference_commands=demos.control,
-                                     seed=2)
+                                     learn_mass=learn_mass, mass_spread=0.4 if learn_mass else 0.0, seed=2)
     assert ens.weights[0].shape[1] == (9 if inputs == "state_command" else 6)
+    assert (ens.mass_parameter.requires_grad, float(ens.log_mass_ratio.detach().abs().max()) > 0.1) == (learn_mass, learn_mass)
     init = GaussianInitialState.fit(demos)
     params = [DynamicsParameters(init_position_noise_std=0.01)] * 3
     fast = EnsembleTrajectoryGenerator(policy, ens, init, 30)
@@ -200,3 +201,75 @@ def test_surface_spring_damper_holds_a_pressing_point_mass():
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-7, atol=1e-9)
     with pytest.raises(ValueError, match="surface"):
         PerturbedPointMassEnsemble(1, 2, 0.01, 3.0, surface=(0.4, 1e4, 200.0))
+
+
+class HeavyRobot(FakeRobot):
+    """The FakeRobot's loop with a heavier real mass (6 kg along every axis) and no push."""
+
+    def __call__(self, policy, starts, seeds, discriminator):
+        from gamp_drake.systems.hardware import ExecutionRecord
+        T = self.demos.n_steps
+        real = DoubleIntegrator(3, self.demos.dt, mass=6.0)
+        with torch.no_grad():
+            K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.step_phase(T)))
+        records = []
+        for p0, seed in zip(starts, seeds):
+            rng = np.random.default_rng(seed)
+            x, states, controls = np.concatenate([p0, np.zeros(3)]), [], []
+            for t in range(T):
+                u = k[t] - K[t] @ x + S[t] @ rng.standard_normal(3)
+                states.append(x)
+                controls.append(u)
+                x = real.step(x, u)
+            records.append(ExecutionRecord(np.array(states), np.array(controls), self.demos.dt, 1.0, None, None))
+        return records
+
+
+def test_learned_apparent_mass_moves_towards_the_real_mass_and_is_bounded():
+    from gamp_drake.training import Algorithm2, Algorithm2Config
+    demos = demos_3d()
+    loop = Algorithm2(demos, HeavyRobot(demos), Algorithm2Config(
+        n_members=3, n_executions=6, policy_iterations=20, dynamics_iterations=150, n_basis=8,
+        perturbation_std=0.5, learn_mass=True, mass_spread=0.1, keep_best_model=False))
+    figures = loop.iterate()
+    mass = np.array(figures["apparent_mass"])
+    assert mass.shape == (3, 3) and mass[:, :2].mean() > 4.5, mass  # from ~3 kg towards 6 kg in the plane
+    assert figures["model_vs_real_bd_after"] < 0.5 * figures["model_vs_real_bd_before"]
+    bounded = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, learn_mass=True, max_mass_ratio=4.0)
+    with torch.no_grad():
+        bounded.mass_parameter.fill_(100.0)
+    np.testing.assert_allclose(bounded.apparent_mass.detach().numpy(), 12.0)
+    with pytest.raises(ValueError, match="mass_spread"):
+        PerturbedPointMassEnsemble(1, 3, 0.01, 3.0, mass_spread=0.2)
+
+
+def test_dynamics_update_keeps_the_best_model_it_visits():
+    """A dynamics update that wanders (a far too large learning rate) ends on the best model it
+    visited under the selection score, never worse than where it started; without the selection
+    it ends worse."""
+    from dataclasses import replace
+    from gamp_drake.training import Algorithm2, Algorithm2Config
+    from gamp_drake.training.algorithm2 import _BestModel
+    demos = demos_3d()
+    results = {}
+    for keep in (True, False):
+        cfg = Algorithm2Config(n_members=2, n_executions=6, policy_iterations=20, dynamics_iterations=60,
+                               n_basis=8, keep_best_model=keep, select_every=5, seed=3)
+        cfg.dynamics = replace(cfg.dynamics, learning_rate=3.0, grad_clip=0.0)
+        loop = Algorithm2(demos, HeavyRobot(demos), cfg)
+        start = None
+
+        def executor(policy, starts, seeds, discriminator, robot=HeavyRobot(demos)):
+            nonlocal start
+            records = robot(policy, starts, seeds, discriminator)
+            ex = np.stack([r.state for r in records])
+            start = _BestModel(loop, ex, GaussianInitialState.fit(Demonstrations(
+                state=ex, control=np.stack([r.control for r in records]), dt=demos.dt)), seed=7_000)
+            return records
+        loop.executor = executor
+        figures = loop.iterate()
+        results[keep] = (start.bd, _BestModel(loop, start.real, start.initial, seed=7_000).bd, figures)
+    kept_start, kept_end, kept = results[True]
+    assert kept_end <= kept_start + 1e-12 and "dynamics_selected_iteration" in kept
+    free_start, free_end, _ = results[False]
+    assert free_end > free_start

@@ -194,3 +194,88 @@ def test_free_box_rests_on_the_table_where_placed():
     pc = hw.plant.GetMyContextFromRoot(sim.get_context())
     centre = hw.plant.EvalBodyPoseInWorld(pc, hw.plant.GetBodyByName("box")).translation()
     np.testing.assert_allclose(centre, [tip[0] + 0.15, 0.2, table + 0.03], atol=1e-3)
+
+
+def test_force_scale_is_the_largest_feasible_fraction():
+    from gamp_drake.systems.controllers import force_scale
+    rng = np.random.default_rng(0)
+    limit = np.array([87.0] * 4 + [12.0] * 3)
+    for _ in range(200):
+        rest = rng.uniform(-0.9, 0.9, 7) * limit
+        force = rng.normal(0.0, 30.0, 7)
+        alpha = force_scale(rest, force, limit)
+        assert 0.0 <= alpha <= 1.0
+        assert np.all(np.abs(rest + alpha * force) <= limit + 1e-9)
+        if alpha < 1.0:  # any larger fraction breaks a limit
+            assert np.any(np.abs(rest + (alpha + 1e-6) * force) > limit)
+
+
+def test_force_controller_decouples_the_wrist_and_keeps_orientation_torque_under_saturation():
+    """With the decoupling moment, a tip force gives no angular acceleration of the pen (from
+    rest, q̈ = M⁻¹ τ_f); without it, it spins the wrist. A force beyond the wrist's torque
+    budget is scaled down, leaving the orientation and posture torques intact."""
+    from gamp_drake.systems.controllers import CartesianForceController
+    plant = MultibodyPlant(0.0)
+    panda = add_panda(plant)
+    plant.Finalize()
+    pen = panda.frames["pen_tip"]
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, Q_REFERENCE)
+    from pydrake.multibody.tree import JacobianWrtVariable
+    J = plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, pen, np.zeros(3),
+                                          plant.world_frame(), plant.world_frame())
+    M = plant.CalcMassMatrix(context)
+    f = np.array([20.0, -10.0, 5.0])
+    angular = {}
+    for decouple in (True, False):
+        ctrl = CartesianForceController(plant, panda.model, pen, decouple_orientation=decouple)
+        cc = ctrl.CreateDefaultContext()
+        ctrl.GetInputPort("robot_state").FixValue(cc, np.concatenate([Q_REFERENCE, np.zeros(7)]))
+        torques = []
+        for force in (f, np.zeros(3)):
+            ctrl.GetInputPort("force").FixValue(cc, force)
+            torques.append(ctrl.GetOutputPort("torque").Eval(cc).copy())
+        qdd = np.linalg.solve(M, torques[0] - torques[1])
+        angular[decouple] = np.linalg.norm(J[:3] @ qdd)
+        linear = J[3:] @ qdd
+        assert linear @ f > 0  # the tip accelerates along the force
+    assert angular[True] < 1e-8 * angular[False] + 1e-9 and angular[False] > 1.0
+    ctrl = CartesianForceController(plant, panda.model, pen)
+    cc = ctrl.CreateDefaultContext()
+    ctrl.GetInputPort("robot_state").FixValue(cc, np.concatenate([Q_REFERENCE, np.zeros(7)]))
+    ctrl.GetInputPort("force").FixValue(cc, np.zeros(3))
+    rest = ctrl.GetOutputPort("torque").Eval(cc).copy()
+    ctrl.GetInputPort("force").FixValue(cc, 1e4 * f)  # far beyond every limit
+    saturated = ctrl.GetOutputPort("torque").Eval(cc)
+    assert np.all(np.abs(saturated) <= TORQUE_LIMIT + 1e-9)
+    tau_force = saturated - rest  # α τ_f: parallel to the unsaturated force's torque
+    ctrl.GetInputPort("force").FixValue(cc, f)
+    direction = ctrl.GetOutputPort("torque").Eval(cc) - rest
+    cos = tau_force @ direction / (np.linalg.norm(tau_force) * np.linalg.norm(direction))
+    assert cos > 1 - 1e-9 and np.any(np.isclose(np.abs(saturated), TORQUE_LIMIT))
+
+
+def test_exploration_noise_is_held_for_the_model_step():
+    """The policy's noise source is redrawn every noise_period (default: the 10 ms record
+    period), not every 1 ms policy update; a period below the policy's is refused."""
+    from gamp_drake.systems.hardware import scripted_letter_policy
+    tip = reference_tip_position()
+    path = np.zeros((20, 2))
+    policy, _ = scripted_letter_policy(path, 0.01, tip, tip[2] + 0.05)
+    hw = build_hardware_diagram(policy, 0.2)
+    sim = Simulator(hw.diagram)
+    ctx = sim.get_mutable_context()
+    from pydrake.common import RandomGenerator
+    hw.diagram.SetRandomContext(ctx, RandomGenerator(3))
+    noise = hw.diagram.GetSubsystemByName("policy_noise")
+    sim.Initialize()
+    samples = []
+    for t in (0.0015, 0.0045, 0.0085, 0.0115, 0.0145):
+        sim.AdvanceTo(t)
+        samples.append(noise.get_output_port().Eval(noise.GetMyContextFromRoot(ctx)).copy())
+    np.testing.assert_array_equal(samples[0], samples[1])
+    np.testing.assert_array_equal(samples[1], samples[2])
+    assert not np.allclose(samples[2], samples[3])
+    np.testing.assert_array_equal(samples[3], samples[4])
+    with pytest.raises(ValueError, match="noise_period"):
+        build_hardware_diagram(policy, 0.2, noise_period=1e-4)

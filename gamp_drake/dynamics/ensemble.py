@@ -13,7 +13,7 @@ from .double_integrator import DoubleIntegrator
 class PerturbedPointMassEnsemble(nn.Module):
     """L models of a point mass m in `dim` dimensions, ξ = [p, ṗ], command f (force):
 
-        ξ_{t+1} = A ξ_t + B (f_t + g_j(ξ_t)),   j = 1 … L,
+        ξ_{t+1} = A ξ_t + B M_j⁻¹ m (f_t + g_j(ξ_t)),   j = 1 … L,
 
     plus force noise σ_j η_t (σ_j = exp(log_force_noise_std[j]), learned too)
     (A, B: the exact zero-order-hold double integrator) with g_j an MLP (`hidden` tanh layers,
@@ -22,12 +22,20 @@ class PerturbedPointMassEnsemble(nn.Module):
     scaled at construction so that each member's perturbation has `perturbation_std` (N) standard
     deviation over `reference_states` (e.g. the demonstrations): a prior of unknown forces of the
     right size, and an ensemble whose spread expresses that ignorance.
+
+    M_j = m · diag(exp(ℓ_j)): each member's apparent mass per axis. With learn_mass=False it
+    stays m (the plain point mass); with learn_mass=True it is learned with the rest: a robot's
+    task-space inertia is neither m nor isotropic, and a force that scales with the command is
+    what a state-dependent g_j cannot express. ℓ_j = log(r) tanh(w_j / log(r)) keeps the mass
+    within [m / r, m r] (r = max_mass_ratio; an axis the executions hardly move would otherwise
+    drift to any mass), with w_j ~ N(0, mass_spread²) at the start.
     """
 
     def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
                  hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
                  force_noise_std: float = 1.0, surface=None, inputs: str = "state",
-                 reference_commands=None, seed: int = 0):
+                 reference_commands=None, learn_mass: bool = False, mass_spread: float = 0.0,
+                 max_mass_ratio: float = 8.0, seed: int = 0):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
@@ -64,6 +72,16 @@ class PerturbedPointMassEnsemble(nn.Module):
         # The aleatoric part: i.i.d. Gaussian force noise per member, learned with the rest.
         self.log_force_noise_std = nn.Parameter(torch.full((n_members,), float(np.log(max(force_noise_std, 1e-6))),
                                                            dtype=torch.float64))
+        if mass_spread < 0 or (mass_spread > 0 and not learn_mass):
+            raise ValueError(f"mass_spread: expected ≥ 0 and only with learn_mass=True, got {mass_spread}")
+        if not max_mass_ratio > 1:
+            raise ValueError(f"max_mass_ratio: expected > 1, got {max_mass_ratio}")
+        self.learn_mass, self.max_mass_ratio = bool(learn_mass), float(max_mass_ratio)
+        w = float(mass_spread) * torch.randn((n_members, dim), generator=g, dtype=torch.float64)
+        if self.learn_mass:
+            self.mass_parameter = nn.Parameter(w)
+        else:
+            self.register_buffer("mass_parameter", w)
         # Standardization of the MLP's input [ξ] or [ξ, u].
         self.register_buffer("input_mean", torch.zeros(n_in, dtype=torch.float64))
         self.register_buffer("input_scale", torch.ones(n_in, dtype=torch.float64))
@@ -104,6 +122,22 @@ class PerturbedPointMassEnsemble(nn.Module):
     def force_noise_std(self) -> torch.Tensor:
         return torch.exp(self.log_force_noise_std)
 
+    @property
+    def log_mass_ratio(self) -> torch.Tensor:
+        """ℓ_j = log(M_j / m) per member and axis (L, dim), bounded by ± log(max_mass_ratio)."""
+        bound = float(np.log(self.max_mass_ratio))
+        return bound * torch.tanh(self.mass_parameter / bound)
+
+    @property
+    def inverse_mass_ratio(self) -> torch.Tensor:
+        """m / M_j per member and axis (L, dim): what scales each member's total force."""
+        return torch.exp(-self.log_mass_ratio)
+
+    @property
+    def apparent_mass(self) -> torch.Tensor:
+        """Each member's apparent mass per axis (L, dim), kg."""
+        return self.mass * torch.exp(self.log_mass_ratio)
+
     def perturbation(self, state, command=None):
         """g_j(ξ) or g_j(ξ, u) (L, N, dim) for states (L, N, 2·dim) and commands (L, N, dim)
         (member j on row j)."""
@@ -131,20 +165,23 @@ class PerturbedPointMassEnsemble(nn.Module):
         total = force + self.perturbation(state, force if command is None else command)
         if self.surface is not None:
             total = total + self.surface_force(state)
-        return state @ self._A_t + total @ self._B_t
+        return state @ self._A_t + (total * self.inverse_mass_ratio[:, None, :]) @ self._B_t
 
     def member(self, j: int) -> "PerturbedPointMassEnsemble":
         """A one-member ensemble holding copies of member j's parameters."""
         single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface,
-                                            inputs=self.inputs)
+                                            inputs=self.inputs, learn_mass=self.learn_mass,
+                                            max_mass_ratio=self.max_mass_ratio)
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
                 dst.copy_(src[j:j + 1])
             single.log_force_noise_std.copy_(self.log_force_noise_std[j:j + 1])
+            single.mass_parameter.copy_(self.mass_parameter[j:j + 1])
             single.input_mean.copy_(self.input_mean)
             single.input_scale.copy_(self.input_scale)
         return single
 
     def to_dict(self) -> dict:
         return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
-                "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs}
+                "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs, "learn_mass": self.learn_mass,
+                "max_mass_ratio": self.max_mass_ratio}

@@ -16,15 +16,26 @@ from .rollout import (_force_adjoint, _linear_step, _np, _policy_command, _polic
                       _state_adjoint)
 
 
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _tanh(v):
+    """tanh through one exp (exact to rounding): numba's np.tanh is ~4× slower and was most
+    of the forward pass's time."""
+    e = np.exp(-2.0 * abs(v))
+    t = (1.0 - e) / (1.0 + e)
+    return t if v >= 0.0 else -t
+
+
 @numba.njit(cache=True, fastmath=True)
-def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta,
-                      surface, Z, H1, H2):
-    """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t; ξ_{t+1} = A ξ_t + B (u_t + g_j(ξ_t) + σ_j η_t),
+def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, inv_mass, xi0, eps, eta,
+                      surface, Z, H1, H2, F):
+    """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t;
+    ξ_{t+1} = A ξ_t + B diag(inv_mass_j) (u_t + g_j(ξ_t) + σ_j η_t),
     g_j(z) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ẑ + b1) + b2) + b3, ẑ = (z − mean) / scale, z = ξ_t or
     [ξ_t, u_t] (W1's input width says which).
     surface = (h, k, d, on): with on > 0, the contact force max(0, k (h − z) − d ż) for z < h is
     added along the third axis (a table under a 3-D point mass).
-    Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations for the adjoint."""
+    Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations and F (T, d_u, N)
+    the total force before the mass scaling, for the adjoint."""
     T, du, N = eps.shape
     n = A.shape[0]
     L = W1.shape[0]
@@ -50,7 +61,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     for i in range(M):
                         H1[t, h, lo + i] += w * xh[c, i]
                 for i in range(M):
-                    H1[t, h, lo + i] = np.tanh(H1[t, h, lo + i])
+                    H1[t, h, lo + i] = _tanh(H1[t, h, lo + i])
             for h in range(h2):
                 for i in range(M):
                     H2[t, h, lo + i] = b2[m, 0, h]
@@ -59,7 +70,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     for i in range(M):
                         H2[t, h, lo + i] += w * H1[t, g, lo + i]
                 for i in range(M):
-                    H2[t, h, lo + i] = np.tanh(H2[t, h, lo + i])
+                    H2[t, h, lo + i] = _tanh(H2[t, h, lo + i])
             for a in range(du):
                 for i in range(M):
                     applied[a, lo + i] = Z[t, n + a, lo + i] + b3[m, 0, a] + sigma[m] * eta[t, a, lo + i]
@@ -73,13 +84,20 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                 f = surface[1] * (surface[0] - z) - surface[2] * zdot
                 if z < surface[0] and f > 0:
                     applied[2, i] += f
+        for m in range(L):
+            for a in range(du):
+                c = inv_mass[m, a]
+                for i in range(m * M, (m + 1) * M):
+                    F[t, a, i] = applied[a, i]
+                    applied[a, i] *= c
         _linear_step(A, B, Z, applied, t)
 
 
 @numba.njit(cache=True, fastmath=True)
-def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, surface, gZ,
-                       gK, gk, gS, gW1, gb1, gW2, gb2, gW3, gb3, gsigma):
-    """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = Bᵀ λ_{t+1} = dL/d(applied force)
+def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F, eps, eta, surface, gZ,
+                       gK, gk, gS, gW1, gb1, gW2, gb2, gW3, gb3, gsigma, ginv_mass):
+    """Adjoint of _ensemble_forward. With λ_t = dL/dξ_t, φ_t = diag(inv_mass_j) Bᵀ λ_{t+1} =
+    dL/d(total force)
     and (d_ξ, d_u) = J_gᵀ φ_t, g's input gradient:
     μ_t = gU_t + φ_t + d_u,  λ_t = gX_t + Aᵀ λ_{t+1} − K_tᵀ μ_t + d_ξ (+ the contact's terms),
     and the policy's, the MLPs' and σ's gradients accumulated over samples (gradients arrays
@@ -100,6 +118,16 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
     for t in range(T - 1, -1, -1):
         last = t + 1 == T
         _force_adjoint(B, lam_next, phi, last)
+        if not last:  # through the mass scaling: its gradient, then φ for the unscaled force
+            for m in range(L):
+                for a in range(du):
+                    acc = 0.0
+                    for i in range(m * M, (m + 1) * M):
+                        acc += phi[a, i] * F[t, a, i]
+                    ginv_mass[m, a] += acc
+                    c = inv_mass[m, a]
+                    for i in range(m * M, (m + 1) * M):
+                        phi[a, i] *= c
         for c in range(n_in):
             for i in range(N):
                 dz[c, i] = 0.0
@@ -184,33 +212,37 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, su
 
 
 class EnsembleRollout(torch.autograd.Function):
-    """Differentiable in K, k, S (the policy), W1, b1, W2, b2, W3, b3 and σ (the ensemble);
-    the initial states, noise, A, B and the input normalization are constants."""
+    """Differentiable in K, k, S (the policy), W1, b1, W2, b2, W3, b3, σ and the inverse mass
+    ratios (the ensemble); the initial states, noise, A, B and the input normalization are
+    constants."""
 
     @staticmethod
-    def forward(ctx, K, k, S, W1, b1, W2, b2, W3, b3, sigma, xi0, eps, eta, A, B, mean, scale, surface):
-        arrays = [_np(x) for x in (K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, xi0)]
-        K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_ = arrays
+    def forward(ctx, K, k, S, W1, b1, W2, b2, W3, b3, sigma, inv_mass, xi0, eps, eta, A, B, mean, scale,
+                surface):
+        arrays = [_np(x) for x in (K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, inv_mass, xi0)]
+        K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, inv_mass_, xi0_ = arrays
         eps_, eta_ = _np(eps), _np(eta)
         T, du, N = eps_.shape
         n = A_.shape[0]
         Z = np.empty((T, n + du, N))
         H1 = np.zeros((T, W1_.shape[2], N))
         H2 = np.zeros((T, W2_.shape[2], N))
-        _ensemble_forward(K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, xi0_,
-                          eps_, eta_, surface, Z, H1, H2)
-        ctx.arrays = (K_, A_, B_, mean_, scale_, W1_, W2_, W3_, Z, H1, H2, eps_, eta_, b1_, b2_, b3_, sigma_)
+        F = np.zeros((T, du, N))
+        _ensemble_forward(K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, inv_mass_,
+                          xi0_, eps_, eta_, surface, Z, H1, H2, F)
+        ctx.arrays = (K_, A_, B_, mean_, scale_, W1_, W2_, W3_, inv_mass_, Z, H1, H2, F, eps_, eta_,
+                      b1_, b2_, b3_, sigma_)
         ctx.surface = surface
         return torch.from_numpy(Z)
 
     @staticmethod
     def backward(ctx, grad_Z):
-        K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, b1, b2, b3, sigma = ctx.arrays
+        K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F, eps, eta, b1, b2, b3, sigma = ctx.arrays
         T, du, n = K.shape
         gK, gk, gS = np.zeros_like(K), np.zeros((T, du)), np.zeros((T, du, du))
-        grads = [np.zeros_like(x) for x in (W1, b1, W2, b2, W3, b3, sigma)]
-        _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, Z, H1, H2, eps, eta, ctx.surface, _np(grad_Z),
-                           gK, gk, gS, *grads)
+        grads = [np.zeros_like(x) for x in (W1, b1, W2, b2, W3, b3, sigma, inv_mass)]
+        _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F, eps, eta, ctx.surface,
+                           _np(grad_Z), gK, gk, gS, *grads)
         t = torch.from_numpy
         return (t(gK), t(gk), t(gS), *(t(g) for g in grads), None, None, None, None, None, None, None, None)
 
@@ -225,6 +257,6 @@ def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
     W1, W2, W3 = ensemble.weights
     b1, b2, b3 = ensemble.biases
     return EnsembleRollout.apply(K, k, S, W1, b1, W2, b2, W3, b3, ensemble.force_noise_std,
-                                 torch.as_tensor(xi0, dtype=torch.float64), eps, eta,
+                                 ensemble.inverse_mass_ratio, torch.as_tensor(xi0, dtype=torch.float64), eps, eta,
                                  torch.as_tensor(ensemble.A), torch.as_tensor(ensemble.B),
                                  ensemble.input_mean, ensemble.input_scale, surface)

@@ -55,7 +55,8 @@ def _panda_draw(args) -> int:
                              dynamics_seconds=args.dynamics_seconds, single_model_inits=args.single_inits,
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
-                             record_html=not args.no_html, model_inputs=args.model_inputs, seed=args.seed)
+                             record_html=not args.no_html, model_inputs=args.model_inputs,
+                             learn_mass=not args.fixed_mass, seed=args.seed)
     run_panda_draw(config, args.out, progress=not args.no_progress)
     return 0
 
@@ -139,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--model-inputs", default="state", choices=["state", "state_command"],
                    help="the learned perturbation's inputs (state: the paper's model)")
+    p.add_argument("--fixed-mass", action="store_true",
+                   help="keep the models' 3 kg mass (default: each member learns an apparent mass per axis)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_panda_draw)

@@ -48,6 +48,8 @@ class PandaDrawConfig:
     policy_iterations: int | None = None
     dynamics_iterations: int | None = None
     model_inputs: str = "state"     # the perturbation's inputs: "state" or "state_command"
+    learn_mass: bool = True         # each member learns its apparent mass per axis (the arm's
+    mass_spread: float = 0.3        # task-space inertia), prior std of the log mass ratios
     single_model_inits: int = 3
     single_model_iterations: int = 1
     scale: float = 0.5
@@ -62,7 +64,9 @@ class PandaDrawConfig:
             raise ValueError("iterations ≥ 1 and ensemble ≥ 1 expected")
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
-        return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs, n_executions=self.n_executions,
+        return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
+                                learn_mass=self.learn_mass, mass_spread=self.mass_spread if self.learn_mass else 0.0,
+                                n_executions=self.n_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
                                 policy_iterations=self.policy_iterations,
                                 dynamics_iterations=self.dynamics_iterations, seed=seed)

@@ -54,18 +54,38 @@ class TaskSpaceState(LeafSystem):
         output.SetFromVector(np.concatenate([p, v]))
 
 
+def force_scale(tau_rest, tau_force, limit) -> float:
+    """The largest α ∈ [0, 1] with |tau_rest + α tau_force| ≤ limit on every joint (0 where
+    tau_rest alone is already at a limit in the force's direction)."""
+    room = np.where(tau_force > 0, limit - tau_rest, -limit - tau_rest)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = np.where(tau_force != 0, room / tau_force, np.inf)
+    return float(np.clip(ratios.min(initial=1.0), 0.0, 1.0))
+
+
 class CartesianForceController(LeafSystem):
-    """τ = J_vᵀ f + g(q) + J_ωᵀ (K_o e_R − D_o ω) + N (K_n (q_ref − q) − D_n q̇), clipped to the
+    """τ = α J_vᵀ f + g(q) + J_ωᵀ (K_o e_R − D_o ω) + N (K_n (q_ref − q) − D_n q̇) within the
     torque limits (g: the torque that cancels gravity).
 
     A Cartesian force f at the frame leaves orientation and the arm's null space free, so the
     controller holds the orientation (gains K_o, D_o towards R_desired) and damps the posture
     towards q_ref in the null space N = I − J⁺ J of the full Jacobian.
+    Saturation keeps these first: the force's torque is scaled by the largest α ∈ [0, 1] that
+    keeps every joint within its limit (the direction of f is kept). Clipping the sum instead
+    lets a large force take the wrist's small torque budget (12 N m) from the orientation hold,
+    and the wrist then swings away.
+    decouple_orientation: apply f together with the moment m = −Λ⁻¹_ωω Λ⁻¹_ωv f that makes its
+    angular acceleration zero (Λ⁻¹ = J M⁻¹ Jᵀ, blocks over [ω; v]): a force at a pen tip far from
+    the light wrist would otherwise mostly spin the wrist, which the orientation gains catch only
+    after it has turned. The tip then responds to f like a point mass of the arm's translational
+    inertia with the orientation held (f is still applied in full: J_vᵀ f + J_ωᵀ m).
     """
 
     def __init__(self, plant, model, frame, R_desired=None, orientation_gains=(30.0, 3.0),
-                 posture_gains=(5.0, 1.0), q_ref=None, torque_limit=TORQUE_LIMIT):
+                 posture_gains=(5.0, 1.0), q_ref=None, torque_limit=TORQUE_LIMIT,
+                 decouple_orientation: bool = True):
         super().__init__()
+        self.decouple_orientation = bool(decouple_orientation)
         self.kin = _PlantKinematics(plant, model, frame)
         nq = self.kin.nq
         self.R_desired = (RotationMatrix(RollPitchYaw(np.pi, 0.0, 0.0)) if R_desired is None
@@ -89,13 +109,18 @@ class CartesianForceController(LeafSystem):
         aa = (self.R_desired @ R.inverse()).ToAngleAxis()
         e_R = aa.axis() * aa.angle()
         omega = J[:3] @ v
-        tau = J[3:].T @ self.force_port.Eval(context)
-        tau += J[:3].T @ (self.k_o * e_R - self.d_o * omega)
+        f = self.force_port.Eval(context)
+        tau_force = J[3:].T @ f
+        if self.decouple_orientation:
+            inv_lambda = J @ np.linalg.solve(self.kin.plant.CalcMassMatrix(self.kin.context), J.T)
+            tau_force -= J[:3].T @ np.linalg.solve(inv_lambda[:3, :3], inv_lambda[:3, 3:] @ f)
+        tau = J[:3].T @ (self.k_o * e_R - self.d_o * omega)
         tau -= self.kin.plant.CalcGravityGeneralizedForces(self.kin.context)
         # N = I − J⁺J with J⁺ = Jᵀ(J Jᵀ)⁻¹ (J has full row rank away from singularities; the
         # tiny damping keeps the solve defined there). A 6 × 6 solve instead of an SVD.
         posture = self.k_n * (self.q_ref - q) - self.d_n * v
         tau += posture - J.T @ np.linalg.solve(J @ J.T + 1e-9 * np.eye(6), J @ posture)
+        tau += force_scale(tau, tau_force, self.torque_limit) * tau_force
         output.SetFromVector(np.clip(tau, -self.torque_limit, self.torque_limit))
 
 

@@ -64,8 +64,15 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
                            time_step: float = 1e-3, policy_period: float = 1e-3,
                            record_period: float = 0.01, meshcat: Meshcat | None = None,
                            force_controller: dict | None = None,
-                           disturbance=None, discriminator=None) -> HardwareDiagram:
+                           disturbance=None, discriminator=None,
+                           noise_period: float | None = None) -> HardwareDiagram:
     """Policy (3-D tip force, ZOH at policy_period) → Cartesian force controller → Panda plant.
+
+    The policy's exploration noise ε is drawn every `noise_period` (default: record_period, the
+    time step of the demonstrations and of the torch models) and held in between, while the
+    feedback runs every policy_period: the executions then sample the stochastic policy the models
+    roll out. Noise redrawn every 1 ms would average out over a model step (√10 less spread at
+    10 ms), and a model fitted to such executions would not describe the trained policy's noise.
 
     The table's surface is at `table_height` (default: where the pen tip touches it at
     Q_REFERENCE); a free 1 kg box is added at `box_pose` if given. disturbance: a system
@@ -106,7 +113,10 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
                                                      **(force_controller or {})))
     pol = builder.AddNamedSystem("policy", PolicySystem(policy, period=policy_period,
                                                         duration=duration, hold=True))
-    noise = builder.AddNamedSystem("policy_noise", RandomSource(RandomDistribution.kGaussian, 3, policy_period))
+    noise_period = record_period if noise_period is None else float(noise_period)
+    if not noise_period >= policy_period:
+        raise ValueError(f"noise_period: expected ≥ policy_period ({policy_period}), got {noise_period}")
+    noise = builder.AddNamedSystem("policy_noise", RandomSource(RandomDistribution.kGaussian, 3, noise_period))
     robot_state = plant.get_state_output_port(panda.model)
     builder.Connect(robot_state, task_state.GetInputPort("robot_state"))
     builder.Connect(robot_state, controller.GetInputPort("robot_state"))
@@ -177,7 +187,9 @@ def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
         def monitor(root_context):
             v = hw.plant.GetVelocities(hw.plant.GetMyContextFromRoot(root_context), hw.panda.model)
             if not np.all(np.isfinite(v)) or np.abs(v).max() > max_joint_speed:
-                return EventStatus.ReachedTermination(hw.diagram, "joint speed limit exceeded")
+                j = int(np.argmax(np.where(np.isfinite(v), np.abs(v), np.inf)))
+                return EventStatus.ReachedTermination(
+                    hw.diagram, f"joint speed limit exceeded (joint {j + 1} at {v[j]:.2f} rad/s)")
             return EventStatus.Succeeded()
         simulator.set_monitor(monitor)
     if hw.visualizer is not None and record:

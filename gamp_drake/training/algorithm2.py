@@ -3,6 +3,7 @@ section 3). The "real system" is any executor, here the hardware-equivalent Pand
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass, field, replace
 
@@ -34,9 +35,18 @@ class Algorithm2Config:
     force_noise_std: float = 1.0     # initial learned force noise (N)
     surface: tuple | None = None     # (height, stiffness, damping): a known table in the model
     perturbation_inputs: str = "state"  # "state" (the issue's model) or "state_command"
+    learn_mass: bool = False         # learn each member's apparent mass per axis too
+    mass_spread: float = 0.0         # prior std of the members' log mass ratios (learn_mass)
     n_basis: int = 30
     kp_init: float = 300.0           # N/m on the 3 kg model (ω ≈ 10 rad/s)
     n_model_samples: int = 10        # per member, for the model-vs-real figures
+    # (d) keeps the best ensemble it visits: every `select_every` steps the model-vs-real BD
+    # (model samples of a selection seed, not the reported one) is checked and the update ends
+    # on the best parameters seen, the starting ones included. Near a match the adversarial
+    # steps on 10 executions mostly wander (measured: a 0.38 model drifted to 0.66, an axis the
+    # letter hardly moves to the mass bound, and the next policy's executions from BD 1.0 to 12.8).
+    keep_best_model: bool = True
+    select_every: int = 20
     policy: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
         n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.01))
     # The dynamics update: measured on G (free), two iterations each, model-vs-real BD ratios
@@ -51,6 +61,8 @@ class Algorithm2Config:
             if isinstance(getattr(self, name), dict):
                 setattr(self, name, Algorithm1Config(**getattr(self, name)))
         self.hidden = tuple(self.hidden)
+        if self.select_every < 1:
+            raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
         if self.n_members < 1 or self.n_executions < 2:
             raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
         for name in ("policy_seconds", "dynamics_seconds"):
@@ -78,7 +90,8 @@ class Algorithm2:
                                                    cfg.hidden, cfg.perturbation_std, demos.state,
                                                    cfg.force_noise_std, surface=cfg.surface,
                                                    inputs=cfg.perturbation_inputs,
-                                                   reference_commands=demos.control, seed=cfg.seed)
+                                                   reference_commands=demos.control, learn_mass=cfg.learn_mass,
+                                                   mass_spread=cfg.mass_spread, seed=cfg.seed)
         self.policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
         self.initial_state = GaussianInitialState.fit(demos)
         self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)
@@ -145,11 +158,17 @@ class Algorithm2:
         dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
                             replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
                             generator=generator, parameters=self.ensemble.parameters())
-        dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress)
+        selection = _BestModel(self, executions.state, exec_init, seed=7_000 + self.iteration)
+        dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress,
+                  callback=selection if cfg.keep_best_model else None)
+        if cfg.keep_best_model:
+            selection.restore()
+            figures["dynamics_selected_iteration"] = selection.iteration
         figures["model_vs_real_bd_after"] = bhattacharyya_distance(
             executions.state, self.model_samples(exec_init, seed=self.iteration))
         figures["dynamics_iterations"] = dyn.iteration
         figures["force_noise_std"] = self.ensemble.force_noise_std.detach().numpy().tolist()
+        figures["apparent_mass"] = self.ensemble.apparent_mass.detach().numpy().tolist()
         figures["seconds"] = time.perf_counter() - start
         self.history.append(figures)
         self.iteration += 1
@@ -157,3 +176,28 @@ class Algorithm2:
 
     def config_dict(self) -> dict:
         return asdict(self.config)
+
+
+class _BestModel:
+    """The dynamics update's model selection: a training callback that keeps the ensemble
+    parameters with the lowest model-vs-real BD (checked every config.select_every steps)."""
+
+    def __init__(self, loop: Algorithm2, real_states, initial_state, seed: int):
+        self.loop, self.real, self.initial, self.seed = loop, real_states, initial_state, seed
+        self.iteration = 0
+        self.bd = self._score()
+        self.state = copy.deepcopy(loop.ensemble.state_dict())
+
+    def _score(self) -> float:
+        return bhattacharyya_distance(self.real, self.loop.model_samples(self.initial, seed=self.seed))
+
+    def __call__(self, trainer) -> None:
+        if trainer.iteration % self.loop.config.select_every:
+            return
+        bd = self._score()
+        if bd < self.bd:
+            self.bd, self.iteration = bd, trainer.iteration
+            self.state = copy.deepcopy(self.loop.ensemble.state_dict())
+
+    def restore(self) -> None:
+        self.loop.ensemble.load_state_dict(self.state)
