@@ -234,6 +234,8 @@ def test_learned_apparent_mass_moves_towards_the_real_mass_and_is_bounded():
     figures = loop.iterate()
     mass = np.array(figures["apparent_mass"])
     assert mass.shape == (3, 3) and mass[:, :2].mean() > 4.5, mass  # from ~3 kg towards 6 kg in the plane
+    # The demos' height velocity never varies (a constant climb): that axis keeps 3 kg.
+    assert loop.ensemble.mass_axes == (True, True, False) and np.all(mass[:, 2] == 3.0)
     assert figures["model_vs_real_bd_after"] < 0.5 * figures["model_vs_real_bd_before"]
     bounded = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, learn_mass=True, max_mass_ratio=4.0)
     with torch.no_grad():
@@ -241,6 +243,8 @@ def test_learned_apparent_mass_moves_towards_the_real_mass_and_is_bounded():
     np.testing.assert_allclose(bounded.apparent_mass.detach().numpy(), 12.0)
     with pytest.raises(ValueError, match="mass_spread"):
         PerturbedPointMassEnsemble(1, 3, 0.01, 3.0, mass_spread=0.2)
+    with pytest.raises(ValueError, match="mass_axes"):
+        PerturbedPointMassEnsemble(1, 3, 0.01, 3.0, learn_mass=True, mass_axes=(True, False))
 
 
 def test_dynamics_update_keeps_the_best_model_it_visits():

@@ -28,14 +28,15 @@ class PerturbedPointMassEnsemble(nn.Module):
     task-space inertia is neither m nor isotropic, and a force that scales with the command is
     what a state-dependent g_j cannot express. ℓ_j = log(r) tanh(w_j / log(r)) keeps the mass
     within [m / r, m r] (r = max_mass_ratio; an axis the executions hardly move would otherwise
-    drift to any mass), with w_j ~ N(0, mass_spread²) at the start.
+    drift to any mass), with w_j ~ N(0, mass_spread²) at the start. mass_axes (dim booleans,
+    default all) says which axes learn theirs; the others keep m.
     """
 
     def __init__(self, n_members: int, dim: int = 3, dt: float = 0.01, mass: float = 3.0,
                  hidden=(20, 20), perturbation_std: float = 5.0, reference_states=None,
                  force_noise_std: float = 1.0, surface=None, inputs: str = "state",
                  reference_commands=None, learn_mass: bool = False, mass_spread: float = 0.0,
-                 max_mass_ratio: float = 8.0, seed: int = 0):
+                 max_mass_ratio: float = 8.0, mass_axes=None, seed: int = 0):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"n_members: expected ≥ 1, got {n_members}")
@@ -77,7 +78,12 @@ class PerturbedPointMassEnsemble(nn.Module):
         if not max_mass_ratio > 1:
             raise ValueError(f"max_mass_ratio: expected > 1, got {max_mass_ratio}")
         self.learn_mass, self.max_mass_ratio = bool(learn_mass), float(max_mass_ratio)
-        w = float(mass_spread) * torch.randn((n_members, dim), generator=g, dtype=torch.float64)
+        mask = np.ones(dim, bool) if mass_axes is None else np.asarray(mass_axes, bool)
+        if mask.shape != (dim,):
+            raise ValueError(f"mass_axes: expected {dim} booleans, got {mass_axes}")
+        self.mass_axes = tuple(bool(a) for a in mask)
+        self.register_buffer("mass_mask", torch.as_tensor(mask, dtype=torch.float64))
+        w = float(mass_spread) * torch.randn((n_members, dim), generator=g, dtype=torch.float64) * self.mass_mask
         if self.learn_mass:
             self.mass_parameter = nn.Parameter(w)
         else:
@@ -126,7 +132,7 @@ class PerturbedPointMassEnsemble(nn.Module):
     def log_mass_ratio(self) -> torch.Tensor:
         """ℓ_j = log(M_j / m) per member and axis (L, dim), bounded by ± log(max_mass_ratio)."""
         bound = float(np.log(self.max_mass_ratio))
-        return bound * torch.tanh(self.mass_parameter / bound)
+        return bound * torch.tanh(self.mass_parameter / bound) * self.mass_mask
 
     @property
     def inverse_mass_ratio(self) -> torch.Tensor:
@@ -171,6 +177,7 @@ class PerturbedPointMassEnsemble(nn.Module):
         """A one-member ensemble holding copies of member j's parameters."""
         single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface,
                                             inputs=self.inputs, learn_mass=self.learn_mass,
+                                            mass_axes=self.mass_axes,
                                             max_mass_ratio=self.max_mass_ratio)
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
@@ -184,4 +191,5 @@ class PerturbedPointMassEnsemble(nn.Module):
     def to_dict(self) -> dict:
         return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
                 "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs, "learn_mass": self.learn_mass,
+                "mass_axes": list(self.mass_axes),
                 "max_mass_ratio": self.max_mass_ratio}

@@ -37,6 +37,12 @@ class Algorithm2Config:
     perturbation_inputs: str = "state"  # "state" (the issue's model) or "state_command"
     learn_mass: bool = False         # learn each member's apparent mass per axis too
     mass_spread: float = 0.0         # prior std of the members' log mass ratios (learn_mass)
+    # Which axes learn their mass (None: those the demonstrations move along). An axis the task
+    # holds still (the height of a letter drawn in a plane) barely shows its inertia in the
+    # executions; measured, its learned mass drifted to the bound (24 kg), the next policies
+    # lowered their height stiffness (161 → 73 N/m) and the pen's vertical chatter then
+    # dominated the executions' BD.
+    mass_axes: tuple | None = None
     n_basis: int = 30
     kp_init: float = 300.0           # N/m on the 3 kg model (ω ≈ 10 rad/s)
     n_model_samples: int = 10        # per member, for the model-vs-real figures
@@ -91,7 +97,8 @@ class Algorithm2:
                                                    cfg.force_noise_std, surface=cfg.surface,
                                                    inputs=cfg.perturbation_inputs,
                                                    reference_commands=demos.control, learn_mass=cfg.learn_mass,
-                                                   mass_spread=cfg.mass_spread, seed=cfg.seed)
+                                                   mass_spread=cfg.mass_spread, mass_axes=self.mass_axes(demos),
+                                                   seed=cfg.seed)
         self.policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
         self.initial_state = GaussianInitialState.fit(demos)
         self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)
@@ -102,6 +109,14 @@ class Algorithm2:
         self.iteration = 0
         self.history: list[dict] = []
         self.executions: list[Demonstrations] = []
+
+    def mass_axes(self, demos: Demonstrations) -> tuple:
+        """config.mass_axes, or the axes along which the demonstrations' velocities vary."""
+        if self.config.mass_axes is not None:
+            return tuple(self.config.mass_axes)
+        dim = demos.state_dim // 2
+        var = demos.state[..., dim:].reshape(-1, dim).var(0)
+        return tuple(bool(v) for v in var > 1e-6 * var.max())
 
     def model_samples(self, initial_state=None, seed: int = 0) -> np.ndarray:
         """States (L·m, T, n) of the policy through every member (no gradients)."""
