@@ -30,7 +30,7 @@ def main() -> None:
     demos = letters_in_plane(load_letters(data, "G")["G"], reference_tip_position() + np.array([0, 0, 0.05]))
     setup = ExecutionSetup()
     loop = Algorithm2(demos, lambda pol, p0, seeds, disc: execute_many(pol, p0, seeds, setup, 2, disc),
-                      Algorithm2Config())
+                      Algorithm2Config(learn_mass=True, mass_spread=0.3))  # as panda-draw
     figures = {}
     for compiled, key in ((True, "policy_iteration_ms"), (False, "policy_iteration_ms_torch_loop")):
         loop.policy_trainer.generator.compiled = compiled
