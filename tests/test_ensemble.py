@@ -118,18 +118,20 @@ def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients(inputs,
 
 
 class FakeRobot:
-    """A 'real system' for Algorithm 2 without Drake: the 3 kg point mass with a hidden constant
-    push (6 N along x) and force noise, executed from the policy's tables; the first execution
-    of every batch is reported as stopped (unstable), to check that it is counted and skipped."""
+    """A 'real system' for Algorithm 2 without Drake: a point mass (3 kg) with a hidden constant
+    push (6 N along x) and force noise, executed from the policy's tables; with stop_first, the
+    first execution of every batch is reported as stopped (unstable), to check that it is
+    counted and skipped."""
 
-    def __init__(self, demos):
+    def __init__(self, demos, mass=3.0, push=(6.0, 0.0, 0.0), force_noise=0.5, stop_first=True):
         self.demos, self.calls = demos, 0
+        self.real = DoubleIntegrator(3, demos.dt, mass=mass)
+        self.push, self.force_noise, self.stop_first = np.asarray(push, float), force_noise, stop_first
 
     def __call__(self, policy, starts, seeds, discriminator):
         from gamp_drake.systems.hardware import ExecutionRecord
         self.calls += 1
         T = self.demos.n_steps
-        real = DoubleIntegrator(3, self.demos.dt, mass=3.0)
         with torch.no_grad():
             K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.step_phase(T)))
         records = []
@@ -141,9 +143,10 @@ class FakeRobot:
                 u = k[t] - K[t] @ x + S[t] @ rng.standard_normal(3)
                 states.append(x)
                 controls.append(u)
-                x = real.step(x, u + np.array([6.0, 0.0, 0.0]) + 0.5 * rng.standard_normal(3))
+                x = self.real.step(x, u + self.push + self.force_noise * rng.standard_normal(3))
+            stopped = "joint speed limit exceeded" if self.stop_first and i == 0 else None
             records.append(ExecutionRecord(np.array(states), np.array(controls), self.demos.dt, 1.0,
-                                           "joint speed limit exceeded" if i == 0 else None, -1.0))
+                                           stopped, -1.0))
         return records
 
 
@@ -203,32 +206,15 @@ def test_surface_spring_damper_holds_a_pressing_point_mass():
         PerturbedPointMassEnsemble(1, 2, 0.01, 3.0, surface=(0.4, 1e4, 200.0))
 
 
-class HeavyRobot(FakeRobot):
-    """The FakeRobot's loop with a heavier real mass (6 kg along every axis) and no push."""
-
-    def __call__(self, policy, starts, seeds, discriminator):
-        from gamp_drake.systems.hardware import ExecutionRecord
-        T = self.demos.n_steps
-        real = DoubleIntegrator(3, self.demos.dt, mass=6.0)
-        with torch.no_grad():
-            K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.step_phase(T)))
-        records = []
-        for p0, seed in zip(starts, seeds):
-            rng = np.random.default_rng(seed)
-            x, states, controls = np.concatenate([p0, np.zeros(3)]), [], []
-            for t in range(T):
-                u = k[t] - K[t] @ x + S[t] @ rng.standard_normal(3)
-                states.append(x)
-                controls.append(u)
-                x = real.step(x, u)
-            records.append(ExecutionRecord(np.array(states), np.array(controls), self.demos.dt, 1.0, None, None))
-        return records
+def heavy_robot(demos):
+    """The FakeRobot with a heavier real mass (6 kg along every axis), no push, no noise."""
+    return FakeRobot(demos, mass=6.0, push=(0.0, 0.0, 0.0), force_noise=0.0, stop_first=False)
 
 
 def test_learned_apparent_mass_moves_towards_the_real_mass_and_is_bounded():
     from gamp_drake.training import Algorithm2, Algorithm2Config
     demos = demos_3d()
-    loop = Algorithm2(demos, HeavyRobot(demos), Algorithm2Config(
+    loop = Algorithm2(demos, heavy_robot(demos), Algorithm2Config(
         n_members=3, n_executions=6, policy_iterations=20, dynamics_iterations=150, n_basis=8,
         perturbation_std=0.5, learn_mass=True, mass_spread=0.1, keep_best_model=False))
     figures = loop.iterate()
@@ -260,10 +246,10 @@ def test_dynamics_update_keeps_the_best_model_it_visits():
         cfg = Algorithm2Config(n_members=2, n_executions=6, policy_iterations=20, dynamics_iterations=60,
                                n_basis=8, keep_best_model=keep, select_every=5, seed=3)
         cfg.dynamics = replace(cfg.dynamics, learning_rate=3.0, grad_clip=0.0)
-        loop = Algorithm2(demos, HeavyRobot(demos), cfg)
-        start = None
+        loop = Algorithm2(demos, None, cfg)
+        start = None  # the selection score of the ensemble the update starts from
 
-        def executor(policy, starts, seeds, discriminator, robot=HeavyRobot(demos)):
+        def executor(policy, starts, seeds, discriminator, robot=heavy_robot(demos)):
             nonlocal start
             records = robot(policy, starts, seeds, discriminator)
             ex = np.stack([r.state for r in records])

@@ -173,10 +173,11 @@ class Algorithm2:
         dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
                             replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
                             generator=generator, parameters=self.ensemble.parameters())
-        selection = _BestModel(self, executions.state, exec_init, seed=7_000 + self.iteration)
+        selection = (_BestModel(self, executions.state, exec_init, seed=7_000 + self.iteration)
+                     if cfg.keep_best_model else None)
         dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress,
-                  callback=selection if cfg.keep_best_model else None)
-        if cfg.keep_best_model:
+                  callback=selection)
+        if selection is not None:
             selection.restore()
             figures["dynamics_selected_iteration"] = selection.iteration
         figures["model_vs_real_bd_after"] = bhattacharyya_distance(
