@@ -263,3 +263,34 @@ def test_dynamics_update_keeps_the_best_model_it_visits():
     assert kept_end <= kept_start + 1e-12 and "dynamics_selected_iteration" in kept
     free_start, free_end, _ = results[False]
     assert free_end > free_start
+
+
+@pytest.mark.parametrize("inputs,surface", [("state", None), ("state_command", (0.4, 1e4, 200.0))])
+def test_learned_member_in_drake_equals_the_compiled_rollout(inputs, surface):
+    """The Drake execution path of a learned model (PolicySystem → LearnedDynamicsSystem with a
+    member's numpy snapshot, noise replayed) gives the compiled torch rollout's trajectory for
+    the same noise: member j, learned masses, learned force noise, command-dependent
+    perturbation and the model's table included."""
+    from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
+    demos = demos_3d()
+    torch.manual_seed(0)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
+    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
+                                     force_noise_std=0.8, inputs=inputs, reference_commands=demos.control,
+                                     learn_mass=True, mass_spread=0.4, surface=surface, seed=4)
+    init = GaussianInitialState.fit(demos)
+    gen = EnsembleTrajectoryGenerator(policy, ens, init, demos.n_steps)
+    params = [DynamicsParameters(init_position_noise_std=0.01)] * 3
+    noise = gen.noise(3, 1, torch.Generator().manual_seed(5))  # one sample per member
+    with torch.no_grad():
+        Z = gen.rollout_time_major(params, noise).numpy()
+    for j in range(3):
+        member = ens.snapshot(j)
+        model = build_model_diagram(policy, member, Z[0, :6, j], member.force_noise_std,
+                                    policy_noise=noise.policy[:, :, j].numpy(),
+                                    force_noise=noise.force[:, :, j].numpy())
+        states, commands = run_model_diagram(model, demos.n_steps)
+        np.testing.assert_allclose(states, Z[:, :6, j], atol=1e-9)
+        np.testing.assert_allclose(commands, Z[:, 6:, j], atol=1e-8)
+    with pytest.raises(ValueError, match="member index"):
+        ens.snapshot(3)

@@ -173,6 +173,10 @@ class PerturbedPointMassEnsemble(nn.Module):
             total = total + self.surface_force(state)
         return state @ self._A_t + (total * self.inverse_mass_ratio[:, None, :]) @ self._B_t
 
+    def snapshot(self, j: int) -> "EnsembleMemberSnapshot":
+        """Member j as a numpy model for Drake (see EnsembleMemberSnapshot)."""
+        return EnsembleMemberSnapshot(self, j)
+
     def member(self, j: int) -> "PerturbedPointMassEnsemble":
         """A one-member ensemble holding copies of member j's parameters."""
         single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface,
@@ -193,3 +197,52 @@ class PerturbedPointMassEnsemble(nn.Module):
                 "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs, "learn_mass": self.learn_mass,
                 "mass_axes": list(self.mass_axes),
                 "max_mass_ratio": self.max_mass_ratio}
+
+
+class EnsembleMemberSnapshot:
+    """Member j of a PerturbedPointMassEnsemble frozen into numpy, for the Drake execution path
+    (LearnedDynamicsSystem): step(ξ (2·dim,), force (dim,), command) as the member's torch step,
+    with the member's learned force noise std in `force_noise_std`. A numpy MLP costs a fraction
+    of a torch call inside a LeafSystem."""
+
+    def __init__(self, ensemble: PerturbedPointMassEnsemble, j: int):
+        if not 0 <= j < ensemble.n_members:
+            raise ValueError(f"j: expected a member index in [0, {ensemble.n_members}), got {j}")
+        with torch.no_grad():
+            self.weights = [w[j].numpy().copy() for w in ensemble.weights]
+            self.biases = [b[j, 0].numpy().copy() for b in ensemble.biases]
+            self.input_mean = ensemble.input_mean.numpy().copy()
+            self.input_scale = ensemble.input_scale.numpy().copy()
+            self.inverse_mass_ratio = ensemble.inverse_mass_ratio[j].numpy().copy()
+            self.force_noise_std = float(ensemble.force_noise_std[j])
+        self.A, self.B, self.dt, self.dim = ensemble.A, ensemble.B, ensemble.dt, ensemble.dim
+        self.surface, self.inputs = ensemble.surface, ensemble.inputs
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.dim
+
+    def perturbation(self, state, command) -> np.ndarray:
+        z = state if self.inputs == "state" else np.concatenate([state, command])
+        h = (z - self.input_mean) / self.input_scale
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ w + b
+            if i < len(self.weights) - 1:
+                h = np.tanh(h)
+        return h
+
+    def step(self, state, force, command=None) -> np.ndarray:
+        """ξ_{t+1} from ξ_t and the applied force (command: what a command-dependent perturbation
+        reads, default the force), as PerturbedPointMassEnsemble.step."""
+        state, force = np.asarray(state, float), np.asarray(force, float)
+        total = force + self.perturbation(state, force if command is None else np.asarray(command, float))
+        if self.surface is not None:
+            h, k, d = self.surface
+            fz = k * (h - state[2]) - d * state[5]
+            if state[2] < h and fz > 0:
+                total[2] += fz
+        return self.A @ state + self.B @ (total * self.inverse_mass_ratio)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
@@ -102,6 +104,9 @@ class LearnedDynamicsSystem(LeafSystem):
 
     ξ_{k+1} = model.step(ξ_k, u_k + σ_f η_k) every `period`; inputs `command` (u) and
     `force_noise` (η, standard normal; optional, zero when unconnected); output `state`.
+    A model whose step takes a `command` (a learned ensemble member,
+    PerturbedPointMassEnsemble.snapshot(j)) gets u there: its perturbation reads the command,
+    not the noisy force, as in the torch rollouts.
     """
 
     def __init__(self, dynamics, initial_state, force_noise_std: float = 0.0):
@@ -114,13 +119,18 @@ class LearnedDynamicsSystem(LeafSystem):
         self._state = self.DeclareDiscreteState(np.asarray(initial_state, float))
         self.DeclarePeriodicDiscreteUpdateEvent(dynamics.dt, 0.0, self._update)
         self.DeclareStateOutputPort("state", self._state)
+        self._takes_command = "command" in inspect.signature(dynamics.step).parameters
 
     def set_initial_state(self, context, state) -> None:
         context.SetDiscreteState(self._state, np.asarray(state, float))
 
     def _update(self, context, discrete_state):
-        force = self.command_port.Eval(context)
+        command = self.command_port.Eval(context)
+        force = command
         if self.force_noise_std > 0 and self.noise_port.HasValue(context):
-            force = force + self.force_noise_std * self.noise_port.Eval(context)
+            force = command + self.force_noise_std * self.noise_port.Eval(context)
         xi = context.get_discrete_state(self._state).get_value()
-        discrete_state.set_value(self.dynamics.step(xi, force))
+        if self._takes_command:
+            discrete_state.set_value(self.dynamics.step(xi, force, command=command))
+        else:
+            discrete_state.set_value(self.dynamics.step(xi, force))
