@@ -6,7 +6,20 @@ import numpy as np
 import torch
 
 
-class DoubleIntegrator:
+class PositionVelocityDimensions:
+    """state_dim and control_dim of a model over ξ = [x, ẋ] ∈ R^(2·dim) commanded by a force in
+    R^dim, from its `dim`."""
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.dim
+
+
+class DoubleIntegrator(PositionVelocityDimensions):
     """A point mass in `dim` dimensions, state ξ = [x, ẋ], command u = force.
 
     Discretized exactly under a zero-order hold over dt:
@@ -25,14 +38,6 @@ class DoubleIntegrator:
         eye = np.eye(self.dim)
         self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])
         self.B = np.vstack([dt ** 2 / (2 * mass) * eye, dt / mass * eye])
-
-    @property
-    def state_dim(self) -> int:
-        return 2 * self.dim
-
-    @property
-    def control_dim(self) -> int:
-        return self.dim
 
     def step(self, state, force):
         """One step for any batch shape (numpy or torch): state (..., 2d), force (..., d)."""

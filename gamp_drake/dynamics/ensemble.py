@@ -7,10 +7,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from .double_integrator import DoubleIntegrator
+from .double_integrator import DoubleIntegrator, PositionVelocityDimensions
 
 
-class PerturbedPointMassEnsemble(nn.Module):
+class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
     """L models of a point mass m in `dim` dimensions, ξ = [p, ṗ], command f (force):
 
         ξ_{t+1} = A ξ_t + B M_j⁻¹ m (f_t + g_j(ξ_t)),   j = 1 … L,
@@ -93,14 +93,6 @@ class PerturbedPointMassEnsemble(nn.Module):
         self.register_buffer("input_scale", torch.ones(n_in, dtype=torch.float64))
         if reference_states is not None:
             self.calibrate(reference_states, perturbation_std, reference_commands)
-
-    @property
-    def state_dim(self) -> int:
-        return 2 * self.dim
-
-    @property
-    def control_dim(self) -> int:
-        return self.dim
 
     def calibrate(self, reference_states, perturbation_std: float,
                   reference_commands=None) -> "PerturbedPointMassEnsemble":
@@ -199,7 +191,7 @@ class PerturbedPointMassEnsemble(nn.Module):
                 "max_mass_ratio": self.max_mass_ratio}
 
 
-class EnsembleMemberSnapshot:
+class EnsembleMemberSnapshot(PositionVelocityDimensions):
     """Member j of a PerturbedPointMassEnsemble frozen into numpy, for the Drake execution path
     (LearnedDynamicsSystem): step(ξ (2·dim,), force (dim,), command) as the member's torch step,
     with the member's learned force noise std in `force_noise_std`. A numpy MLP costs a fraction
@@ -217,14 +209,6 @@ class EnsembleMemberSnapshot:
             self.force_noise_std = float(ensemble.force_noise_std[j])
         self.A, self.B, self.dt, self.dim = ensemble.A, ensemble.B, ensemble.dt, ensemble.dim
         self.surface, self.inputs = ensemble.surface, ensemble.inputs
-
-    @property
-    def state_dim(self) -> int:
-        return 2 * self.dim
-
-    @property
-    def control_dim(self) -> int:
-        return self.dim
 
     def perturbation(self, state, command) -> np.ndarray:
         z = state if self.inputs == "state" else np.concatenate([state, command])
