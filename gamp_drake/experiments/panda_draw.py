@@ -148,6 +148,10 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
         start = demos.state[rng.integers(demos.n_demos), 0, :3]
         rec, _ = execute(loop.policy, start, config.seed + 10_000 + i, setup, meshcat=meshcat)
         draw_trace(meshcat, "demo_mean", demos.positions.mean(0), rgba=(0.6, 0.6, 0.6, 1.0))
+        # The iteration's 10 executions (pool runs) as traces beside the replayed one.
+        if loop.executions and loop.history[-1]["real"] is not None:
+            for k, path in enumerate(loop.executions[-1].positions):
+                draw_trace(meshcat, f"executions/{k}", path, rgba=(0.9, 0.5, 0.2, 0.6), width=1.5)
         draw_trace(meshcat, "pen", rec.state[:, :3])
         export_html(meshcat, out / f"{config.environment}_iteration_{i}.html")
 
