@@ -7,8 +7,8 @@ import torch
 
 
 class PositionVelocityDimensions:
-    """state_dim and control_dim of a model over ξ = [x, ẋ] ∈ R^(2·dim) commanded by a force in
-    R^dim, from its `dim`."""
+    """state_dim and control_dim of a model or policy over ξ = [x, ẋ] ∈ R^(2·dim) with a command
+    in R^dim, from its `dim`."""
 
     @property
     def state_dim(self) -> int:

@@ -6,10 +6,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..dynamics.double_integrator import PositionVelocityDimensions
 from .basis import NormalizedGaussianBasis, phase_of_steps
 
 
-class TimeFeedbackPolicy(nn.Module):
+class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
     """π(u | ξ, t) = N(u; −K_p(t) x − K_v(t) ẋ + d(t), Σ(t)) for state ξ = [x, ẋ] (eq. 15).
 
     Parametrization (all terms linear in normalized Gaussian basis functions of the phase
@@ -37,14 +38,6 @@ class TimeFeedbackPolicy(nn.Module):
             self.noise_offdiag = nn.Parameter(torch.zeros(n_basis, self._lower.shape[1], dtype=torch.float64))
 
     TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
-
-    @property
-    def state_dim(self) -> int:
-        return 2 * self.dim
-
-    @property
-    def control_dim(self) -> int:
-        return self.dim
 
     @classmethod
     def from_demonstrations(cls, demos, n_basis: int = 30, kp_init: float = 100.0,
