@@ -86,13 +86,14 @@ def test_dynamics_update_fits_the_ensemble_to_executions():
 @pytest.mark.parametrize("inputs,learn_mass", [("state", False), ("state_command", False), ("state", True)])
 def test_compiled_ensemble_rollout_matches_the_torch_loop_with_gradients(inputs, learn_mass):
     """The numba rollout and adjoint equal the per-step torch graph: trajectories and the
-    gradients of a loss with respect to the policy and to every ensemble parameter, for a
-    perturbation of the state, of the state and the command, and with learned per-axis masses."""
+    gradients of a loss with respect to the policy and to every ensemble parameter (the per-axis
+    force noise included), for a perturbation of the state, of the state and the command, and
+    with learned per-axis masses."""
     demos = demos_3d()
     torch.manual_seed(0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
     ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
-                                     force_noise_std=0.7, inputs=inputs, reference_commands=demos.control,
+                                     force_noise_std=(0.7, 0.3, 1.1), inputs=inputs, reference_commands=demos.control,
                                      learn_mass=learn_mass, mass_spread=0.4 if learn_mass else 0.0, seed=2)
     assert ens.weights[0].shape[1] == (9 if inputs == "state_command" else 6)
     assert (ens.mass_parameter.requires_grad, float(ens.log_mass_ratio.detach().abs().max()) > 0.1) == (learn_mass, learn_mass)
@@ -276,7 +277,7 @@ def test_learned_member_in_drake_equals_the_compiled_rollout(inputs, surface):
     torch.manual_seed(0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8)
     ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
-                                     force_noise_std=0.8, inputs=inputs, reference_commands=demos.control,
+                                     force_noise_std=(0.8, 0.5, 1.2), inputs=inputs, reference_commands=demos.control,
                                      learn_mass=True, mass_spread=0.4, surface=surface, seed=4)
     init = GaussianInitialState.fit(demos)
     gen = EnsembleTrajectoryGenerator(policy, ens, init, demos.n_steps)
@@ -294,3 +295,22 @@ def test_learned_member_in_drake_equals_the_compiled_rollout(inputs, surface):
         np.testing.assert_allclose(commands, Z[:, 6:, j], atol=1e-8)
     with pytest.raises(ValueError, match="member index"):
         ens.snapshot(3)
+
+
+def test_learned_force_noise_is_per_axis():
+    """A real system with force noise along one axis only: the dynamics update raises the
+    ensemble's noise along that axis above its 1 N start and above the other axes' (which have no
+    unmodelled noise to explain); members may also explain part of it by their MLPs."""
+    from gamp_drake.training import Algorithm2, Algorithm2Config
+    demos = demos_3d()
+    robot = FakeRobot(demos, push=(0.0, 0.0, 0.0), force_noise=np.array([0.0, 6.0, 0.0]), stop_first=False)
+    loop = Algorithm2(demos, robot, Algorithm2Config(
+        n_members=3, n_executions=8, policy_iterations=20, dynamics_iterations=150, n_basis=8,
+        perturbation_std=0.5, keep_best_model=False))
+    figures = loop.iterate()
+    sigma = np.array(figures["force_noise_std"])
+    assert sigma.shape == (3, 3)
+    mean = sigma.mean(0)
+    assert mean[1] > 1.5 and mean[1] > 4 * max(mean[0], mean[2]) and np.median(sigma[:, 1]) > 1.0, sigma
+    with pytest.raises(ValueError, match="force_noise_std"):
+        PerturbedPointMassEnsemble(1, 3, 0.01, 3.0, force_noise_std=(1.0, 2.0))

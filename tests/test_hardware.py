@@ -165,7 +165,7 @@ def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
     assert main(["panda-draw", "--out", str(out), "--data-dir", str(data_dir), "--env", "push",
                  "--iterations", "2", "--ensemble", "2", "--executions", "3", "--policy-seconds", "60",
                  "--dynamics-seconds", "60", "--policy-iterations", "5", "--dynamics-iterations", "5",
-                 "--single-inits", "1", "--no-progress"]) == 0
+                 "--single-inits", "1", "--no-progress", "--push-control", "--push-force", "12"]) == 0
     result = json.loads((out / "results.json").read_text())
     assert len(result["iterations"]) == 2
     for it in result["iterations"]:
@@ -175,7 +175,16 @@ def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
         assert len(it["log_dq"]) == 3 and all(np.isfinite(it["log_dq"]))
     assert len(result["single_model"]["runs"]) == 1
     assert result["single_model"]["first_execution_bd_median"] > 0
-    for name in ("push_loop.png", "push_gains.png", "push_iteration_0.html", "push_iteration_1.html"):
+    # The control: both branches train the same first policy (common random numbers, step caps)
+    # and differ from the executions on.
+    control = result["push_control"]
+    assert control["push_force"] == 12.0 and control["policy_steps"] == 5
+    without, with_ = control["without_pushes"], control["with_pushes"]
+    assert without["first"] == with_["first"] and len(with_["first"]["kp_per_axis"]) == 3
+    assert with_["real"]["bd"] != without["real"]["bd"]
+    assert control["next_kp_mean_ratio"] == with_["next"]["kp_mean"] / without["next"]["kp_mean"]
+    for name in ("push_loop.png", "push_gains.png", "push_iteration_0.html", "push_iteration_1.html",
+                 "push_control_gains.png"):
         assert (out / name).stat().st_size > 10_000
 
 
@@ -279,3 +288,16 @@ def test_exploration_noise_is_held_for_the_model_step():
     np.testing.assert_array_equal(samples[3], samples[4])
     with pytest.raises(ValueError, match="noise_period"):
         build_hardware_diagram(policy, 0.2, noise_period=1e-4)
+
+
+def test_panda_draw_config_names_bad_fields(data_dir):
+    from gamp_drake.experiments.panda_draw import PandaDrawConfig, load_task
+    with pytest.raises(ValueError, match="environment"):
+        PandaDrawConfig(environment="moon")
+    with pytest.raises(ValueError, match="push_force"):
+        PandaDrawConfig(environment="push", push_force=-1.0)
+    with pytest.raises(ValueError, match="push_control.*'push'"):
+        PandaDrawConfig(environment="free", push_control=True)
+    _, setup, _ = load_task(PandaDrawConfig(environment="push", push_force=30.0, push_duration=0.1,
+                                            data_dir=str(data_dir)))
+    assert setup.push == {"n_pushes": 2, "magnitude": 30.0, "duration": 0.1}

@@ -15,7 +15,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
 
         ξ_{t+1} = A ξ_t + B M_j⁻¹ m (f_t + g_j(ξ_t)),   j = 1 … L,
 
-    plus force noise σ_j η_t (σ_j = exp(log_force_noise_std[j]), learned too)
+    plus force noise diag(σ_j) η_t (σ_j = exp(log_force_noise_std[j]) per axis, learned too)
     (A, B: the exact zero-order-hold double integrator) with g_j an MLP (`hidden` tanh layers,
     linear output) on the standardized state. All members run in one batched product per layer
     (weights (L, in, out)); their parameters are the θ_f of Algorithm 2. The output layer is
@@ -70,9 +70,16 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
             w = torch.randn((n_members, a, b), generator=g, dtype=torch.float64) / np.sqrt(a)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(0.1 * torch.randn((n_members, 1, b), generator=g, dtype=torch.float64)))
-        # The aleatoric part: i.i.d. Gaussian force noise per member, learned with the rest.
-        self.log_force_noise_std = nn.Parameter(torch.full((n_members,), float(np.log(max(force_noise_std, 1e-6))),
-                                                           dtype=torch.float64))
+        # The aleatoric part: i.i.d. Gaussian force noise per member and axis, learned with the
+        # rest. Per axis because a robot's unmodelled stochasticity is not isotropic: the pushes
+        # and the pen's chatter show along the height, which a letter in a plane holds still,
+        # far more than along the letter's axes, where the policy's own exploration dominates.
+        sigma0 = np.asarray(force_noise_std, float)
+        if sigma0.shape not in ((), (dim,)) or not np.all(np.isfinite(sigma0) & (sigma0 >= 0)):
+            raise ValueError(f"force_noise_std: expected a value ≥ 0 or {dim} of them, got {force_noise_std}")
+        log_sigma = np.log(np.maximum(np.broadcast_to(sigma0, (dim,)), 1e-6))
+        self.log_force_noise_std = nn.Parameter(torch.as_tensor(np.tile(log_sigma, (n_members, 1)),
+                                                                dtype=torch.float64))
         if mass_spread < 0 or (mass_spread > 0 and not learn_mass):
             raise ValueError(f"mass_spread: expected ≥ 0 and only with learn_mass=True, got {mass_spread}")
         if not max_mass_ratio > 1:
@@ -118,6 +125,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
 
     @property
     def force_noise_std(self) -> torch.Tensor:
+        """Each member's force noise std per axis (L, dim), N."""
         return torch.exp(self.log_force_noise_std)
 
     @property
@@ -194,7 +202,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
 class EnsembleMemberSnapshot(PositionVelocityDimensions):
     """Member j of a PerturbedPointMassEnsemble frozen into numpy, for the Drake execution path
     (LearnedDynamicsSystem): step(ξ (2·dim,), force (dim,), command) as the member's torch step,
-    with the member's learned force noise std in `force_noise_std`. A numpy MLP costs a fraction
+    with the member's learned force noise std per axis in `force_noise_std`. A numpy MLP costs a fraction
     of a torch call inside a LeafSystem."""
 
     def __init__(self, ensemble: PerturbedPointMassEnsemble, j: int):
@@ -206,7 +214,7 @@ class EnsembleMemberSnapshot(PositionVelocityDimensions):
             self.input_mean = ensemble.input_mean.numpy().copy()
             self.input_scale = ensemble.input_scale.numpy().copy()
             self.inverse_mass_ratio = ensemble.inverse_mass_ratio[j].numpy().copy()
-            self.force_noise_std = float(ensemble.force_noise_std[j])
+            self.force_noise_std = ensemble.force_noise_std[j].numpy().copy()
         self.A, self.B, self.dt, self.dim = ensemble.A, ensemble.B, ensemble.dt, ensemble.dim
         self.surface, self.inputs = ensemble.surface, ensemble.inputs
 

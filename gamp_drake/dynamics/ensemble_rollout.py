@@ -29,7 +29,7 @@ def _tanh(v):
 def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, inv_mass, xi0, eps, eta,
                       surface, Z, H1, H2, F):
     """ξ_0 = xi0; u_t = k_t − K_t ξ_t + S_t ε_t;
-    ξ_{t+1} = A ξ_t + B diag(inv_mass_j) (u_t + g_j(ξ_t) + σ_j η_t),
+    ξ_{t+1} = A ξ_t + B diag(inv_mass_j) (u_t + g_j(ξ_t) + diag(σ_j) η_t),
     g_j(z) = W3ᵀ tanh(W2ᵀ tanh(W1ᵀ ẑ + b1) + b2) + b3, ẑ = (z − mean) / scale, z = ξ_t or
     [ξ_t, u_t] (W1's input width says which).
     surface = (h, k, d, on): with on > 0, the contact force max(0, k (h − z) − d ż) for z < h is
@@ -73,7 +73,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     H2[t, h, lo + i] = _tanh(H2[t, h, lo + i])
             for a in range(du):
                 for i in range(M):
-                    applied[a, lo + i] = Z[t, n + a, lo + i] + b3[m, 0, a] + sigma[m] * eta[t, a, lo + i]
+                    applied[a, lo + i] = Z[t, n + a, lo + i] + b3[m, 0, a] + sigma[m, a] * eta[t, a, lo + i]
                 for h in range(h2):
                     w = W3[m, h, a]
                     for i in range(M):
@@ -139,7 +139,7 @@ def _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F,
                     acc = 0.0
                     for i in range(M):
                         acc += phi[a, lo + i] * eta[t, a, lo + i]
-                    gsigma[m] += acc
+                    gsigma[m, a] += acc
                     acc = 0.0
                     for i in range(M):
                         acc += phi[a, lo + i]

@@ -56,7 +56,8 @@ def _panda_draw(args) -> int:
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
                              record_html=not args.no_html, model_inputs=args.model_inputs,
-                             learn_mass=not args.fixed_mass, seed=args.seed)
+                             learn_mass=not args.fixed_mass, push_force=args.push_force,
+                             push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     run_panda_draw(config, args.out, progress=not args.no_progress)
     return 0
 
@@ -142,6 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the learned perturbation's inputs (state: the paper's model)")
     p.add_argument("--fixed-mass", action="store_true",
                    help="keep the models' 3 kg mass (default: each member learns an apparent mass per axis)")
+    p.add_argument("--push-force", type=float, default=10.0, help="push: each push's magnitude (N)")
+    p.add_argument("--push-duration", type=float, default=0.2, help="push: each push's duration (s)")
+    p.add_argument("--push-control", action="store_true",
+                   help="push: also compare the first update with and without the pushes (same first policy "
+                   "and seeds, step caps); results.json 'push_control', push_control_gains.png")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_panda_draw)

@@ -17,7 +17,8 @@ has to learn the tip's friction on the paper).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import copy
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,14 @@ class PandaDrawConfig:
     scale: float = 0.5
     processes: int = 2
     record_html: bool = True
+    push_force: float = 10.0        # push: each of the two pushes' magnitude (N) and duration (s)
+    push_duration: float = 0.2
+    # push: also the controlled comparison of run_push_control (same first policy and seeds,
+    # the first update with and without the pushes), with these step caps where the config has
+    # none (≈ the 10 s budgets on 2 cores; caps, not seconds, make the two branches comparable).
+    push_control: bool = False
+    control_policy_steps: int = 340
+    control_dynamics_steps: int = 350
     seed: int = 0
 
     def __post_init__(self):
@@ -62,6 +71,14 @@ class PandaDrawConfig:
             raise ValueError(f"environment: expected one of {ENVIRONMENTS}, got {self.environment!r}")
         if self.iterations < 1 or self.ensemble < 1:
             raise ValueError("iterations ≥ 1 and ensemble ≥ 1 expected")
+        if not (self.push_force >= 0 and self.push_duration > 0):
+            raise ValueError(f"push_force, push_duration: expected ≥ 0 N and > 0 s, got {self.push_force}, "
+                             f"{self.push_duration}")
+        if self.push_control and self.environment != "push":
+            raise ValueError(f"push_control: compares updates with and without pushes, so environment "
+                             f"'push' is expected, got {self.environment!r}")
+        if self.control_policy_steps < 1 or self.control_dynamics_steps < 1:
+            raise ValueError("control_policy_steps and control_dynamics_steps: expected ≥ 1")
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
@@ -98,7 +115,8 @@ def load_task(config: PandaDrawConfig):
         centre = mean[low].mean(0)
         table = tip[2] - 0.005  # the table surface (pen-tip radius below the tip at Q_REFERENCE)
         box = (float(centre[0]), float(centre[1]), float(table), 0.0)
-    return demos, ExecutionSetup(environment=config.environment, box_pose=box), surface
+    push = {"n_pushes": 2, "magnitude": config.push_force, "duration": config.push_duration}
+    return demos, ExecutionSetup(environment=config.environment, box_pose=box, push=push), surface
 
 
 def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, progress: bool, log,
@@ -171,11 +189,65 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
     single_first = [first(s.history) for s in singles if first(s.history) is not None]
     results["single_model"]["first_execution_bd_median"] = float(np.median(single_first)) if single_first else None
     results["ensemble_first_execution_bd"] = first(loop.history)
+    if config.push_control:
+        log("push control: the first update with and without the pushes (same policy and seeds)")
+        results["push_control"], control_gains = run_push_control(config, demos, setup, surface, log)
+        plot_gains(out / "push_control_gains.png", *control_gains, demos.dt, labels=("without pushes", "with pushes"),
+                   title="the next policy")
     plot_loop(out / f"{config.environment}_loop.png", demos, loop, snapshots)
     if len(snapshots) > 1:
-        plot_gains(out / f"{config.environment}_gains.png", snapshots, demos.dt)
+        plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"], demos.dt)
     write_json(out / "results.json", results)
     return results
+
+
+def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
+    """The pushes' effect on the next policy, with common random numbers.
+
+    The paper's claim (in `push`, the update infers a higher stochasticity and the next policy
+    has higher gains) compares the policies before and after an update, but a loop's gains also
+    move with what the first update corrects in every environment (the apparent mass, the
+    members' disagreement) and with training time. The control isolates the pushes: one loop
+    with step caps (reproducible, unlike wall-clock budgets) is copied before its first
+    iteration; both copies train the same first policy and execute it with the same seeds, one
+    with the pushes and one without (`free`), update their ensembles the same number of steps
+    and train the next policy. Returns (figures, (next gains without, next gains with))."""
+    acfg = replace(config.algorithm(config.ensemble, config.seed, surface),
+                   policy_iterations=config.policy_iterations or config.control_policy_steps,
+                   dynamics_iterations=config.dynamics_iterations or config.control_dynamics_steps,
+                   policy_seconds=1e9, dynamics_seconds=1e9)
+    base = Algorithm2(demos, None, acfg)
+    branches, profiles = {}, {}
+    for name, branch_setup in (("without_pushes", replace(setup, environment="free")), ("with_pushes", setup)):
+        loop = copy.deepcopy(base)
+        loop.executor = (lambda policy, starts, seeds, disc, s=branch_setup:
+                         execute_many(policy, starts, seeds, s, processes=config.processes, discriminator=disc))
+        first = loop.iterate()
+        first_gains = _gain_profiles(loop.policy, demos.n_steps)
+        next_gains = loop.update_policy()
+        profiles[name] = _gain_profiles(loop.policy, demos.n_steps)
+        branches[name] = {
+            "first": {**_axis_gains(first_gains), "kp_mean": first["gains"]["kp_mean"],
+                      "kv_mean": first["gains"]["kv_mean"]},
+            "real": first["real"], "model_vs_real_bd_before": first["model_vs_real_bd_before"],
+            "model_vs_real_bd_after": first["model_vs_real_bd_after"], "stopped": first["stopped"],
+            "force_noise_std_per_axis": np.mean(first["force_noise_std"], 0).tolist() if first["real"] else None,
+            "apparent_mass_per_axis": np.mean(first["apparent_mass"], 0).tolist() if first["real"] else None,
+            "next": {**_axis_gains(profiles[name]), "kp_mean": next_gains["kp_mean"],
+                     "kv_mean": next_gains["kv_mean"]}}
+    without, with_ = branches["without_pushes"], branches["with_pushes"]
+    figures = {"push_force": config.push_force, "push_duration": config.push_duration,
+               "policy_steps": acfg.policy_iterations, "dynamics_steps": acfg.dynamics_iterations, **branches,
+               "next_kp_mean_ratio": with_["next"]["kp_mean"] / without["next"]["kp_mean"],
+               "next_kv_mean_ratio": with_["next"]["kv_mean"] / without["next"]["kv_mean"]}
+    log(f"  next policy kp {with_['next']['kp_mean']:.0f} with pushes vs {without['next']['kp_mean']:.0f} "
+        f"without ({figures['next_kp_mean_ratio']:.2f}×); first policy kp {with_['first']['kp_mean']:.0f}")
+    return figures, (profiles["without_pushes"], profiles["with_pushes"])
+
+
+def _axis_gains(profiles: dict) -> dict:
+    """Time-averaged diagonal stiffness and damping per axis."""
+    return {f"{key}_per_axis": profiles[key].mean(0).tolist() for key in ("kp", "kv")}
 
 
 def plot_loop(path, demos, loop, snapshots) -> None:
@@ -203,20 +275,20 @@ def plot_loop(path, demos, loop, snapshots) -> None:
     plt.close(fig)
 
 
-def plot_gains(path, snapshots, dt) -> None:
-    """Diagonal stiffness and damping over time of the first policy and of the next one
-    (trained after the first model update)."""
+def plot_gains(path, before: dict, after: dict, dt, labels=("before", "after"), title: str = "") -> None:
+    """Diagonal stiffness and damping over time of two policies (default: the first one and
+    the next one, trained after the first model update), dashed and solid."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    before, after = snapshots[0]["gains"], snapshots[1]["gains"]
     t = np.arange(before["kp"].shape[0]) * dt
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
     for ax, key in zip(axes, ("kp", "kv")):
         for i, axis in enumerate("xyz"):
-            ax.plot(t, before[key][:, i], ls="--", color=f"C{i}", label=f"{axis} before")
-            ax.plot(t, after[key][:, i], color=f"C{i}", label=f"{axis} after")
-        ax.set_title({"kp": "stiffness K_p (N/m)", "kv": "damping K_v (N s/m)"}[key])
+            ax.plot(t, before[key][:, i], ls="--", color=f"C{i}", label=f"{axis} {labels[0]}")
+            ax.plot(t, after[key][:, i], color=f"C{i}", label=f"{axis} {labels[1]}")
+        name = {"kp": "stiffness K_p (N/m)", "kv": "damping K_v (N s/m)"}[key]
+        ax.set_title(f"{title}: {name}" if title else name)
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()

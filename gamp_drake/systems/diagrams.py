@@ -36,7 +36,7 @@ class ModelDiagram:
     dt: float
 
 
-def build_model_diagram(policy, dynamics, initial_state, force_noise_std: float = 0.0,
+def build_model_diagram(policy, dynamics, initial_state, force_noise_std=0.0,
                         policy_noise=None, force_noise=None, context=None) -> ModelDiagram:
     """PolicySystem (no hold: the discrete model holds the command over its step) driving a
     LearnedDynamicsSystem at the model's dt. Noise comes from RandomSources (seed the run with

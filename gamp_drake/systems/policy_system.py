@@ -102,18 +102,22 @@ class PolicySystem(LeafSystem):
 class LearnedDynamicsSystem(LeafSystem):
     """A gamp_drake dynamics model as a discrete-time system, usable in place of the plant.
 
-    ξ_{k+1} = model.step(ξ_k, u_k + σ_f η_k) every `period`; inputs `command` (u) and
+    ξ_{k+1} = model.step(ξ_k, u_k + σ_f ⊙ η_k) every `period`; inputs `command` (u) and
     `force_noise` (η, standard normal; optional, zero when unconnected); output `state`.
     A model whose step takes a `command` (a learned ensemble member,
     PerturbedPointMassEnsemble.snapshot(j)) gets u there: its perturbation reads the command,
     not the noisy force, as in the torch rollouts.
     """
 
-    def __init__(self, dynamics, initial_state, force_noise_std: float = 0.0):
+    def __init__(self, dynamics, initial_state, force_noise_std=0.0):
         super().__init__()
         self.dynamics = dynamics
-        self.force_noise_std = float(force_noise_std)
         du = dynamics.control_dim
+        # σ_f: one std for every axis, or one per axis (a learned ensemble member's).
+        sigma = np.asarray(force_noise_std, float)
+        if sigma.shape not in ((), (du,)) or not np.all(np.isfinite(sigma) & (sigma >= 0)):
+            raise ValueError(f"force_noise_std: expected a value ≥ 0 or {du} of them, got {force_noise_std}")
+        self.force_noise_std = np.broadcast_to(sigma, (du,)).copy()
         self.command_port = self.DeclareVectorInputPort("command", du)
         self.noise_port = self.DeclareVectorInputPort("force_noise", du)
         self._state = self.DeclareDiscreteState(np.asarray(initial_state, float))
@@ -127,7 +131,7 @@ class LearnedDynamicsSystem(LeafSystem):
     def _update(self, context, discrete_state):
         command = self.command_port.Eval(context)
         force = command
-        if self.force_noise_std > 0 and self.noise_port.HasValue(context):
+        if self.force_noise_std.any() and self.noise_port.HasValue(context):
             force = command + self.force_noise_std * self.noise_port.Eval(context)
         xi = context.get_discrete_state(self._state).get_value()
         if self._takes_command:

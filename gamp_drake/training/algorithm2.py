@@ -132,14 +132,20 @@ class Algorithm2:
         # q_data is the policy trainer's (fitted once on the demos, same features and floor).
         return self.policy_trainer.q_data, TimeGaussian.fit(z, reg=self.policy_trainer.q_reg)
 
+    def update_policy(self, progress: bool = False) -> dict:
+        """(a): Algorithm 1 over the current ensemble (its budget or step cap); returns the
+        policy's gains summary."""
+        cfg = self.config
+        self.policy_trainer.q_samples = None  # restarts: the models changed
+        self.policy_trainer.train(iterations=cfg.policy_iterations, seconds=cfg.policy_seconds,
+                                  progress=progress)
+        return self.policy.gains_summary(self.demos.n_steps)
+
     def iterate(self, progress: bool = False) -> dict:
         cfg = self.config
         start = time.perf_counter()
-        # (a) policy update over the ensemble; q_samples restarts: the models changed.
-        self.policy_trainer.q_samples = None
-        self.policy_trainer.train(iterations=cfg.policy_iterations, seconds=cfg.policy_seconds,
-                                  progress=progress)
-        gains = self.policy.gains_summary(self.demos.n_steps)
+        # (a) policy update over the ensemble.
+        gains = self.update_policy(progress)
         # (b) executions from random demo initial states (random arm configurations inside).
         picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
         seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)

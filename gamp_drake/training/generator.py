@@ -89,8 +89,8 @@ class EnsembleTrajectoryGenerator(TrajectoryGenerator):
             from ..dynamics.ensemble_rollout import rollout_ensemble
             return rollout_ensemble(K, k, S, self.dynamics, torch.as_tensor(xi).reshape(L * M, n).T,
                                     noise.policy, noise.force)
-        sigma = self.dynamics.force_noise_std.reshape(L, 1, 1)
         du = self.dynamics.control_dim
+        sigma = self.dynamics.force_noise_std.reshape(L, 1, du)
         rows = []
         for t in range(self.n_steps):
             eps = noise.policy[t].T.reshape(L, M, du).double()
