@@ -12,7 +12,9 @@ directions); obstacle (letter U; a free 1 kg block on the table across the lette
 which the pen must push); paper (the letter on the table: the pen tip touches the paper and must
 press with a constant 8 N normal force, added to the demos' commands since a demonstration of the
 path carries no force; the torch model holds the table as a stiff spring-damper and the ensemble
-has to learn the tip's friction on the paper).
+has to learn the tip's friction on the paper). In push, --push-control adds the controlled
+comparison of run_push_control: the first update with and without the pushes, from the same
+first policy and execution seeds.
 """
 
 from __future__ import annotations

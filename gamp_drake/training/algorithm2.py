@@ -32,7 +32,7 @@ class Algorithm2Config:
     mass: float = 3.0
     hidden: tuple[int, ...] = (20, 20)
     perturbation_std: float = 5.0    # initial perturbation forces (N, std over the demos)
-    force_noise_std: float = 1.0     # initial learned force noise (N)
+    force_noise_std: float = 1.0     # initial learned force noise (N, every axis; learned per axis)
     surface: tuple | None = None     # (height, stiffness, damping): a known table in the model
     perturbation_inputs: str = "state"  # "state" (the model) or "state_command"
     learn_mass: bool = False         # learn each member's apparent mass per axis too
