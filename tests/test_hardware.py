@@ -301,3 +301,15 @@ def test_panda_draw_config_names_bad_fields(data_dir):
     _, setup, _ = load_task(PandaDrawConfig(environment="push", push_force=30.0, push_duration=0.1,
                                             data_dir=str(data_dir)))
     assert setup.push == {"n_pushes": 2, "magnitude": 30.0, "duration": 0.1}
+
+
+@pytest.mark.slow
+def test_simulation_in_the_loop_tutorial_runs_top_to_bottom(monkeypatch, tmp_path):
+    import runpy
+    from pathlib import Path
+    monkeypatch.setenv("TUTORIAL_STEPS", "10")
+    monkeypatch.setenv("TUTORIAL_EXECUTIONS", "3")
+    monkeypatch.setenv("TUTORIAL_OUT", str(tmp_path / "loop.png"))
+    ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "notebooks" / "03_simulation_in_the_loop.py"))
+    assert ns["figures"]["n_used"] == 3 and ns["drake_samples"].shape == (3, 200, 6)
+    assert (tmp_path / "loop.png").stat().st_size > 10_000
