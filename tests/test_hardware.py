@@ -183,6 +183,16 @@ def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
     assert without["first"] == with_["first"] and len(with_["first"]["kp_per_axis"]) == 3
     assert with_["real"]["bd"] != without["real"]["bd"]
     assert control["next_kp_mean_ratio"] == with_["next"]["kp_mean"] / without["next"]["kp_mean"]
+    # The checkpoint: the last policy and the updated ensemble, rebuilt from it.
+    from gamp_drake.dynamics import PerturbedPointMassEnsemble
+    from gamp_drake.training import load_checkpoint
+    policy, config, extra = load_checkpoint(out / "push_checkpoint.pt")
+    assert config["environment"] == "push" and config["push_control"] is True
+    assert policy.gains_summary(200)["kp_mean"] == pytest.approx(result["iterations"][-1]["gains"]["kp_mean"])
+    assert json.loads((out / "push_checkpoint.json").read_text())["config"]["push_force"] == 12.0
+    ensemble = PerturbedPointMassEnsemble.from_dict(extra["ensemble"], extra["ensemble_state"])
+    np.testing.assert_allclose(ensemble.apparent_mass.detach().numpy(), result["iterations"][-1]["apparent_mass"])
+    np.testing.assert_allclose(ensemble.force_noise_std.detach().numpy(), result["iterations"][-1]["force_noise_std"])
     for name in ("push_loop.png", "push_gains.png", "push_iteration_0.html", "push_iteration_1.html",
                  "push_control_gains.png"):
         assert (out / name).stat().st_size > 10_000

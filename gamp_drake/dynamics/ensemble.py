@@ -193,10 +193,22 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
         return single
 
     def to_dict(self) -> dict:
+        """The constructor's structural arguments (from_dict + load_state_dict rebuild the
+        ensemble; the weights, noise, masses and input standardization are in the state dict)."""
         return {"n_members": self.n_members, "dim": self.dim, "dt": self.dt, "mass": self.mass,
                 "hidden": list(self.hidden), "surface": self.surface, "inputs": self.inputs, "learn_mass": self.learn_mass,
                 "mass_axes": list(self.mass_axes),
                 "max_mass_ratio": self.max_mass_ratio}
+
+    @classmethod
+    def from_dict(cls, data: dict, state_dict=None) -> "PerturbedPointMassEnsemble":
+        """The ensemble of to_dict()'s `data`, with `state_dict`'s parameters where given."""
+        args = dict(data)
+        args["hidden"] = tuple(args["hidden"])
+        ensemble = cls(**args)
+        if state_dict is not None:
+            ensemble.load_state_dict(state_dict)
+        return ensemble
 
 
 class EnsembleMemberSnapshot(PositionVelocityDimensions):

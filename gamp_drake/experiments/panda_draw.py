@@ -29,7 +29,7 @@ import torch
 from ..data import default_data_dir, letters_in_plane, load_letters
 from ..systems.executions import ExecutionSetup, execute, execute_many
 from ..systems.hardware import reference_tip_position
-from ..training import Algorithm2, Algorithm2Config
+from ..training import Algorithm2, Algorithm2Config, save_checkpoint
 from .common import write_json
 
 ENVIRONMENTS = ("free", "push", "obstacle", "paper")
@@ -178,6 +178,12 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
     log(f"panda-draw {demos.name} in {config.environment}: ensemble of {config.ensemble}")
     loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface), config.iterations,
                                config.processes, progress, log, record if config.record_html else None)
+    # The last policy and the ensemble after the last update (PerturbedPointMassEnsemble.from_dict
+    # with the extra's "ensemble" and "ensemble_state" rebuilds it), with the config.
+    save_checkpoint(out / f"{config.environment}_checkpoint.pt", loop.policy, config,
+                    extra={"ensemble": loop.ensemble.to_dict(),
+                           "ensemble_state": {k: v.detach().clone() for k, v in loop.ensemble.state_dict().items()},
+                           "iterations": config.iterations})
     results = {"config": asdict(config), "iterations": loop.history, "single_model": {"runs": []}}
     singles = []
     for k in range(config.single_model_inits):
