@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from gamp_drake.data import default_data_dir, letters_in_plane, load_lasa, load_letters
+from gamp_drake.experiments.panda_draw import plot_loop
 from gamp_drake.metrics import bhattacharyya_distance
 from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
 from gamp_drake.systems.executions import ExecutionSetup, execute_many
@@ -92,23 +93,9 @@ print(f"BD of member 0's Drake samples to the executions: "
       f"{bhattacharyya_distance(executions.state, drake_samples):.2f}")
 
 # %% [markdown]
-# ## Plot: demos, executions and the updated ensemble's samples (x–y plane)
+# ## Plot: demos, executions and the updated ensemble's samples (x–y plane), as panda-draw draws them
 
 # %%
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-samples = loop.model_samples(seed=1)
-fig, axes = plt.subplots(1, 3, figsize=(9.9, 3.3), sharex=True, sharey=True)
-for ax, (title, paths) in zip(axes, (("demonstrations", demos.positions), ("executions", executions.positions),
-                                     ("model samples after the update", samples[..., :3]))):
-    for p in paths:
-        ax.plot(p[:, 0], p[:, 1], lw=0.8)
-    ax.set_title(title, fontsize=9)
-    ax.set_aspect("equal")
-fig.tight_layout()
 out = os.environ.get("TUTORIAL_OUT", "simulation_in_the_loop.png")
-fig.savefig(out, dpi=100)
+plot_loop(out, demos, loop, [{"model_samples": loop.model_samples(seed=1)}])
 print("wrote", out)

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .double_integrator import DoubleIntegrator, PositionVelocityDimensions
+from .parameters import per_axis_std
 
 
 class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
@@ -74,10 +75,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
         # rest. Per axis because a robot's unmodelled stochasticity is not isotropic: the pushes
         # and the pen's chatter show along the height, which a letter in a plane holds still,
         # far more than along the letter's axes, where the policy's own exploration dominates.
-        sigma0 = np.asarray(force_noise_std, float)
-        if sigma0.shape not in ((), (dim,)) or not np.all(np.isfinite(sigma0) & (sigma0 >= 0)):
-            raise ValueError(f"force_noise_std: expected a value ≥ 0 or {dim} of them, got {force_noise_std}")
-        log_sigma = np.log(np.maximum(np.broadcast_to(sigma0, (dim,)), 1e-6))
+        log_sigma = np.log(np.maximum(per_axis_std(force_noise_std, dim), 1e-6))
         self.log_force_noise_std = nn.Parameter(torch.as_tensor(np.tile(log_sigma, (n_members, 1)),
                                                                 dtype=torch.float64))
         if mass_spread < 0 or (mass_spread > 0 and not learn_mass):
@@ -179,10 +177,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
 
     def member(self, j: int) -> "PerturbedPointMassEnsemble":
         """A one-member ensemble holding copies of member j's parameters."""
-        single = PerturbedPointMassEnsemble(1, self.dim, self.dt, self.mass, self.hidden, surface=self.surface,
-                                            inputs=self.inputs, learn_mass=self.learn_mass,
-                                            mass_axes=self.mass_axes,
-                                            max_mass_ratio=self.max_mass_ratio)
+        single = PerturbedPointMassEnsemble.from_dict({**self.to_dict(), "n_members": 1})
         with torch.no_grad():
             for dst, src in zip(list(single.weights) + list(single.biases), list(self.weights) + list(self.biases)):
                 dst.copy_(src[j:j + 1])

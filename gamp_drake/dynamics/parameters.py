@@ -25,6 +25,15 @@ class DynamicsParameters:
         return asdict(self)
 
 
+def per_axis_std(value, dim: int, field: str = "force_noise_std") -> np.ndarray:
+    """A noise std given as one value for every axis or one per axis, as (dim,) (≥ 0, finite);
+    the error names `field`."""
+    sigma = np.asarray(value, float)
+    if sigma.shape not in ((), (dim,)) or not np.all(np.isfinite(sigma) & (sigma >= 0)):
+        raise ValueError(f"{field}: expected a value ≥ 0 or {dim} of them, got {value}")
+    return np.broadcast_to(sigma, (dim,)).copy()
+
+
 def stack_parameters(params) -> dict[str, np.ndarray]:
     """A list of DynamicsParameters → {field: (L,) array}, the batched form rollouts take."""
     params = list(params)

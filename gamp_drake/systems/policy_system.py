@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from ..dynamics.parameters import per_axis_std
 from ..policies import (LinearGaussianController, MLPGaussianPolicy, ProductOfPolicies,
                         TimeFeedbackPolicy, TimeProductOfPolicies)
 
@@ -114,10 +115,7 @@ class LearnedDynamicsSystem(LeafSystem):
         self.dynamics = dynamics
         du = dynamics.control_dim
         # σ_f: one std for every axis, or one per axis (a learned ensemble member's).
-        sigma = np.asarray(force_noise_std, float)
-        if sigma.shape not in ((), (du,)) or not np.all(np.isfinite(sigma) & (sigma >= 0)):
-            raise ValueError(f"force_noise_std: expected a value ≥ 0 or {du} of them, got {force_noise_std}")
-        self.force_noise_std = np.broadcast_to(sigma, (du,)).copy()
+        self.force_noise_std = per_axis_std(force_noise_std, du)
         self.command_port = self.DeclareVectorInputPort("command", du)
         self.noise_port = self.DeclareVectorInputPort("force_noise", du)
         self._state = self.DeclareDiscreteState(np.asarray(initial_state, float))
