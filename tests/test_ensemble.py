@@ -314,3 +314,91 @@ def test_learned_force_noise_is_per_axis():
     assert mean[1] > 1.5 and mean[1] > 4 * max(mean[0], mean[2]) and np.median(sigma[:, 1]) > 1.0, sigma
     with pytest.raises(ValueError, match="force_noise_std"):
         PerturbedPointMassEnsemble(1, 3, 0.01, 3.0, force_noise_std=(1.0, 2.0))
+
+
+def test_policy_noise_and_model_force_noise_enter_as_one_variance():
+    """The learned force noise σ and the policy's own noise S are both white forces on the same
+    mass, so a rollout depends on them only through S² + σ² (per axis): a policy with S and a
+    model with σ give the state distribution of a policy with √(S² + σ²) and a noiseless model
+    (state-dependent perturbations and learned masses included). This is why an update that
+    infers σ below the policy's S leaves the next policy's optimal gains unchanged (it lowers S
+    instead); without the compensation the variances differ (the check can fail)."""
+    import copy
+    demos = demos_3d()
+    sigma, S = np.array([2.0, 1.0, 1.5]), 1.0
+    noisy = PerturbedPointMassEnsemble(2, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=1.0,
+                                       force_noise_std=tuple(sigma), learn_mass=True, mass_spread=0.3, seed=1)
+    quiet = copy.deepcopy(noisy)
+    with torch.no_grad():
+        quiet.log_force_noise_std.fill_(np.log(1e-9))
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=8, kp_init=100.0, std_init=S, full_noise=False)
+    louder = copy.deepcopy(policy)
+    with torch.no_grad():
+        louder.weight("log_std").copy_(torch.as_tensor(np.log(np.sqrt(S ** 2 + sigma ** 2))).expand(8, 3))
+    init = GaussianInitialState.fit(demos)
+
+    def variance(pol, model, seed):
+        states, _ = EnsembleTrajectoryGenerator(pol, model, init, demos.n_steps).sample(
+            [DynamicsParameters()] * 2, 8000, seed=seed)
+        return states.mean(1)[:, 5:], states.var(1)[:, 5:]  # per member, step and coordinate
+
+    mean_a, var_a = variance(policy, noisy, 0)
+    mean_b, var_b = variance(louder, quiet, 1)
+    _, var_c = variance(policy, quiet, 2)
+    ratio_ab = (var_a / var_b).mean(1)  # time-averaged, per member and coordinate
+    assert np.all(np.abs(ratio_ab - 1.0) < 0.06), ratio_ab
+    assert np.abs(mean_a - mean_b).max() < 0.1 * np.sqrt(var_a).mean()
+    assert (var_a / var_c).mean() > 1.5  # the model noise does add variance
+
+
+def noisy_pd_demonstrations(kp=150.0, noise=3.0, mass=3.0, n_demos=24, n_steps=80, dt=0.01, seed=0):
+    """Demos of a point mass tracking a circle with PD gains (kp, critical·0.7 damping) and a
+    white force noise `noise` N per axis: the spread a policy must reproduce."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_steps) * dt / (n_steps * dt)
+    ref = np.stack([0.1 * np.sin(2 * np.pi * t), 0.1 * np.cos(2 * np.pi * t), 0.0 * t], -1)
+    vref = np.gradient(ref, dt, axis=0)
+    kv = 1.4 * np.sqrt(kp * mass)
+    plant = DoubleIntegrator(3, dt, mass=mass)
+    states, controls = np.zeros((n_demos, n_steps, 6)), np.zeros((n_demos, n_steps, 3))
+    for i in range(n_demos):
+        x = np.concatenate([ref[0] + 0.003 * rng.standard_normal(3), vref[0]])
+        for k in range(n_steps):
+            u = kp * (ref[k] - x[:3]) + kv * (vref[k] - x[3:]) + noise * rng.standard_normal(3)
+            states[i, k], controls[i, k] = x, u
+            x = plant.step(x, u)
+    return Demonstrations(state=states, control=controls, dt=dt)
+
+
+@pytest.mark.slow
+def test_gains_rise_with_the_model_noise_only_beyond_the_policy_noise():
+    """The paper's 'higher stochasticity inferred → higher gains', and its threshold. Policies
+    trained (same start, seeds, steps) against models with a fixed force noise σ reproduce
+    demos whose spread needs a force noise of about S* ≈ 2.5 N from the policy: σ = 0.5 S*
+    costs the policy part of its own noise (S² falls by about σ², the identity above) and barely
+    moves its gains; σ = 2 S* is more noise than the demos allow, and only higher gains (which
+    damp all noise) can bring the spread back."""
+    demos = noisy_pd_demonstrations()
+    init = GaussianInitialState.fit(demos)
+    result = {}
+    for sigma in (0.3, 1.5, 6.0):
+        torch.manual_seed(0)
+        policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=10, kp_init=150.0, kv_init=29.7, std_init=3.0)
+        model = PerturbedPointMassEnsemble(2, 3, demos.dt, 3.0, reference_states=demos.state, perturbation_std=0.0,
+                                           force_noise_std=sigma)
+        trainer = RobustTrainer(policy, None, init, FixedParameterSets([DynamicsParameters()] * 2), demos,
+                                Algorithm1Config(n_dynamics=2, n_samples=32, features="state", learning_rate=0.02),
+                                generator=EnsembleTrajectoryGenerator(policy, model, init, demos.n_steps))
+        trainer.train(iterations=200, progress=False)
+        with torch.no_grad():
+            std = policy.terms(policy.step_phase(demos.n_steps))[-1].mean(0).numpy()
+        result[sigma] = (policy.gains_summary(demos.n_steps), std)
+    (low, s_low), (mid, s_mid), (high, s_high) = result[0.3], result[1.5], result[6.0]
+    # Below the policy's noise: gains within 20 %, the policy's own noise lower by ≈ σ² (axis
+    # mean; 200 steps leave each axis within about 30 % of it, seeds 0 and 1).
+    assert abs(mid["kp_mean"] / low["kp_mean"] - 1.0) < 0.2, (low, mid)
+    assert np.all(s_mid < s_low)
+    np.testing.assert_allclose((s_mid ** 2).mean(), (s_low ** 2).mean() - 1.5 ** 2 + 0.3 ** 2, rtol=0.2)
+    # Beyond it: stiffer and more damped, the policy's noise nearly gone.
+    assert high["kp_mean"] > 2.0 * low["kp_mean"] and high["kv_mean"] > 1.2 * low["kv_mean"], (low, high)
+    assert np.all(s_high < 0.5 * s_low)

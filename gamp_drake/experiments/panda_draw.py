@@ -146,9 +146,10 @@ def _fmt(d, key):
 
 
 def _gain_profiles(policy, n_steps: int) -> dict:
+    """Diagonal stiffness, damping and the policy's own force noise std over time (T, 3) each."""
     with torch.no_grad():
-        kp, kv, *_ = policy.terms(policy.step_phase(n_steps))
-    return {"kp": kp.numpy().copy(), "kv": kv.numpy().copy()}
+        kp, kv, *_, std = policy.terms(policy.step_phase(n_steps))
+    return {"kp": kp.numpy().copy(), "kv": kv.numpy().copy(), "std": std.numpy().copy()}
 
 
 def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print) -> dict:
@@ -254,8 +255,9 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
 
 
 def _axis_gains(profiles: dict) -> dict:
-    """Time-averaged diagonal stiffness and damping per axis."""
-    return {f"{key}_per_axis": profiles[key].mean(0).tolist() for key in ("kp", "kv")}
+    """Time-averaged diagonal stiffness, damping and policy noise std per axis (the policy's
+    noise is what a learned model noise has to exceed before the gains respond to it)."""
+    return {f"{key}_per_axis": profiles[key].mean(0).tolist() for key in ("kp", "kv", "std")}
 
 
 def plot_loop(path, demos, loop, snapshots) -> None:
