@@ -181,6 +181,7 @@ def test_panda_draw_cli_end_to_end(tmp_path, data_dir):
     assert control["push_force"] == 12.0 and control["policy_steps"] == 5
     without, with_ = control["without_pushes"], control["with_pushes"]
     assert without["first"] == with_["first"] and len(with_["first"]["kp_per_axis"]) == 3
+    assert len(with_["next"]["std_per_axis"]) == 3 and min(with_["next"]["std_per_axis"]) > 0  # the policy's noise
     assert with_["real"]["bd"] != without["real"]["bd"]
     assert control["next_kp_mean_ratio"] == with_["next"]["kp_mean"] / without["next"]["kp_mean"]
     # The checkpoint: the last policy and the updated ensemble, rebuilt from it.

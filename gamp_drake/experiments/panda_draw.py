@@ -201,11 +201,17 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
     if config.push_control:
         log("push control: the first update with and without the pushes (same policy and seeds)")
         results["push_control"], control_gains = run_push_control(config, demos, setup, surface, log)
+        noise = [results["push_control"][b]["force_noise_std_per_axis"] for b in ("without_pushes", "with_pushes")]
         plot_gains(out / "push_control_gains.png", *control_gains, demos.dt, labels=("without pushes", "with pushes"),
-                   title="the next policy")
+                   title="the next policy", model_noise=None if None in noise else noise)
     plot_loop(out / f"{config.environment}_loop.png", demos, loop, snapshots)
     if len(snapshots) > 1:
-        plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"], demos.dt)
+        # The first policy was trained against the initial noise, the next one against the
+        # first update's (member means per axis).
+        first_update = loop.history[0].get("force_noise_std")
+        noise = None if first_update is None else [np.full(3, loop.config.force_noise_std), np.mean(first_update, 0)]
+        plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"], demos.dt,
+                   model_noise=noise)
     write_json(out / "results.json", results)
     return results
 
@@ -285,20 +291,32 @@ def plot_loop(path, demos, loop, snapshots) -> None:
     plt.close(fig)
 
 
-def plot_gains(path, before: dict, after: dict, dt, labels=("before", "after"), title: str = "") -> None:
-    """Diagonal stiffness and damping over time of two policies (default: the first one and
-    the next one, trained after the first model update), dashed and solid."""
+def plot_gains(path, before: dict, after: dict, dt, labels=("before", "after"), title: str = "",
+               model_noise=None) -> None:
+    """Diagonal stiffness, damping and the policy's own force noise std over time of two
+    policies (default: the first one and the next one, trained after the first model update),
+    dashed and solid. model_noise: the per-axis force noise σ of the models each policy was
+    trained against, drawn beside the policy's noise (gains respond to σ only where it exceeds
+    the policy's noise: the two enter the model's samples as S² + σ²)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     t = np.arange(before["kp"].shape[0]) * dt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
-    for ax, key in zip(axes, ("kp", "kv")):
+    keys = [k for k in ("kp", "kv", "std") if k in before and k in after]
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.4))
+    names = {"kp": "stiffness K_p (N/m)", "kv": "damping K_v (N s/m)", "std": "force noise std (N)"}
+    for ax, key in zip(axes, keys):
         for i, axis in enumerate("xyz"):
             ax.plot(t, before[key][:, i], ls="--", color=f"C{i}", label=f"{axis} {labels[0]}")
             ax.plot(t, after[key][:, i], color=f"C{i}", label=f"{axis} {labels[1]}")
-        name = {"kp": "stiffness K_p (N/m)", "kv": "damping K_v (N s/m)"}[key]
-        ax.set_title(f"{title}: {name}" if title else name)
+            if key == "std" and model_noise is not None:
+                for sigma, style in zip(model_noise, (":", "-.")):
+                    ax.axhline(float(sigma[i]), ls=style, lw=0.9, color=f"C{i}")
+        name = names[key] + (f"\npolicy S(t); model σ: dotted {labels[0]}, dash-dot {labels[1]}"
+                             if key == "std" and model_noise is not None else "")
+        ax.set_title(f"{title}: {name}" if title else name, fontsize=9)
+        if key == "std":
+            ax.set_yscale("log")
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
