@@ -355,8 +355,8 @@ def noisy_pd_demonstrations(kp=150.0, noise=3.0, mass=3.0, n_demos=24, n_steps=8
     """Demos of a point mass tracking a circle with PD gains (kp, critical·0.7 damping) and a
     white force noise `noise` N per axis: the spread a policy must reproduce."""
     rng = np.random.default_rng(seed)
-    t = np.arange(n_steps) * dt / (n_steps * dt)
-    ref = np.stack([0.1 * np.sin(2 * np.pi * t), 0.1 * np.cos(2 * np.pi * t), 0.0 * t], -1)
+    phase = np.arange(n_steps) / n_steps
+    ref = np.stack([0.1 * np.sin(2 * np.pi * phase), 0.1 * np.cos(2 * np.pi * phase), np.zeros(n_steps)], -1)
     vref = np.gradient(ref, dt, axis=0)
     kv = 1.4 * np.sqrt(kp * mass)
     plant = DoubleIntegrator(3, dt, mass=mass)
@@ -374,16 +374,17 @@ def noisy_pd_demonstrations(kp=150.0, noise=3.0, mass=3.0, n_demos=24, n_steps=8
 def test_gains_rise_with_the_model_noise_only_beyond_the_policy_noise():
     """The paper's 'higher stochasticity inferred → higher gains', and its threshold. Policies
     trained (same start, seeds, steps) against models with a fixed force noise σ reproduce
-    demos whose spread needs a force noise of about S* ≈ 2.5 N from the policy: σ = 0.5 S*
-    costs the policy part of its own noise (S² falls by about σ², the identity above) and barely
-    moves its gains; σ = 2 S* is more noise than the demos allow, and only higher gains (which
-    damp all noise) can bring the spread back."""
-    demos = noisy_pd_demonstrations()
+    demos whose spread needs a force noise of about S* ≈ 2.5 N from the policy: σ = 1.5 N
+    (0.6 S*) costs the policy part of its own noise (S² falls by about σ², the identity above) and
+    barely moves its gains; σ = 6 N (2.4 S*) is more noise than the demos allow, and only higher
+    gains (which damp all noise) can bring the spread back."""
+    demos = noisy_pd_demonstrations()  # kp 150, 3 N of noise on 3 kg
     init = GaussianInitialState.fit(demos)
     result = {}
     for sigma in (0.3, 1.5, 6.0):
         torch.manual_seed(0)
-        policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=10, kp_init=150.0, kv_init=29.7, std_init=3.0)
+        policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=10, kp_init=150.0,
+                                                        kv_init=1.4 * np.sqrt(150.0 * 3.0), std_init=3.0)
         model = PerturbedPointMassEnsemble(2, 3, demos.dt, 3.0, reference_states=demos.state, perturbation_std=0.0,
                                            force_noise_std=sigma)
         trainer = RobustTrainer(policy, None, init, FixedParameterSets([DynamicsParameters()] * 2), demos,
