@@ -209,7 +209,8 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
         # The first policy was trained against the initial noise, the next one against the
         # first update's (member means per axis).
         first_update = loop.history[0].get("force_noise_std")
-        noise = None if first_update is None else [np.full(3, loop.config.force_noise_std), np.mean(first_update, 0)]
+        noise = (None if first_update is None else
+                 [np.full(loop.ensemble.dim, loop.config.force_noise_std), np.mean(first_update, 0)])
         plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"], demos.dt,
                    model_noise=noise)
     write_json(out / "results.json", results)
@@ -239,17 +240,15 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
                          execute_many(policy, starts, seeds, s, processes=config.processes, discriminator=disc))
         first = loop.iterate()
         first_gains = _gain_profiles(loop.policy, demos.n_steps)
-        next_gains = loop.update_policy()
+        loop.update_policy()
         profiles[name] = _gain_profiles(loop.policy, demos.n_steps)
         branches[name] = {
-            "first": {**_axis_gains(first_gains), "kp_mean": first["gains"]["kp_mean"],
-                      "kv_mean": first["gains"]["kv_mean"]},
+            "first": _axis_gains(first_gains),
             "real": first["real"], "model_vs_real_bd_before": first["model_vs_real_bd_before"],
             "model_vs_real_bd_after": first["model_vs_real_bd_after"], "stopped": first["stopped"],
             "force_noise_std_per_axis": np.mean(first["force_noise_std"], 0).tolist() if first["real"] else None,
             "apparent_mass_per_axis": np.mean(first["apparent_mass"], 0).tolist() if first["real"] else None,
-            "next": {**_axis_gains(profiles[name]), "kp_mean": next_gains["kp_mean"],
-                     "kv_mean": next_gains["kv_mean"]}}
+            "next": _axis_gains(profiles[name])}
     without, with_ = branches["without_pushes"], branches["with_pushes"]
     figures = {"push_force": config.push_force, "push_duration": config.push_duration,
                "policy_steps": acfg.policy_iterations, "dynamics_steps": acfg.dynamics_iterations, **branches,
@@ -262,8 +261,10 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
 
 def _axis_gains(profiles: dict) -> dict:
     """Time-averaged diagonal stiffness, damping and policy noise std per axis (the policy's
-    noise is what a learned model noise has to exceed before the gains respond to it)."""
-    return {f"{key}_per_axis": profiles[key].mean(0).tolist() for key in ("kp", "kv", "std")}
+    noise is what a learned model noise has to exceed before the gains respond to it), and the
+    mean stiffness and damping (gains_summary's kp_mean, kv_mean)."""
+    return {**{f"{key}_per_axis": profiles[key].mean(0).tolist() for key in ("kp", "kv", "std")},
+            "kp_mean": float(profiles["kp"].mean()), "kv_mean": float(profiles["kv"].mean())}
 
 
 def plot_loop(path, demos, loop, snapshots) -> None:
