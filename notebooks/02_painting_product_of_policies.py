@@ -17,7 +17,7 @@ import torch
 
 from gamp_drake.data.painting import NOMINAL_BOX, box_context, build_painting_dataset
 from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
-from gamp_drake.experiments.painting import final_box_poses, final_pose_bd, painting_task_maps
+from gamp_drake.systems.painting import final_box_poses, final_pose_bd, painting_task_maps
 from gamp_drake.policies import TimeProductOfPolicies
 from gamp_drake.systems.painting import execute_painting
 from gamp_drake.training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from gamp_drake.data import default_data_dir, letters_in_plane, load_lasa, load_letters
-from gamp_drake.experiments.panda_draw import plot_loop
 from gamp_drake.metrics import bhattacharyya_distance
+from gamp_drake.primitives.plots import plot_samples
 from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
 from gamp_drake.systems.executions import ExecutionSetup, execute_many
 from gamp_drake.systems.hardware import reference_tip_position
@@ -93,9 +93,9 @@ print(f"BD of member 0's Drake samples to the executions: "
       f"{bhattacharyya_distance(executions.state, drake_samples):.2f}")
 
 # %% [markdown]
-# ## Plot: demos, executions and the updated ensemble's samples (x–y plane), as panda-draw draws them
+# ## Plot: the executions and the updated ensemble's samples over the demos (x–y plane)
 
 # %%
 out = os.environ.get("TUTORIAL_OUT", "simulation_in_the_loop.png")
-plot_loop(out, demos, loop, [{"model_samples": loop.model_samples(seed=1)}])
+plot_samples(out, demos, {"executions": executions.state, "model samples after the update": loop.model_samples(seed=1)})
 print("wrote", out)

@@ -7,7 +7,6 @@ import torch
 from gamp_drake.dynamics import DoubleIntegrator, rollout_linear_gaussian, split_trajectory
 from gamp_drake.policies import TimeFeedbackPolicy
 from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
-from gamp_drake.systems.policy_system import LinearGaussianSnapshot
 
 
 def trained_like_policy(demos):
@@ -21,7 +20,7 @@ def trained_like_policy(demos):
 
 def test_snapshot_matches_torch(synthetic_demos):
     policy = trained_like_policy(synthetic_demos)
-    snap = LinearGaussianSnapshot(policy, 1e-3, policy.duration)
+    snap = policy.snapshot(1e-3)
     rng = np.random.default_rng(0)
     times = rng.uniform(0, policy.duration, 20)
     times = np.round(times / 1e-3) * 1e-3

@@ -4,8 +4,8 @@ cloning. Each fits on Demonstrations and yields a controller for the shared roll
 from .gmm import GaussianMixture
 from .hmm import LeftRightHMM, forward_backward
 from .lqt import linear_quadratic_tracker
-from .promp import ContextualProMP, ProMP
+from .promp import ContextualProMP, ProMP, promp_tracker
 from .trackers import fit_gmr_lqt, fit_hmm_lqt
 
 __all__ = ["GaussianMixture", "LeftRightHMM", "forward_backward",
-           "linear_quadratic_tracker", "ContextualProMP", "ProMP", "fit_gmr_lqt", "fit_hmm_lqt"]
+           "linear_quadratic_tracker", "ContextualProMP", "ProMP", "promp_tracker", "fit_gmr_lqt", "fit_hmm_lqt"]

@@ -168,3 +168,19 @@ def _block(phi, dim: int) -> np.ndarray:
     for d in range(dim):
         out[:, d, d * nb:(d + 1) * nb] = phi
     return out
+
+
+def promp_tracker(promp, n_steps: int, dt: float, gains, rng: np.random.Generator, n_samples: int):
+    """n_samples joint PD + feed-forward trackers u = q̈* + K_p (q* − q) + K_v (q̇* − q̇) of
+    trajectories sampled from a ProMP (a weight draw each): LinearGaussianControllers (S = 0)."""
+    from ..policies import LinearGaussianController, phase_of_steps
+    phase = phase_of_steps(n_steps)
+    kp, kv = gains
+    d = promp.dim
+    K = np.tile(np.hstack([kp * np.eye(d), kv * np.eye(d)]), (n_steps, 1, 1))
+    out = []
+    for q in promp.sample_trajectories(phase, n_samples, rng):
+        qd = np.gradient(q, dt, axis=0)
+        qdd = np.gradient(qd, dt, axis=0)
+        out.append(LinearGaussianController(K, qdd + kp * q + kv * qd, np.zeros((n_steps, d, d)), name="promp"))
+    return out

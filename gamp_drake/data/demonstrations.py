@@ -118,7 +118,18 @@ class Demonstrations:
                     f"{label}: expected the shape of positions {positions.shape}, got {arr.shape}")
         return cls(state=np.concatenate([positions, velocities], axis=-1),
                    control=mass * accelerations, dt=float(dt), context=context, name=name,
-                   metadata=dict(metadata or {}))
+                   metadata={**dict(metadata or {}), "mass": float(mass)})
+
+    def with_mass(self, mass: float) -> "Demonstrations":
+        """The same demonstrations with controls for a point mass of `mass` (metadata "mass":
+        the mass the controls were computed for, 1 if not recorded)."""
+        if isinstance(mass, bool) or not np.isfinite(mass) or mass <= 0:
+            raise DemonstrationsError(f"mass: expected a positive number, got {mass!r}")
+        old = float(self.metadata.get("mass", 1.0))
+        if float(mass) == old:
+            return self
+        return Demonstrations(self.state, self.control * (float(mass) / old), self.dt, self.context,
+                              self.name, {**self.metadata, "mass": float(mass)})
 
     def subset(self, index) -> "Demonstrations":
         index = np.asarray(index)

@@ -183,13 +183,15 @@ class TimeGaussian:
     precisions precomputed at each fit so that evaluation under autograd is a matrix product.
     """
 
-    def __init__(self, mean, cov, reg=1e-6):
-        """mean (T, D) and cov (T, D, D) for one model, or (G, T, D) and (G, T, D, D)."""
+    def __init__(self, mean, cov, reg=1e-6, blocks=None):
+        """mean (T, D) and cov (T, D, D) for one model, or (G, T, D) and (G, T, D, D); blocks:
+        widths of independent feature groups (block-diagonal covariances), or None."""
         mean, cov = np.asarray(mean, np.float64), np.asarray(cov, np.float64)
         self.batched = mean.ndim == 3
         if not self.batched:
             mean, cov = mean[None], cov[None]
         self.reg = np.asarray(reg, np.float64)
+        self.blocks = _check_blocks(blocks, mean.shape[-1])
         self._set(mean.swapaxes(0, 1), cov.swapaxes(0, 1))
 
     # Fitting ------------------------------------------------------------------------------

@@ -20,7 +20,21 @@ def json_default(value):
     raise TypeError(f"not JSON serializable: {type(value)}")
 
 
+def finite_for_json(value):
+    """JSON has no NaN or infinity: such numbers become null (nested)."""
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return finite_for_json(value.tolist())
+    if isinstance(value, dict):
+        return {k: finite_for_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_for_json(v) for v in value]
+    return value
+
+
 def write_json(path, data) -> None:
-    """Serialize first, then write atomically: a failure leaves any previous file intact."""
-    text = json.dumps(data, indent=2, default=json_default).encode()
+    """Serialize first (valid JSON: non-finite numbers as null), then write atomically: a
+    failure leaves any previous file intact."""
+    text = json.dumps(finite_for_json(data), indent=2, default=json_default, allow_nan=False).encode()
     atomic_write(Path(path), lambda f: f.write(text))

@@ -36,6 +36,8 @@ class HighDimConfig:
     dims: tuple[int, ...] = (2, 4, 8, 16, 32)
     n_concatenations: int = 5
     imitation_seconds: float = 5.0
+    imitation_iterations: int | None = None   # optional caps (with the seconds; reproducible runs)
+    iterations_per_eval: int | None = None    # adversarial iterations between evaluations
     eval_times_s: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0)  # training time of each evaluation
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
@@ -59,7 +61,13 @@ class HighDimConfig:
         self.dims, self.eval_times_s, self.hidden = tuple(self.dims), tuple(self.eval_times_s), tuple(self.hidden)
         if not self.dims or any(d < 2 or d % 2 for d in self.dims):
             raise ValueError(f"dims: expected even dimensions ≥ 2 (concatenated 2-D letters), got {self.dims}")
-        if list(self.eval_times_s) != sorted(self.eval_times_s) or not self.eval_times_s or self.eval_times_s[0] <= 0:
+        if not (np.isfinite(self.imitation_seconds) and self.imitation_seconds > 0):
+            raise ValueError(f"imitation_seconds: expected a finite number > 0, got {self.imitation_seconds}")
+        for name in ("imitation_iterations", "iterations_per_eval"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected an integer ≥ 1 or None, got {getattr(self, name)}")
+        if (list(self.eval_times_s) != sorted(self.eval_times_s) or not self.eval_times_s
+                or self.eval_times_s[0] <= 0 or not np.all(np.isfinite(self.eval_times_s))):
             raise ValueError(f"eval_times_s: expected increasing positive times, got {self.eval_times_s}")
         if self.covariance not in ("auto", "expm", "cholesky"):
             raise ValueError(f"covariance: expected 'auto', 'expm' or 'cholesky', got {self.covariance!r}")
@@ -126,7 +134,8 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
             covariance = config.covariance if config.covariance != "auto" else ("expm" if dim <= 16 else "cholesky")
             policy = MLPGaussianPolicy(2 * dim, dim, hidden=config.hidden, covariance=covariance,
                                        init_log_std=config.init_log_std).normalize_to_demonstrations(demos)
-            fit_behaviour_cloning(policy, demos, iterations=10 ** 9, learning_rate=config.imitation_learning_rate,
+            fit_behaviour_cloning(policy, demos, iterations=config.imitation_iterations or 10 ** 9,
+                                  learning_rate=config.imitation_learning_rate,
                                   seconds=config.imitation_seconds, batch_size=config.imitation_batch, seed=seed)
             trainer = ChunkedAdversarialTrainer(policy, dynamics, demos, config=ChunkedConfig(
                 **{**asdict(config.chunks), "seed": seed}))
@@ -134,9 +143,8 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
             figures = [final_state_figures(policy, dynamics, demos, config, generator)]
             trained, train_start = 0.0, time.perf_counter()
             for t in config.eval_times_s:
-                start = time.perf_counter()
-                trainer.train(seconds=t - trained, progress=progress)
-                trained += time.perf_counter() - start
+                trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
+                trained += trainer.history["seconds"][-1]  # training time, the warm-up excluded
                 figures.append(final_state_figures(policy, dynamics, demos, config, generator))
             per_run.append({"letters": demos.metadata["letters"], "figures": figures,
                             "iterations": trainer.iteration,

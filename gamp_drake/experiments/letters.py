@@ -12,9 +12,11 @@ import numpy as np
 import torch
 
 from ..data import default_data_dir, load_lasa, load_letters
-from ..dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState,
-                        UniformParameterDistribution)
-from ..metrics import distribution_metrics
+from ..dynamics import DoubleIntegrator, GaussianInitialState
+from ..metrics import evaluate_in_environments
+from ..primitives import TEST_ENVIRONMENTS, FitConfig
+from ..primitives.plots import draw_demos_and_samples, frame_on_demos
+from ..primitives.fit import build_time_feedback_trainer
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
 from ..policies import TimeFeedbackPolicy
 from .common import write_json
@@ -22,11 +24,7 @@ from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
                         fit_behaviour_cloning, save_checkpoint)
 
 #: The paper's three evaluation environments (paper scale: metres, newtons, unit mass).
-PAPER_ENVIRONMENTS = {
-    "theta1": DynamicsParameters(),                              # deterministic dynamics
-    "theta2": DynamicsParameters(force_noise_std=10.0),          # force noise, std 10 N
-    "theta3": DynamicsParameters(init_position_noise_std=0.035), # initial-position noise, 3.5 cm
-}
+PAPER_ENVIRONMENTS = TEST_ENVIRONMENTS
 DEFAULT_LASA_SHAPES = ("GShape", "Sshape")
 METHODS = ("gamp", "promp", "gmr_lqt", "hmm_lqt", "bc")
 
@@ -71,8 +69,10 @@ class LettersConfig:
     def __post_init__(self):
         if isinstance(self.algorithm, dict):
             self.algorithm = Algorithm1Config(**self.algorithm)
-        if self.seconds is not None and not self.seconds > 0:
-            raise ValueError(f"seconds: expected > 0, got {self.seconds}")
+        if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
+            raise ValueError(f"seconds: expected a finite number > 0, got {self.seconds}")
+        if self.iterations is not None and self.iterations < 1:
+            raise ValueError(f"iterations: expected an integer ≥ 1 or None, got {self.iterations}")
         if self.n_eval_samples < 2:
             raise ValueError(f"n_eval_samples: expected ≥ 2, got {self.n_eval_samples}")
         self.methods = tuple(self.methods)
@@ -90,36 +90,24 @@ def load_dataset(config: LettersConfig) -> dict:
 
 
 def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
-    """Policy initialized from the demos, double integrator, p(ξ1), p(θ_f) and the trainer."""
+    """The trainer `gamp_drake.fit` uses (eq.-15 policy from the demos, double integrator, p(ξ1),
+    p(θ_f)) with the letters' settings; BC initialization optional."""
     torch.manual_seed(config.seed)
-    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=config.n_basis,
-                                                    kp_init=config.kp_init,
-                                                    std_init=config.noise_std_init,
-                                                    full_noise=config.full_noise)
+    fit_config = FitConfig(seconds=config.seconds, iterations=config.iterations, seed=config.seed,
+                           force_noise_std=config.force_noise_range,
+                           init_position_noise_std=config.init_position_noise_range,
+                           noise_uniform_in=config.noise_uniform_in, n_basis=config.n_basis,
+                           kp_init=config.kp_init, noise_std_init=config.noise_std_init,
+                           full_noise=config.full_noise, algorithm=config.algorithm)
+    trainer = build_time_feedback_trainer(demos, fit_config)
     if config.bc_init:
-        fit_behaviour_cloning(policy, demos)
-    dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
-    distribution = UniformParameterDistribution(config.noise_uniform_in,
-                                                force_noise_std=config.force_noise_range,
-                                                init_position_noise_std=config.init_position_noise_range)
-    return RobustTrainer(policy, dynamics, GaussianInitialState.fit(demos), distribution, demos,
-                         config.algorithm)
+        fit_behaviour_cloning(trainer.policy, demos)
+    return trainer
 
 
 def evaluate_sampler(sample_states, demos, environments=None, n_samples: int = 20, seed: int = 0) -> dict:
-    """Metrics of one method in each environment.
-
-    sample_states(params, n_samples, seed) → (n_samples, T, d_ξ) states of the method run in
-    the dynamics `params`; every method gets the same seed, hence the same noise draws.
-    """
-    environments = environments or PAPER_ENVIRONMENTS
-    out = {}
-    for name, params in environments.items():
-        states = sample_states(params, n_samples, seed)
-        out[name] = distribution_metrics(demos.state, states)
-        if not np.isfinite(states).all():
-            out[name]["diverged"] = int((~np.isfinite(states).all(axis=(1, 2))).sum())
-    return out
+    """Metrics of one method in each environment (see evaluate_in_environments)."""
+    return evaluate_in_environments(sample_states, demos, environments or PAPER_ENVIRONMENTS, n_samples, seed)
 
 
 def generator_sampler(generator: TrajectoryGenerator):
@@ -184,29 +172,18 @@ def format_table(summary: dict) -> str:
 
 
 def plot_letter(path, demos, samples: dict, title: str) -> None:
-    """Grid of demos (grey) against samples (colour): rows methods, columns environments.
+    """Grid of samples (colour) over the demos (dark): rows methods, columns environments.
     samples: {method: {env: states (n, T, d_ξ)}}."""
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     methods = list(samples)
     envs = list(next(iter(samples.values())))
-    # Frame the demonstrations (diverging samples leave the frame rather than shrink the letter).
-    low, high = demos.positions.min(axis=(0, 1)), demos.positions.max(axis=(0, 1))
-    pad = 0.35 * (high - low)
     fig, axes = plt.subplots(len(methods), len(envs), figsize=(3.2 * len(envs), 3.2 * len(methods)),
                              sharex=True, sharey=True, squeeze=False)
     for row, method in enumerate(methods):
         for col, env in enumerate(envs):
             ax = axes[row, col]
-            for demo in demos.positions:
-                ax.plot(demo[:, 0], demo[:, 1], color="0.55", lw=1.0)
-            for sample in samples[method][env][..., :2]:
-                ax.plot(sample[:, 0], sample[:, 1], color="tab:red", lw=0.7, alpha=0.7)
-            ax.set_xlim(low[0] - pad[0], high[0] + pad[0])
-            ax.set_ylim(low[1] - pad[1], high[1] + pad[1])
-            ax.set_aspect("equal")
+            draw_demos_and_samples(ax, demos, samples[method][env])
+            frame_on_demos(ax, demos)
             if row == 0:
                 ax.set_title(env)
             if col == 0:

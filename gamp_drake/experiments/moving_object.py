@@ -50,6 +50,8 @@ class MovingObjectConfig:
     rows: tuple[str, ...] = ROWS
     imitation_seconds: float = 5.0       # the paper's schedule: 5 s imitation ...
     adversarial_seconds: float = 15.0    # ... then 15 s adversarial training
+    imitation_iterations: int | None = None    # optional caps (with the seconds; reproducible runs)
+    adversarial_iterations: int | None = None
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
     hidden: tuple[int, ...] = (150, 150)
@@ -68,8 +70,11 @@ class MovingObjectConfig:
         if bad or not self.rows:
             raise ValueError(f"rows: expected a non-empty subset of {ROWS}, got {self.rows}")
         for name in ("imitation_seconds", "adversarial_seconds"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {getattr(self, name)}")
+        for name in ("imitation_iterations", "adversarial_iterations"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected an integer ≥ 1 or None, got {getattr(self, name)}")
 
 
 def load_dataset(config: MovingObjectConfig):
@@ -124,7 +129,8 @@ def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress
     for row in config.rows:
         policy = build_policy(row, config, train)
         start = time.perf_counter()
-        fit_behaviour_cloning(policy, train, iterations=10 ** 9, learning_rate=config.imitation_learning_rate,
+        fit_behaviour_cloning(policy, train, iterations=config.imitation_iterations or 10 ** 9,
+                              learning_rate=config.imitation_learning_rate,
                               seconds=config.imitation_seconds, batch_size=config.imitation_batch,
                               seed=config.seed)
         imitation_seconds = time.perf_counter() - start
@@ -138,7 +144,8 @@ def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress
             trainer = ChunkedAdversarialTrainer(copy.deepcopy(policy), dynamics, train,
                                                 discriminator_maps(), chunks)
             start = time.perf_counter()
-            trainer.train(seconds=config.adversarial_seconds, progress=progress)
+            trainer.train(iterations=config.adversarial_iterations, seconds=config.adversarial_seconds,
+                          progress=progress)
             results["train_seconds"][row][variant] = imitation_seconds + time.perf_counter() - start
             results["iterations"][row][variant] = trainer.iteration
             policies[variant] = trainer.policy

@@ -19,7 +19,6 @@ standard deviation scaled by σ_c (the same standard-normal draws for every σ_c
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -29,10 +28,12 @@ import numpy as np
 import torch
 
 from ..data.painting import box_context, build_painting_dataset
+from ..baselines import promp_tracker  # noqa: F401 (re-exported)
+from ..systems.painting import (TOOL_DOWN, final_box_poses, final_pose_bd,  # noqa: F401 (re-exported)
+                                painting_task_maps)
 from .common import write_json
 
 SIGMA_LABELS = {1.0: "sigma_1", math.sqrt(2.0): "sigma_1.41", 2.0: "sigma_2"}
-TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # the tool's z axis pointing down: the rotation-vector origin
 
 
 @dataclass
@@ -79,44 +80,6 @@ class PaintingConfig:
             raise ValueError(f"sigma_scales: expected positive scales, got {self.sigma_scales}")
 
 
-def painting_task_maps():
-    """Joint space, the tool pose in the world, the tool pose in the box frame."""
-    from pydrake.multibody.plant import MultibodyPlant
-    from ..systems.painting import add_brush
-    from ..systems.panda import add_panda
-    from ..taskspaces import KinematicChain
-    from ..taskspaces.maps import IdentityMap
-    from ..taskspaces.pose import PoseMap
-    plant = MultibodyPlant(0.0)
-    panda = add_panda(plant)
-    add_brush(plant, panda)
-    plant.Finalize()
-    chain = KinematicChain(plant, panda.frames["pen_tip"])
-    return [IdentityMap(7), PoseMap(chain, TOOL_DOWN), PoseMap(chain, TOOL_DOWN, in_object_frame=True)]
-
-
-@functools.lru_cache(maxsize=1)
-def _box_pose_map():
-    # Built once per process: the metric runs for every context of every method.
-    return painting_task_maps()[2]
-
-
-def final_box_poses(states, contexts) -> np.ndarray:
-    """Final tool pose in the box frame [p, rotation vector] (n, 6) of [q, q̇] trajectories
-    (n, T, 14) with their contexts (n, 12)."""
-    q = torch.as_tensor(np.asarray(states)[:, -1, :7].copy())
-    with torch.no_grad():
-        return _box_pose_map()(q, torch.as_tensor(np.asarray(contexts, float))).numpy()
-
-
-def final_pose_bd(reference, samples, reg) -> float:
-    """Bhattacharyya distance between Gaussians (biased covariance + diag(reg)) of final poses."""
-    from ..gaussian import bhattacharyya
-    reg = np.repeat(np.asarray(reg, float), 3)
-    fit = lambda x: (x.mean(0), np.cov(x, rowvar=False, bias=True) + np.diag(reg))
-    return float(bhattacharyya(*fit(np.asarray(reference)), *fit(np.asarray(samples))))
-
-
 def draw_test_contexts(demos, config: PaintingConfig) -> dict:
     """{label: (n_test, 12)}: box poses from N(mean, (σ_c · std)²) of the demonstrated poses."""
     poses = np.asarray(demos.metadata["box_poses"], float)
@@ -161,22 +124,6 @@ def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
         f"{trainer.history['loss'][-1]:.2f})")
     return policy, imitation, {"train_seconds": seconds, "bc_seconds": bc_seconds, "bc_nll": [nll[0], nll[-1]],
                     "gamp_iterations": trainer.iteration, "gamp_loss": trainer.history["loss"]}
-
-
-def promp_tracker(promp, n_steps: int, dt: float, gains, rng: np.random.Generator, n_samples: int):
-    """n_samples joint PD + feed-forward trackers u = q̈* + K_p (q* − q) + K_v (q̇* − q̇) of
-    trajectories sampled from a ProMP (a weight draw each): LinearGaussianControllers (S = 0)."""
-    from ..policies import LinearGaussianController, phase_of_steps
-    phase = phase_of_steps(n_steps)
-    kp, kv = gains
-    d = promp.dim
-    K = np.tile(np.hstack([kp * np.eye(d), kv * np.eye(d)]), (n_steps, 1, 1))
-    out = []
-    for q in promp.sample_trajectories(phase, n_samples, rng):
-        qd = np.gradient(q, dt, axis=0)
-        qdd = np.gradient(qd, dt, axis=0)
-        out.append(LinearGaussianController(K, qdd + kp * q + kv * qd, np.zeros((n_steps, d, d)), name="promp"))
-    return out
 
 
 def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: PaintingConfig,

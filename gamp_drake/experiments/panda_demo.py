@@ -44,7 +44,7 @@ def run_panda_demo(config: PandaDemoConfig, out, log=print) -> dict:
                for i in range(config.executions)]
     draw_trace(meshcat, "reference", target, rgba=(0.6, 0.6, 0.6, 1.0))
     draw_trace(meshcat, "pen", records[0].state[:, :3])
-    html = export_html(meshcat, out / "panda_demo.html")
+    html = export_html(meshcat, out / "panda_demo.html", frame=np.vstack([target, records[0].state[:, :3]]))
     picture = diagram_picture(hw.diagram, out / "diagram")
     executions = executions_to_demonstrations(records)
     executions.save(out / "executions.npz")

@@ -174,7 +174,8 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
             for k, path in enumerate(loop.executions[-1].positions):
                 draw_trace(meshcat, f"executions/{k}", path, rgba=(0.9, 0.5, 0.2, 0.6), width=1.5)
         draw_trace(meshcat, "pen", rec.state[:, :3])
-        export_html(meshcat, out / f"{config.environment}_iteration_{i}.html")
+        export_html(meshcat, out / f"{config.environment}_iteration_{i}.html",
+                    frame=np.vstack([demos.positions.mean(0), rec.state[:, :3]]))
 
     log(f"panda-draw {demos.name} in {config.environment}: ensemble of {config.ensemble}")
     loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface), config.iterations,

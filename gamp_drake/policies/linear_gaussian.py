@@ -50,3 +50,35 @@ class LinearGaussianController:
         index = self.basis_matrix(phase) if basis is None else basis
         t = lambda a: torch.as_tensor(a[index])
         return t(self.K), t(self.k), t(self.S)
+
+    def snapshot(self, period: float, duration: float):
+        """Numpy table at the update times j · period over a movement of `duration` seconds
+        (its steps spread over phase 0 … 1)."""
+        if duration is None:
+            raise ValueError("duration: give the movement's duration for this controller")
+        times = LinearGaussianSnapshot.update_times(period, duration)
+        K, k, S = self.linear_gaussian(np.clip(times / duration, 0.0, 1.0))
+        return LinearGaussianSnapshot(K.numpy(), k.numpy(), S.numpy(), period)
+
+
+class LinearGaussianSnapshot:
+    """Numpy table of a time-dependent linear-Gaussian policy u = −K(t) ξ + k(t) + S(t) ε at the
+    update times t_j = j · period (one table lookup per step), for Drake systems."""
+
+    def __init__(self, K, k, S, period: float):
+        self.K, self.k, self.S = (np.ascontiguousarray(np.asarray(x, float)) for x in (K, k, S))
+        self.period = float(period)
+        self.state_dim, self.control_dim = self.K.shape[2], self.K.shape[1]
+
+    @staticmethod
+    def update_times(period: float, duration: float) -> np.ndarray:
+        if not (np.isfinite(period) and period > 0):
+            raise ValueError(f"period: expected > 0 seconds, got {period}")
+        return np.arange(int(round(duration / period)) + 1) * period
+
+    def index(self, time: float) -> int:
+        return min(max(int(time / self.period + 1e-9), 0), len(self.k) - 1)
+
+    def __call__(self, time: float, state, noise) -> np.ndarray:
+        j = self.index(time)
+        return self.k[j] - self.K[j] @ state + self.S[j] @ noise

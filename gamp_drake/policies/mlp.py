@@ -136,8 +136,20 @@ class MLPGaussianPolicy(nn.Module):
         mean, S = self(state, context)
         return mean + (S @ torch.as_tensor(noise, dtype=torch.float64).unsqueeze(-1)).squeeze(-1)
 
-    def snapshot(self) -> "MLPSnapshot":
+    def snapshot(self, period: float | None = None, duration: float | None = None) -> "MLPSnapshot":
+        """Numpy copy for Drake systems (time-independent: period and duration are unused)."""
         return MLPSnapshot(self)
+
+    def config(self) -> dict:
+        return {"kind": "MLPGaussianPolicy", "state_dim": self.state_dim, "control_dim": self.control_dim,
+                "context_dim": self.context_dim, "hidden": list(self.hidden), "covariance": self.covariance}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "MLPGaussianPolicy":
+        args = dict(config)
+        args.pop("kind", None)
+        args["hidden"] = tuple(args["hidden"])
+        return cls(**args)
 
 
 def _symmetric_expm_2x2(a, b, c):

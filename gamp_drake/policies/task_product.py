@@ -96,8 +96,24 @@ class ProductOfPolicies(nn.Module):
         mean, L = self(state, context)
         return product_log_prob(torch.as_tensor(control, dtype=torch.float64), mean, L)
 
-    def snapshot(self) -> "ProductSnapshot":
+    def snapshot(self, period: float | None = None, duration: float | None = None) -> "ProductSnapshot":
+        """Numpy copy for Drake systems (time-independent: period and duration are unused)."""
         return ProductSnapshot(self)
+
+    def config(self) -> dict:
+        return {"kind": "ProductOfPolicies", "task_maps": [m.config() for m in self.task_maps],
+                "experts": [e.config() for e in self.experts], "state_dim": self.state_dim,
+                "control": self.control, "mass": self.mass, "context_dim": self.context_dim,
+                "prior_precision": self.prior_precision}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "ProductOfPolicies":
+        from ..taskspaces.maps import task_map_from_config
+        from .registry import policy_from_config
+        return cls([task_map_from_config(m) for m in config["task_maps"]],
+                   [policy_from_config(e) for e in config["experts"]], config["state_dim"],
+                   control=config["control"], mass=config["mass"], context_dim=config["context_dim"],
+                   prior_precision=config["prior_precision"])
 
 
 class ProductSnapshot:
@@ -228,8 +244,16 @@ class TimeProductOfPolicies(nn.Module):
         return {f"expert_{i}": e.gains_summary(n_steps) for i, e in enumerate(self.experts)}
 
     def config(self) -> dict:
-        return {"kind": "TimeProductOfPolicies", "experts": [e.config() for e in self.experts],
-                "state_dim": self.state_dim, "context_dim": self.context_dim}
+        return {"kind": "TimeProductOfPolicies", "task_maps": [m.config() for m in self.task_maps],
+                "experts": [e.config() for e in self.experts], "state_dim": self.state_dim,
+                "context_dim": self.context_dim, "prior_precision": self.prior_precision}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "TimeProductOfPolicies":
+        from ..taskspaces.maps import task_map_from_config
+        return cls([task_map_from_config(m) for m in config["task_maps"]],
+                   [TimeFeedbackPolicy.from_config(e) for e in config["experts"]], config["state_dim"],
+                   context_dim=config["context_dim"], prior_precision=config["prior_precision"])
 
     def snapshot(self, period: float, duration: float | None = None) -> "TimeProductSnapshot":
         return TimeProductSnapshot(self, period, duration)
@@ -251,7 +275,7 @@ class TimeProductSnapshot:
         self.state_dim, self.control_dim, self.context_dim = policy.state_dim, policy.control_dim, policy.context_dim
 
     def index(self, time: float) -> int:
-        return min(int(time / self.period + 1e-9), self.n_updates - 1)
+        return min(max(int(time / self.period + 1e-9), 0), self.n_updates - 1)
 
     def __call__(self, time, state, noise, context=None) -> np.ndarray:
         with torch.no_grad():

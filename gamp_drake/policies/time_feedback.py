@@ -120,6 +120,14 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         mean = k - torch.einsum("tij,...tj->...ti", K, state)
         return cholesky_log_prob(torch.as_tensor(control, dtype=k.dtype), mean, S)
 
+    def snapshot(self, period: float, duration: float | None = None):
+        """Numpy table of (K, k, S) at the update times j · period (Drake systems)."""
+        from .linear_gaussian import LinearGaussianSnapshot
+        duration = self.duration if duration is None else float(duration)
+        with torch.no_grad():
+            K, k, S = self.linear_gaussian(self.phase(LinearGaussianSnapshot.update_times(period, duration)))
+        return LinearGaussianSnapshot(K.numpy(), k.numpy(), S.numpy(), period)
+
     def config(self) -> dict:
         return {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
                 "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,

@@ -28,6 +28,52 @@ class NoiseReplay(LeafSystem):
         output.SetFromVector(self.samples[k])
 
 
+def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, start_time: float = 0.0,
+               period: float | None = None, noise_period: float | None = None, context=None,
+               name: str = "policy") -> PolicySystem:
+    """Add a trained model's policy to the user's `builder`, with its exploration noise source;
+    returns the PolicySystem (input port `state`, output port `command`; connect them to the
+    plant). In the style of the manipulation course's Add… helpers.
+
+    deterministic: feed zero noise (the mean motion) instead of a RandomSource.
+    start_time: the context time at which the movement starts (its phase is counted from it).
+    period: None — the command is computed from the current state whenever the plant reads it
+    (for discrete plants at the model's dt, which hold it over their step, or continuous plants);
+    a number — the command is refreshed every `period` seconds and held (zero-order hold).
+    noise_period: how long each exploration-noise draw is held (default: the model's dt, the
+    step at which the policy's noise was trained; redrawn faster it would average out).
+    context: a constant context (e.g. an object pose) for policies that take one; leave None
+    to connect the `context` input port yourself.
+    Seed a run with `diagram.SetRandomContext(context, RandomGenerator(seed))`.
+    """
+    policy, dt, duration = _policy_timing(model)
+    noise_period = dt if noise_period is None else float(noise_period)
+    if not (np.isfinite(noise_period) and noise_period > 0):
+        raise ValueError(f"noise_period: expected > 0 seconds, got {noise_period}")
+    hold = period is not None
+    system = builder.AddNamedSystem(name, PolicySystem(policy, period=period if hold else dt, duration=duration,
+                                                       hold=hold, start_time=start_time))
+    du = system.noise_port.size()
+    if deterministic:
+        noise = builder.AddNamedSystem(f"{name}_noise", ConstantVectorSource(np.zeros(du)))
+    else:
+        noise = builder.AddNamedSystem(f"{name}_noise", RandomSource(RandomDistribution.kGaussian, du, noise_period))
+    builder.Connect(noise.get_output_port(), system.noise_port)
+    if context is not None:
+        if system.context_port is None:
+            raise ValueError("context: this policy takes no context")
+        source = builder.AddNamedSystem(f"{name}_context", ConstantVectorSource(np.asarray(context, float)))
+        builder.Connect(source.get_output_port(), system.context_port)
+    return system
+
+
+def _policy_timing(model):
+    """(policy, dt, duration) of a GampModel, or of a bare policy (its own duration, dt 10 ms)."""
+    if hasattr(model, "policy") and hasattr(model, "demos"):
+        return model.policy, model.dt, model.time_span
+    return model, 0.01, getattr(model, "duration", None)
+
+
 @dataclass
 class ModelDiagram:
     diagram: Diagram

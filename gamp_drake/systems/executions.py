@@ -4,7 +4,7 @@ given tip position (the hidden variable), external pushes, and a process pool.""
 from __future__ import annotations
 
 import multiprocessing
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -15,6 +15,7 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlan
 from pydrake.solvers import Solve
 from pydrake.systems.framework import LeafSystem
 
+from ..data import ExecutionRecord
 from .hardware import build_hardware_diagram, run_hardware
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
@@ -123,7 +124,11 @@ def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=
 def _execute_star(args):
     import torch
     torch.set_num_threads(1)
-    record, _ = execute(*args)
+    try:
+        record, _ = execute(*args)
+    except BaseException as exc:  # Drake assertions raise SystemExit: report, never lose the task
+        return ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0,
+                               stopped=f"execution failed: {type(exc).__name__}: {exc}")
     return record
 
 
@@ -135,3 +140,23 @@ def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, proces
         return [_execute_star(j) for j in jobs]
     with multiprocessing.get_context("fork").Pool(processes) as pool:
         return pool.map(_execute_star, jobs, chunksize=max(1, len(jobs) // processes))
+
+
+def panda_executor(setup: ExecutionSetup | None = None, processes: int = 2):
+    """`execute(model, n, seed)` for gamp_drake.refine on the hardware-equivalent Panda: n
+    executions of the model's policy (a 3-D pen-tip force policy) from the starts of random
+    demonstrations (picked with `seed`), each in a random arm configuration, in a process pool.
+    Stopped executions come back with `stopped` set."""
+    setup = setup or ExecutionSetup()
+
+    def execute_on_panda(model, n, seed):
+        if model.control_dim != 3:
+            raise ValueError(f"model: the Panda executes 3-D pen-tip force policies, got {model.control_dim}-D "
+                             "(place 2-D demos in the drawing plane: gamp-drake import --plane panda)")
+        rng = np.random.default_rng(seed)
+        picks = rng.integers(0, model.demos.n_demos, n)
+        # Each execution lasts the movement (the model's n_steps at its dt).
+        timed = replace(setup, duration=max(setup.duration, model.n_steps * model.dt))
+        return execute_many(model.policy, model.demos.state[picks, 0, :3], int(seed) + np.arange(n), timed,
+                            processes=processes)
+    return execute_on_panda

@@ -16,7 +16,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import RandomSource, VectorLogSink
 
-from ..data import Demonstrations
+from ..data import Demonstrations, ExecutionRecord, executions_to_demonstrations  # noqa: F401 (re-exported)
 from ..policies import LinearGaussianController
 from .controllers import CartesianForceController, TaskSpaceState
 from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
@@ -145,26 +145,6 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     diagram.set_name("hardware_equivalent")
     return HardwareDiagram(diagram, plant, panda, pol, state_log, command_log, visualizer, meshcat,
                            record_period, table_height, monitor)
-
-
-@dataclass
-class ExecutionRecord:
-    """One execution in the Demonstrations layout of one demo: state (T, 6), control (T, 3)."""
-
-    state: np.ndarray
-    control: np.ndarray
-    dt: float
-    realtime_factor: float
-    stopped: str | None = None  # why the run stopped early (unstable, simulator failure), if it did
-    log_dq: float | None = None  # the DiscriminatorSystem's final log D_q, when one monitored the run
-
-
-def executions_to_demonstrations(records, name: str = "panda_executions") -> Demonstrations:
-    """Stack ≥ 2 executions (cut to the shortest) into Demonstrations."""
-    n = min(len(r.state) for r in records)
-    return Demonstrations(state=np.stack([r.state[:n] for r in records]),
-                          control=np.stack([r.control[:n] for r in records]),
-                          dt=records[0].dt, name=name)
 
 
 def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,

@@ -4,10 +4,12 @@ joint accelerations (ZOH at its period) through the inverse-dynamics controller.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from pydrake.common import RandomDistribution
 from pydrake.geometry import MeshcatVisualizer
 from pydrake.math import RigidTransform, RotationMatrix
@@ -16,6 +18,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, RandomSource, VectorLogSink
 
 from ..data.painting import CONTAINER_XY, DT, TABLE_HEIGHT
+from ..gaussian import bhattacharyya
+from ..taskspaces import IdentityMap, KinematicChain, PoseMap
 from .controllers import JointAccelerationController
 from .diagrams import NoiseReplay
 from .hardware import HardwareDiagram, run_hardware
@@ -23,11 +27,43 @@ from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda, add
 from .policy_system import PolicySystem
 
 TABLE_CENTRE = (0.5, 0.0)  # the 0.6 × 0.8 m table under the container and the box
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # the tool's z axis pointing down: the rotation-vector origin
 
 
 def add_brush(plant: MultibodyPlant, panda) -> None:
     """Weld models/brush.sdf to the tool at the pen tip (its bristles end there)."""
     add_scene_model(plant, "brush", parent=panda.frames["pen_tip"])
+
+
+def painting_task_maps():
+    """Joint space, the tool pose in the world, the tool pose in the box frame."""
+    plant = MultibodyPlant(0.0)
+    panda = add_panda(plant)
+    add_brush(plant, panda)
+    plant.Finalize()
+    chain = KinematicChain(plant, panda.frames["pen_tip"])
+    return [IdentityMap(7), PoseMap(chain, TOOL_DOWN), PoseMap(chain, TOOL_DOWN, in_object_frame=True)]
+
+
+@functools.lru_cache(maxsize=1)
+def _box_pose_map():
+    # Built once per process: the metric runs for every context of every method.
+    return painting_task_maps()[2]
+
+
+def final_box_poses(states, contexts) -> np.ndarray:
+    """Final tool pose in the box frame [p, rotation vector] (n, 6) of [q, q̇] trajectories
+    (n, T, 14) with their contexts (n, 12)."""
+    q = torch.as_tensor(np.asarray(states)[:, -1, :7].copy())
+    with torch.no_grad():
+        return _box_pose_map()(q, torch.as_tensor(np.asarray(contexts, float))).numpy()
+
+
+def final_pose_bd(reference, samples, reg) -> float:
+    """Bhattacharyya distance between Gaussians (biased covariance + diag(reg)) of final poses."""
+    reg = np.repeat(np.asarray(reg, float), 3)
+    fit = lambda x: (x.mean(0), np.cov(x, rowvar=False, bias=True) + np.diag(reg))
+    return float(bhattacharyya(*fit(np.asarray(reference)), *fit(np.asarray(samples))))
 
 
 def box_transform(context) -> RigidTransform:

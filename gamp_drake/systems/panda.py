@@ -12,7 +12,9 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+_PACKAGE = Path(__file__).resolve().parents[1]
+# A wheel ships the models inside the package (gamp_drake/models, see pyproject.toml); a checkout/editable install uses the repository's models/.
+MODELS_DIR = _PACKAGE / "models" if (_PACKAGE / "models" / "panda.urdf").is_file() else _PACKAGE.parent / "models"
 PANDA_URDF = MODELS_DIR / "panda.urdf"
 JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 #: Datasheet limits (rad, rad/s, N·m).

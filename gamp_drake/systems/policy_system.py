@@ -5,55 +5,44 @@ from __future__ import annotations
 import inspect
 
 import numpy as np
-import torch
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..dynamics.parameters import per_axis_std
-from ..policies import (LinearGaussianController, MLPGaussianPolicy, ProductOfPolicies,
-                        TimeFeedbackPolicy, TimeProductOfPolicies)
-
-
-class LinearGaussianSnapshot:
-    """Numpy snapshot of a time-dependent linear-Gaussian policy u = −K(t) ξ + k(t) + S(t) ε,
-    tabulated at the update times t_j = j · period (one table lookup per step)."""
-
-    def __init__(self, policy, period: float, duration: float):
-        n_steps = int(round(duration / period)) + 1
-        times = np.arange(n_steps) * period
-        with torch.no_grad():
-            if isinstance(policy, TimeFeedbackPolicy):
-                K, k, S = policy.linear_gaussian(policy.phase(times))
-            elif isinstance(policy, LinearGaussianController):
-                K, k, S = policy.linear_gaussian(np.clip(times / duration, 0.0, 1.0))
-            else:
-                raise TypeError(f"policy: no snapshot for {type(policy).__name__}")
-        self.K, self.k, self.S = (np.ascontiguousarray(x.numpy()) for x in (K, k, S))
-        self.period = float(period)
-        self.state_dim, self.control_dim = self.K.shape[2], self.K.shape[1]
-
-    def index(self, time: float) -> int:
-        return min(int(time / self.period + 1e-9), len(self.k) - 1)
-
-    def __call__(self, time: float, state, noise) -> np.ndarray:
-        j = self.index(time)
-        return self.k[j] - self.K[j] @ state + self.S[j] @ noise
 
 
 class PolicySystem(LeafSystem):
     """A gamp_drake policy as a Drake system.
 
+    .. pydrake_system::
+
+        name: PolicySystem
+        input_ports:
+        - state
+        - noise
+        - context (policies that take one)
+        output_ports:
+        - command
+
     Inputs: `state` (ξ), `noise` (standard normal, d_u; feed it from a RandomSource and seed runs
-    with SetRandomContext), and `context` (e.g. an object pose) for policies that take one.
-    Output: `command` (u). With `hold=True` (for continuous plants) the
-    command is a discrete state refreshed every `period` (zero-order hold); with `hold=False`
-    (for discrete-time models that hold the command themselves) it is computed directly from
-    the inputs. The policy runs as a numpy snapshot taken at construction.
+    with SetRandomContext, or a zero source for the mean motion), and `context` (e.g. an object
+    pose) for policies that take one. Output: `command` (u). With `hold=True` (for continuous
+    plants) the command is a discrete state refreshed every `period` (zero-order hold); with
+    `hold=False` (for discrete-time plants that hold the command themselves) it is computed
+    directly from the inputs. The movement's phase is counted from `start_time`: a policy
+    started in a context at t0 = start_time plays its first step then.
+    The policy runs as its own numpy snapshot (`policy.snapshot(period, duration)`), taken at
+    construction; a non-finite state or command raises an error naming the time.
     """
 
     def __init__(self, policy, period: float = 1e-3, duration: float | None = None,
-                 hold: bool = True):
+                 hold: bool = True, start_time: float = 0.0):
         super().__init__()
+        if not (np.isfinite(period) and period > 0):
+            raise ValueError(f"period: expected > 0 seconds, got {period}")
+        if not np.isfinite(start_time):
+            raise ValueError(f"start_time: expected a finite time, got {start_time}")
         self.period, self.hold, self.duration = float(period), bool(hold), duration
+        self.start_time = float(start_time)
         self.snapshot = self._snapshot(policy)
         n, du = self.snapshot.state_dim, self.snapshot.control_dim
         self.state_port = self.DeclareVectorInputPort("state", n)
@@ -63,20 +52,17 @@ class PolicySystem(LeafSystem):
                              else None)
         if hold:
             self._command = self.DeclareDiscreteState(du)
-            self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+            # Offset by start_time: the first refresh falls on the movement's first step.
+            self.DeclarePeriodicDiscreteUpdateEvent(self.period, self.start_time % self.period, self._update)
             self.DeclareStateOutputPort("command", self._command)
         else:
             self.DeclareVectorOutputPort("command", du, self._calc_command)
 
     def _snapshot(self, policy):
-        if isinstance(policy, (MLPGaussianPolicy, ProductOfPolicies)):
-            return policy.snapshot()  # time-independent
-        if isinstance(policy, TimeProductOfPolicies):
-            return policy.snapshot(self.period, self.duration)
-        duration = self.duration if self.duration is not None else getattr(policy, "duration", None)
-        if duration is None:
-            raise ValueError("duration: give the movement's duration for this policy")
-        return LinearGaussianSnapshot(policy, self.period, duration)
+        snapshot = getattr(policy, "snapshot", None)
+        if snapshot is None:
+            raise TypeError(f"policy: {type(policy).__name__} has no snapshot(period, duration)")
+        return snapshot(self.period, self.duration)
 
     def set_policy(self, policy) -> None:
         """Swap the policy between runs of a built diagram (e.g. one sampled trajectory tracker
@@ -90,8 +76,13 @@ class PolicySystem(LeafSystem):
 
     def _evaluate(self, context) -> np.ndarray:
         extra = () if self.context_port is None else (self.context_port.Eval(context),)
-        return self.snapshot(context.get_time(), self.state_port.Eval(context),
-                             self.noise_port.Eval(context), *extra)
+        state = self.state_port.Eval(context)
+        command = self.snapshot(context.get_time() - self.start_time, state,
+                                self.noise_port.Eval(context), *extra)
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(command))):
+            raise RuntimeError(f"PolicySystem: non-finite state or command at t = {context.get_time():.4g} s "
+                               f"(the closed loop diverged)")
+        return command
 
     def _update(self, context, discrete_state):
         discrete_state.set_value(self._evaluate(context))

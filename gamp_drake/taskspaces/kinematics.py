@@ -61,6 +61,22 @@ class KinematicChain:
         state["_memo"] = None
         return state
 
+    def config(self) -> dict:
+        """The chain as data (its fixed transforms and joint axes): rebuilt by from_config
+        without the plant, so that a saved policy loads without its robot model."""
+        steps = [[kind] + [x.tolist() for x in values] for kind, *values in self._steps]
+        return {"frame_name": self.frame_name, "joint_names": list(self.joint_names), "steps": steps}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "KinematicChain":
+        chain = cls.__new__(cls)
+        chain.frame_name = str(config["frame_name"])
+        chain.joint_names = tuple(config["joint_names"])
+        chain._steps = [(kind, *(torch.tensor(v, dtype=torch.float64) for v in values))
+                        for kind, *values in config["steps"]]
+        chain._memo = None
+        return chain
+
     @property
     def n_joints(self) -> int:
         return len(self.joint_names)

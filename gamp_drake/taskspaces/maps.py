@@ -37,6 +37,10 @@ class TaskMap:
         bias = self.jacobian_dot_velocity(x, xdot, context) if with_bias else None
         return self(x, context), self.jacobian(x, context), bias
 
+    def config(self) -> dict:
+        """JSON-able constructor arguments with the map's "kind" (task_map_from_config)."""
+        raise NotImplementedError
+
 
 class IdentityMap(TaskMap):
     """y = x (joint space, or the end-effector space itself)."""
@@ -53,6 +57,9 @@ class IdentityMap(TaskMap):
 
     def affine(self, context=None):
         return np.eye(self.dim), np.zeros(self.dim)
+
+    def config(self) -> dict:
+        return {"kind": "IdentityMap", "dim": self.dim}
 
 
 class FixedFrameMap(TaskMap):
@@ -73,6 +80,9 @@ class FixedFrameMap(TaskMap):
     def affine(self, context=None):
         R, t = self.R.numpy(), self.t.numpy()
         return R.T.copy(), -R.T @ t
+
+    def config(self) -> dict:
+        return {"kind": "FixedFrameMap", "rotation": self.R.tolist(), "origin": self.t.tolist()}
 
 
 class ObjectFrameMap(TaskMap):
@@ -106,6 +116,23 @@ class ObjectFrameMap(TaskMap):
     def affine(self, context=None):
         p, R = (a.numpy() for a in self.split(context))
         return R.T.copy(), -R.T @ p
+
+    def config(self) -> dict:
+        return {"kind": "ObjectFrameMap", "dim": self.dim}
+
+
+def task_map_from_config(config: dict) -> TaskMap:
+    """The map of TaskMap.config()'s dict (IdentityMap, FixedFrameMap, ObjectFrameMap, PoseMap)."""
+    from .pose import PoseMap
+    kinds = {"IdentityMap": IdentityMap, "FixedFrameMap": FixedFrameMap,
+             "ObjectFrameMap": ObjectFrameMap, "PoseMap": PoseMap}
+    args = dict(config)
+    kind = args.pop("kind", None)
+    if kind not in kinds:
+        raise ValueError(f"task_map.kind: expected one of {sorted(kinds)}, got {kind!r}")
+    if kind == "PoseMap":
+        return PoseMap.from_config(config)
+    return kinds[kind](**args)
 
 
 def task_space_states(task_maps, state, context=None, with_bias: bool = False):

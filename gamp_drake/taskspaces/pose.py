@@ -59,6 +59,16 @@ class PoseMap(TaskMap):
     def context_dim(self) -> int:
         return 12 if self.in_object_frame else 0
 
+    def config(self) -> dict:
+        return {"kind": "PoseMap", "chain": self.chain.config(), "reference_rotation": self.R_ref.tolist(),
+                "in_object_frame": self.in_object_frame, "velocity": self.velocity}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "PoseMap":
+        from .kinematics import KinematicChain
+        return cls(KinematicChain.from_config(config["chain"]), np.asarray(config["reference_rotation"]),
+                   in_object_frame=config["in_object_frame"], velocity=config["velocity"])
+
     def _single(self, q, c):
         R, p = self.chain.pose(q)
         if self.in_object_frame:

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from ..data import Demonstrations
+from ..data import Demonstrations, as_execution_records
 from ..discriminators import TimeGaussian
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
@@ -78,7 +78,8 @@ class Algorithm2Config:
 
 class Algorithm2:
     """The loop of Algorithm 2 around an `executor(policy, initial_positions, seeds,
-    discriminator) → list of ExecutionRecord` (e.g. systems.executions.execute_many).
+    discriminator) → list of ExecutionRecord or Demonstrations` (e.g.
+    systems.executions.execute_many; `gamp_drake.refine` wraps a user's `execute`).
 
     iterate() runs one iteration and returns its figures: (a) policy update by Algorithm 1
     over the ensemble; (b) executions from random demo initial states; (c) q_θ,data fitted on
@@ -87,19 +88,27 @@ class Algorithm2:
     the fits.
     """
 
-    def __init__(self, demos: Demonstrations, executor, config: Algorithm2Config | None = None):
+    def __init__(self, demos: Demonstrations, executor, config: Algorithm2Config | None = None,
+                 policy: TimeFeedbackPolicy | None = None,
+                 ensemble: PerturbedPointMassEnsemble | None = None):
+        """policy: start from this policy (e.g. a trained model's; default: initialized from the
+        demos); ensemble: start from these learned models (default: new ones around a point
+        mass of config.mass)."""
         self.config = cfg = config or Algorithm2Config()
         self.demos, self.executor = demos, executor
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        self.ensemble = PerturbedPointMassEnsemble(cfg.n_members, demos.state_dim // 2, demos.dt, cfg.mass,
+        if ensemble is not None and ensemble.n_members != cfg.n_members:
+            raise ValueError(f"ensemble: has {ensemble.n_members} members, config.n_members is {cfg.n_members}")
+        self.ensemble = ensemble if ensemble is not None else PerturbedPointMassEnsemble(cfg.n_members, demos.state_dim // 2, demos.dt, cfg.mass,
                                                    cfg.hidden, cfg.perturbation_std, demos.state,
                                                    cfg.force_noise_std, surface=cfg.surface,
                                                    inputs=cfg.perturbation_inputs,
                                                    reference_commands=demos.control, learn_mass=cfg.learn_mass,
                                                    mass_spread=cfg.mass_spread, mass_axes=self.mass_axes(demos),
                                                    seed=cfg.seed)
-        self.policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
+        self.policy = policy if policy is not None else TimeFeedbackPolicy.from_demonstrations(
+            demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
         self.initial_state = GaussianInitialState.fit(demos)
         self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)
         generator = EnsembleTrajectoryGenerator(self.policy, self.ensemble, self.initial_state, demos.n_steps)
@@ -149,8 +158,8 @@ class Algorithm2:
         # (b) executions from random demo initial states (random arm configurations inside).
         picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
         seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)
-        records = self.executor(self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds,
-                                self.discriminator_models())
+        records = as_execution_records(self.executor(
+            self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds, self.discriminator_models()))
         good = [r for r in records if r.stopped is None and len(r.state) >= self.demos.n_steps]
         figures = {"iteration": self.iteration, "gains": gains,
                    "stopped": [r.stopped for r in records if r.stopped is not None],

@@ -26,16 +26,28 @@ class TrajectoryGenerator:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
                                    self.dynamics.control_dim, generator)
 
-    def rollout_time_major(self, params, noise: RolloutNoise):
+    def initial_states(self, params, noise: RolloutNoise, initial_states=None):
+        """ξ1 (L, M, n) of a batch: drawn from p(ξ1) with each θ_f's extra position noise, or the
+        given initial_states (N, n) (N = L·M, dynamics-major)."""
+        L, M, n = len(params), noise.n_samples, noise.initial.shape[0]
+        if initial_states is not None:
+            xi0 = torch.as_tensor(np.asarray(initial_states, float))
+            if xi0.shape != (L * M, n):
+                raise ValueError(f"initial_states: expected shape ({L * M}, {n}), got {tuple(xi0.shape)}")
+            return xi0.reshape(L, M, n)
+        batch = stack_parameters(params)
+        return torch.as_tensor(self.initial_state.sample(noise.initial.T.reshape(L, M, n),
+                                                         batch["init_position_noise_std"]))
+
+    def rollout_time_major(self, params, noise: RolloutNoise, initial_states=None):
         """Trajectories (T, n + d_u, N) = [ξ_t; u_t], N = L·M, for the L θ_f in `params` (torch,
-        differentiable in the policy parameters)."""
+        differentiable in the policy parameters); initial_states (N, n) replace draws from p(ξ1)."""
         if len(params) != noise.n_dynamics:
             raise ValueError(f"params: expected {noise.n_dynamics} parameter sets, got {len(params)}")
         batch = stack_parameters(params)
         M = noise.n_samples
         n = noise.initial.shape[0]
-        xi0 = self.initial_state.sample(noise.initial.T.reshape(len(params), M, n),
-                                        batch["init_position_noise_std"]).reshape(-1, n).T
+        xi0 = self.initial_states(params, noise, initial_states).reshape(-1, n).T
         K, k, S = self.policy.linear_gaussian(basis=self.basis)
         sigma_f = torch.as_tensor(np.repeat(batch["force_noise_std"], M))
         return rollout_linear_gaussian(K, k, S, self.dynamics.A, self.dynamics.B, xi0, noise.policy,
@@ -72,14 +84,13 @@ class EnsembleTrajectoryGenerator(TrajectoryGenerator):
         # and the general path.
         self.compiled = compiled and len(getattr(ensemble, "weights", ())) == 3
 
-    def rollout_time_major(self, params, noise: RolloutNoise):
+    def rollout_time_major(self, params, noise: RolloutNoise, initial_states=None):
         L = self.dynamics.n_members
         if len(params) != L or noise.n_dynamics != L:
             raise ValueError(f"params: expected one parameter set per ensemble member ({L}), got "
                              f"{len(params)} sets and noise for {noise.n_dynamics}")
-        batch = stack_parameters(params)
         M, n = noise.n_samples, noise.initial.shape[0]
-        xi = self.initial_state.sample(noise.initial.T.reshape(L, M, n), batch["init_position_noise_std"])
+        xi = self.initial_states(params, noise, initial_states)
         if self.freeze_policy:
             with torch.no_grad():
                 K, k, S = self.policy.linear_gaussian(basis=self.basis)
@@ -128,14 +139,13 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
     def rollout_contexts(self, n: int) -> torch.Tensor:
         return self.contexts[torch.arange(n) % len(self.contexts)]
 
-    def rollout_time_major(self, params, noise: RolloutNoise):
+    def rollout_time_major(self, params, noise: RolloutNoise, initial_states=None):
         from ..dynamics.rollout import rollout_policy
         if len(params) != noise.n_dynamics:
             raise ValueError(f"params: expected {noise.n_dynamics} parameter sets, got {len(params)}")
         batch = stack_parameters(params)
         L, M, n = len(params), noise.n_samples, noise.initial.shape[0]
-        xi0 = torch.as_tensor(self.initial_state.sample(noise.initial.T.reshape(L, M, n),
-                                                        batch["init_position_noise_std"])).reshape(L * M, n)
+        xi0 = self.initial_states(params, noise, initial_states).reshape(L * M, n)
         contexts = self.rollout_contexts(M).repeat(L, 1)
         self._last_contexts = contexts
         terms = self.policy.terms(self.phase)

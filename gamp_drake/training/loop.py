@@ -3,6 +3,7 @@ wall-clock budget, with a progress bar and a loss history."""
 
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -16,13 +17,37 @@ class TrainingLoop:
 
     progress_label = "GAMP (Algorithm 1)"
 
+    #: Steps of the warm-up (on a copy) that compile every kernel a step uses: the first step
+    #: refits q_samples from scratch, the second updates it with memory.
+    warmup_steps = 2
+
+    def warmup(self) -> float:
+        """Run `warmup_steps` steps on a copy of the trainer, so that numba's first-call
+        compilation (seconds on a cold cache) happens outside a wall-clock budget; the trainer
+        itself is untouched. Returns the seconds it took."""
+        start = time.perf_counter()
+        clone = copy.deepcopy(self)
+        for _ in range(self.warmup_steps):
+            clone.step()
+        return time.perf_counter() - start
+
     def train(self, iterations: int | None = None, seconds: float | None = None,
               progress: bool = True, callback=None) -> dict:
-        """Run step() until `iterations` steps or `seconds` of wall-clock time, whichever first."""
+        """Run step() until `iterations` steps or `seconds` of wall-clock time, whichever first.
+        With `seconds`, the clock starts after a warm-up (see warmup; its time is in
+        history["warmup_seconds"]), so the budget is training time on a cold cache too."""
         if iterations is None and seconds is None:
             raise ValueError("iterations/seconds: give at least one stopping criterion")
+        if iterations is not None and (isinstance(iterations, bool) or int(iterations) != iterations
+                                       or iterations < 0):
+            raise ValueError(f"iterations: expected an integer ≥ 0, got {iterations!r}")
+        if seconds is not None and not (np.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"seconds: expected a finite number ≥ 0, got {seconds!r}")
+        if seconds is not None:
+            self.history.setdefault("warmup_seconds", []).append(self.warmup())
         start = time.perf_counter()
-        bar = tqdm(total=iterations if iterations else None, disable=not progress,
+        # disable=None: quiet when output is not a terminal (a log gets no bar updates).
+        bar = tqdm(total=iterations if iterations else None, disable=None if progress else True,
                    desc=self.progress_label, unit="it", leave=False)
         done = 0
         try:

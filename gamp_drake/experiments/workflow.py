@@ -1,0 +1,236 @@
+"""The user's own workflow behind `gamp-drake import / train / simulate / refine`: thin callers of
+the public API that write files people open (models, JSON summaries, plots, Meshcat HTML)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+import gamp_drake as gd
+from gamp_drake.data import LASA_SCALE, LETTERS_DT, LETTERS_SCALE, letters_in_plane, load_lasa, load_letter_file
+from gamp_drake.metrics import distribution_metrics
+from gamp_drake.primitives.plots import plot_loss, plot_samples
+from gamp_drake.primitives.serialization import check_output_file
+from gamp_drake.systems.executions import ExecutionSetup, execute, panda_executor
+from gamp_drake.systems.hardware import reference_tip_position
+from gamp_drake.systems.simulation import PointMassRunner, point_mass_executor, record_point_mass
+from gamp_drake.systems.visualization import draw_trace, export_html
+
+from .common import write_json
+
+#: `--plane panda`: 2-D shapes drawn by the Panda's pen tip in a horizontal plane 5 cm above the
+#: table, at half the letters' scale (as panda-draw).
+PANDA_PLANE_HEIGHT = 0.05
+PANDA_PLANE_SCALE = 0.5
+PANDA_MASS = 3.0
+
+
+# import ------------------------------------------------------------------------------------
+def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=None, scale=None,
+                          n_steps: int = 200, plane: str | None = None, mass: float = 1.0,
+                          name: str | None = None) -> gd.Demonstrations:
+    """Demonstrations from one source: a PbDlib `.mat` letter (positions × `scale`, required:
+    PbDlib files carry no unit), a LASA shape name (resampled to n_steps; `scale` default 0.01),
+    a `.npy` array of positions (n_demos, n_steps, d) or `.csv` files of one demo each (rows:
+    steps, columns: coordinates; a header row is skipped), both with `dt` given. plane="panda"
+    places 2-D positions in the Panda's drawing plane (3-D, metres, PANDA_MASS kg controls)."""
+    sources = [s for s in (mat, lasa, npy, csv_files) if s]
+    if len(sources) != 1:
+        raise ValueError("source: give exactly one of --mat, --lasa, --npy, --csv")
+    if mat:
+        if scale is None:
+            raise ValueError("scale: PbDlib .mat positions have no unit; give --scale (the paper's letters: "
+                             f"{LETTERS_SCALE:.6g}, i.e. 1/30)")
+        demos = load_letter_file(mat, scale=float(scale), dt=LETTERS_DT if dt is None else float(dt))
+    elif lasa:
+        demos = load_lasa([lasa], n_steps=n_steps, dt=LETTERS_DT if dt is None else float(dt),
+                          scale=LASA_SCALE if scale is None else float(scale))[lasa]
+    else:
+        if dt is None:
+            raise ValueError("dt: give the time step of the positions (--dt seconds)")
+        positions = _load_npy(npy) if npy else np.stack(_load_csv_files(csv_files))
+        positions = positions * (1.0 if scale is None else float(scale))
+        source = npy or ",".join(map(str, csv_files))
+        demos = gd.Demonstrations.from_positions(positions, dt, name=name or Path(str(source).split(",")[0]).stem,
+                                                 metadata={"source": str(source)})
+    if plane == "panda":
+        tip = reference_tip_position()
+        demos = letters_in_plane(demos, tip + np.array([0.0, 0.0, PANDA_PLANE_HEIGHT]), scale=PANDA_PLANE_SCALE,
+                                 mass=PANDA_MASS, name=name or f"{demos.name}_panda")
+    elif plane is not None:
+        raise ValueError(f"plane: expected 'panda' or none, got {plane!r}")
+    else:
+        demos = demos.with_mass(mass)
+    return demos
+
+
+def _load_npy(path) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"{path}: not a .npy array ({exc})") from None
+    if arr.ndim != 3:
+        raise ValueError(f"{path}: expected positions (n_demos, n_steps, d), got shape {arr.shape}")
+    return arr
+
+
+def _load_csv_files(paths) -> list[np.ndarray]:
+    demos = []
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such file")
+        with open(path, newline="") as f:
+            rows = [r for r in csv.reader(f) if r]
+        try:
+            float(rows[0][0])
+        except (ValueError, IndexError):
+            rows = rows[1:]  # a header
+        try:
+            arr = np.array([[float(v) for v in r] for r in rows])
+        except ValueError as exc:
+            raise ValueError(f"{path}: non-numeric value ({exc})") from None
+        if arr.ndim != 2 or len(arr) < 3:
+            raise ValueError(f"{path}: expected ≥ 3 rows of the same number of coordinates, got {arr.shape}")
+        demos.append(arr)
+    if len({d.shape for d in demos}) > 1:
+        raise ValueError(f"csv: the demos differ in shape {sorted({d.shape for d in demos})}; resample them "
+                         "to a common number of steps")
+    return demos
+
+
+# train -------------------------------------------------------------------------------------
+def train(demos_path, out, *, seconds=None, iterations=None, seed: int = 0, log=print, **options) -> dict:
+    """gd.fit on a Demonstrations .npz; writes DIR/model.gamp, DIR/summary.json (iterations,
+    training and set-up seconds, metrics against the demos in the three test environments, gain
+    bounds), DIR/samples.png (demos under samples, nominal and θ2/θ3) and DIR/loss.png."""
+    out = Path(out)
+    for name in ("model.gamp", "summary.json", "samples.png", "loss.png"):
+        check_output_file(out / name)
+    demos = gd.Demonstrations.load(demos_path)
+    model = gd.fit(demos, seconds=seconds, iterations=iterations, seed=seed, **options)
+    model.save(out / "model.gamp")
+    summary = model_summary(model)
+    write_json(out / "summary.json", summary)
+    environments = gd.TEST_ENVIRONMENTS
+    samples = {env: model.sample(20, seed + 1, force_noise_std=p.force_noise_std,
+                                 init_position_noise_std=p.init_position_noise_std)[0]
+               for env, p in environments.items()}
+    plot_samples(out / "samples.png", model.demos, samples, f"{demos.name}: demos (dark) and samples")
+    plot_loss(out / "loss.png", model.history["loss"])
+    h = model.history
+    log(f"train: {demos.name} ({model.kind}): {h['iterations']} iterations in {h['train_seconds']:.1f} s "
+        f"(set-up {h['setup_seconds']:.1f} s); BD " +
+        ", ".join(f"{e} {m['bd']:.3f}" for e, m in summary["metrics"].items()) + f"; wrote {out}")
+    return summary
+
+
+def model_summary(model) -> dict:
+    h = model.history
+    return {"kind": model.kind, "demos": model.demos.name, "n_demos": model.demos.n_demos,
+            "n_steps": model.n_steps, "dt": model.dt, "iterations": h.get("iterations"),
+            "train_seconds": h.get("train_seconds"), "setup_seconds": h.get("setup_seconds"),
+            "imitation": h.get("imitation"), "gain_bounds": h.get("gain_bounds"),
+            "metrics": model.evaluate(), "config": model.config}
+
+
+# simulate ----------------------------------------------------------------------------------
+def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, seed: int = 0,
+             deterministic: bool = False, mass: float | None = None, meshcat: bool = False,
+             log=print) -> dict:
+    """Run a model in a Drake diagram: a point mass (its LinearSystem under the policy's
+    add_policy) or the hardware-equivalent Panda; writes DIR/simulation.html (a self-contained
+    Meshcat recording, camera on the task), DIR/executions.npz and DIR/simulation.json. With
+    meshcat=True the live Meshcat URL is printed before the runs."""
+    from pydrake.geometry import Meshcat
+    out = Path(out)
+    for name in ("simulation.html", "executions.npz", "simulation.json"):
+        check_output_file(out / name)
+    if robot not in ("pointmass", "panda"):
+        raise ValueError(f"robot: expected 'pointmass' or 'panda', got {robot!r}")
+    model = gd.load(model_path)
+    viewer = Meshcat()
+    if meshcat:
+        log(f"simulate: Meshcat at {viewer.web_url()}")
+    if robot == "pointmass":
+        runner = PointMassRunner(model, mass, deterministic=deterministic)
+        starts = model.sample(executions, seed, deterministic=deterministic)[0][:, 0]
+        records = [runner.run(seed + i, x0) for i, x0 in enumerate(starts)]
+        record_point_mass(viewer, model.demos, records, model.dt)
+    else:
+        if model.control_dim != 3:
+            raise ValueError(f"robot: the Panda executes 3-D pen-tip force policies; this model is "
+                             f"{model.control_dim}-D (import with --plane panda)")
+        setup = ExecutionSetup()
+        first, _ = execute(model.policy, model.demos.state[0, 0, :3], seed, setup, meshcat=viewer)
+        records = [first] + (panda_executor(setup)(model, executions - 1, seed + 1) if executions > 1 else [])
+        for i, demo in enumerate(model.demos.positions):
+            draw_trace(viewer, f"demos/{i}", demo, rgba=(0.55, 0.55, 0.55, 1.0), width=2.0)
+        for i, record in enumerate(records[1:]):
+            if len(record.state):
+                draw_trace(viewer, f"executions/{i}", record.state[:, :3], rgba=(0.9, 0.5, 0.2, 0.7), width=1.5)
+        draw_trace(viewer, "pen", first.state[:, :3])
+    frame = np.concatenate([model.demos.positions.reshape(-1, model.control_dim)[:, :3]] +
+                           [r.state[:, :min(3, model.control_dim)] for r in records if len(r.state)])
+    html = export_html(viewer, out / "simulation.html", frame=_pad3(frame) if robot == "pointmass" else frame)
+    good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
+    if len(good) >= 2:
+        gd.Demonstrations(np.stack([r.state[:model.n_steps] for r in good]),
+                          np.stack([r.control[:model.n_steps] for r in good]), model.dt,
+                          name="executions").save(out / "executions.npz")
+    real = (distribution_metrics(model.demos.state, np.stack([r.state[:model.n_steps] for r in good]))
+            if len(good) >= 2 else None)
+    summary = {"robot": robot, "n_executions": len(records), "n_used": len(good),
+               "stopped": [r.stopped for r in records if r.stopped is not None], "real": real,
+               "files": {"html": html.name, "executions": "executions.npz"}}
+    write_json(out / "simulation.json", summary)
+    log(f"simulate: {robot}, {len(good)} of {len(records)} executions finished" +
+        (f", BD to the demos {real['bd']:.3f}" if real else "") + f"; wrote {html}")
+    return summary
+
+
+def _pad3(points):
+    return np.pad(points, [(0, 0), (0, max(0, 3 - points.shape[1]))])
+
+
+# refine ------------------------------------------------------------------------------------
+def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, executions: int = 10, seed: int = 0,
+           mass: float | None = None, progress: bool = True, log=print, **options) -> dict:
+    """gd.refine against the Panda (hardware-equivalent diagram) or a Drake point mass of
+    `mass` kg; writes DIR/model.gamp (the refined model), DIR/refine.json (the report) and
+    DIR/refine.png (the demos under the first and the refined policy's executions)."""
+    out = Path(out)
+    for name in ("model.gamp", "refine.json", "refine.png"):
+        check_output_file(out / name)
+    model = gd.load(model_path)
+    if robot == "panda":
+        execute_fn = panda_executor()
+    elif robot == "pointmass":
+        execute_fn = point_mass_executor(mass)
+    else:
+        raise ValueError(f"robot: expected 'panda' or 'pointmass', got {robot!r}")
+    kept = {}
+
+    def remember(model_, n, seed_):
+        records = execute_fn(model_, n, seed_)
+        kept.setdefault("first", records)
+        kept["last"] = records
+        return records
+    refined, report = gd.refine(model, remember, iterations=iterations, executions=executions, seed=seed,
+                                progress=progress, **options)
+    refined.save(out / "model.gamp")
+    write_json(out / "refine.json", report)
+    panels = {label: np.stack([r.state[:model.n_steps] for r in kept[key]
+                               if r.stopped is None and len(r.state) >= model.n_steps])
+              for label, key in (("first policy", "first"), ("refined policy", "last"))}
+    plot_samples(out / "refine.png", model.demos, panels, "executions (colour) over the demos (dark)")
+    first = report["iterations"][0]["real"]
+    final = report["final"].get("real")
+    log(f"refine: {robot}, {iterations} iteration(s): executions' BD to the demos "
+        f"{first['bd'] if first else float('nan'):.3f} (first policy) → "
+        f"{final['bd'] if final else float('nan'):.3f} (refined); wrote {out}")
+    return report

@@ -1,0 +1,278 @@
+"""`fit`: robust GAMP (Algorithm 1) on the user's demonstrations, with the settings measured best
+on the paper's experiments, for every policy kind."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ..data import Demonstrations
+from ..dynamics import DoubleIntegrator, GaussianInitialState, UniformParameterDistribution
+from ..policies import MLPGaussianPolicy, ProductOfPolicies, TimeFeedbackPolicy
+from ..taskspaces import FixedFrameMap, ObjectFrameMap
+from ..training import (Algorithm1Config, ChunkedAdversarialTrainer, ChunkedConfig, RobustTrainer,
+                        fit_behaviour_cloning)
+from .model import GampModel
+
+POLICY_KINDS = ("time_feedback", "mlp", "product")
+#: Share of a time-independent fit's `seconds` spent on the imitation (maximum-likelihood)
+#: initialization: the paper's moving-object schedule, 5 s of 20.
+IMITATION_SHARE = 0.25
+
+
+@dataclass
+class FitConfig:
+    """What `fit` does; every field is validated before any work.
+
+    Robustness p(θ_f): force noise std and extra initial-position noise std, each uniform in
+    variance over its (low, high) range (letters' units: metres, newtons on unit mass; measured
+    on the 14 letters: BD θ2 0.52 → 0.45 against ranges uniform in std). For time-independent
+    kinds, the initial-position range's high end perturbs the chunks' starts (with
+    `chunk_velocity_noise_std`) and the force range's high end is their force noise.
+    Gain bounds of eq.-15 policies: kp_max = kp_max_factor · m / dt², kv_max = kv_max_factor · m /
+    dt (m the mass, dt the demos' step); the defaults give 1000 N/m and 100 N·s/m at 1 kg and
+    10 ms (the letters'). kv_max = m / dt is half the velocity loop's discrete stability limit
+    2 m / dt; a fit reports the share of steps a bound is active on (`history["gain_bounds"]`).
+    """
+
+    policy: str = "time_feedback"
+    seconds: float | None = None
+    iterations: int | None = None
+    seed: int = 0
+    mass: float = 1.0
+    force_noise_std: tuple[float, float] = (0.0, 14.0)
+    init_position_noise_std: tuple[float, float] = (0.0, 0.035)
+    noise_uniform_in: str = "variance"
+    # Eq.-15 policy.
+    n_basis: int = 30
+    kp_init: float = 100.0              # N/m per kg of mass (ω ≈ 10 rad/s), critically damped
+    noise_std_init: float | None = None  # None: the demos' control spread
+    full_noise: bool = True
+    kp_max_factor: float = 0.1
+    kv_max_factor: float = 1.0
+    # Algorithm 1: state features and q_data shrinkage 0.3 (measured on the 14 letters: mean BD
+    # θ1 0.475 → 0.363; [ξ, u] features left 18 % of the demos' spread on G, ξ 58 %).
+    algorithm: Algorithm1Config = field(
+        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3))
+    # Time-independent kinds (MLP, product): the moving-object experiment's settings.
+    hidden: tuple[int, ...] = (150, 150)
+    covariance: str = "expm"
+    init_log_std: float = -1.0
+    imitation_iterations: int = 300
+    imitation_batch: int = 512
+    imitation_learning_rate: float = 3e-3
+    chunk_velocity_noise_std: float = 0.1
+    chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
+        n_chunks=64, chunk_length=25, n_components=10, learning_rate=1e-3))
+    progress: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.algorithm, dict):
+            self.algorithm = Algorithm1Config(**self.algorithm)
+        if isinstance(self.chunks, dict):
+            self.chunks = ChunkedConfig(**self.chunks)
+        if self.policy not in POLICY_KINDS:
+            raise ValueError(f"policy: expected one of {POLICY_KINDS}, got {self.policy!r}")
+        if self.seconds is None and self.iterations is None:
+            raise ValueError("seconds/iterations: give a training budget (seconds) or an iteration count")
+        if self.seconds is not None:
+            _check_number(self.seconds, "seconds", low=0.0, open_low=True)
+        if self.iterations is not None:
+            _check_int(self.iterations, "iterations", 1)
+        _check_int(self.seed, "seed", 0)
+        for name in ("mass", "kp_init", "kp_max_factor", "kv_max_factor"):
+            _check_number(getattr(self, name), name, low=0.0, open_low=True)
+        for name in ("force_noise_std", "init_position_noise_std"):
+            value = getattr(self, name)
+            if np.ndim(value) == 0:
+                value = (0.0, value)
+            lo, hi = (float(v) for v in value) if len(value) == 2 else (np.nan, np.nan)
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError(f"{name}: expected a (low, high) range with 0 ≤ low ≤ high, got {getattr(self, name)!r}")
+            setattr(self, name, (lo, hi))
+        if self.noise_uniform_in not in ("std", "variance"):
+            raise ValueError(f"noise_uniform_in: expected 'std' or 'variance', got {self.noise_uniform_in!r}")
+        if self.noise_std_init is not None:
+            _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
+        _check_int(self.n_basis, "n_basis", 2)
+        _check_int(self.imitation_iterations, "imitation_iterations", 0)
+        _check_int(self.imitation_batch, "imitation_batch", 1)
+        _check_number(self.imitation_learning_rate, "imitation_learning_rate", low=0.0, open_low=True)
+        _check_number(self.chunk_velocity_noise_std, "chunk_velocity_noise_std", low=0.0)
+        self.hidden = tuple(int(h) for h in self.hidden)
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden: expected layer widths ≥ 1, got {self.hidden}")
+        if self.covariance not in ("expm", "cholesky"):
+            raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {self.covariance!r}")
+
+    def gain_bounds(self, dt: float) -> tuple[float, float]:
+        return self.kp_max_factor * self.mass / dt ** 2, self.kv_max_factor * self.mass / dt
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def fit(demos: Demonstrations, seconds: float | None = None, iterations: int | None = None,
+        seed: int = 0, *, policy: str = "time_feedback", config: FitConfig | None = None,
+        **options) -> GampModel:
+    """Train a movement primitive on `demos` by robust GAMP; returns a GampModel.
+
+    seconds: training budget (wall clock, after the compiled kernels are warmed up); iterations:
+    an iteration count (reproducible); both: whichever comes first. policy: "time_feedback"
+    (eq. 15), "mlp" or "product" (fixed frame × the object's frame from the demos' contexts).
+    options: any FitConfig field, e.g. force_noise_std=(0.0, 14.0),
+    init_position_noise_std=(0.0, 0.035), mass=3.0, progress=False.
+    """
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos: expected gamp_drake.Demonstrations, got {type(demos).__name__}")
+    base = dataclasses.asdict(config) if config is not None else {}
+    unknown = sorted(set(options) - {f.name for f in dataclasses.fields(FitConfig)})
+    if unknown:
+        raise TypeError(f"fit: unknown option(s) {unknown}; see gamp_drake.FitConfig")
+    base.update(options)
+    base.update(policy=policy, seed=seed)
+    if seconds is not None or iterations is not None or config is None:
+        base.update(seconds=seconds, iterations=iterations)
+    cfg = FitConfig(**base)
+    with _torch_threads(1):  # small batched ops: threads cost more than they bring
+        return _fit(demos, cfg)
+
+
+def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
+    # The model's commands are forces on its mass: controls recorded for another mass are rescaled.
+    demos = demos.with_mass(cfg.mass)
+    if demos.state_dim != 2 * demos.control_dim:
+        raise ValueError(f"demos: expected ξ = [x, ẋ] with a command per coordinate (state_dim = 2 · "
+                         f"control_dim), got {demos.state_dim} and {demos.control_dim}")
+    torch.manual_seed(cfg.seed)
+    start = time.perf_counter()
+    dynamics = DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
+    initial_state = GaussianInitialState.fit(demos)
+    distribution = UniformParameterDistribution(cfg.noise_uniform_in, force_noise_std=cfg.force_noise_std,
+                                                init_position_noise_std=cfg.init_position_noise_std)
+    if cfg.policy == "time_feedback":
+        trainer = build_time_feedback_trainer(demos, cfg, dynamics, initial_state, distribution)
+        setup = time.perf_counter() - start
+        trainer.train(iterations=cfg.iterations, seconds=cfg.seconds, progress=cfg.progress)
+        history = _history(trainer, setup)
+        q_data = trainer.q_data
+    else:
+        policy_net, imitation = _imitation(demos, cfg)
+        trainer = ChunkedAdversarialTrainer(policy_net, dynamics, demos, discriminator_maps(demos),
+                                            chunk_config(cfg))
+        setup = time.perf_counter() - start
+        adversarial = None if cfg.seconds is None else cfg.seconds * (1 - IMITATION_SHARE)
+        trainer.train(iterations=cfg.iterations, seconds=adversarial, progress=cfg.progress)
+        history = _history(trainer, setup)
+        history["imitation"] = imitation
+        q_data = trainer.q_data
+    model = GampModel(trainer.policy, dynamics, initial_state, distribution, demos, q_data,
+                      cfg.to_dict(), history)
+    bounds = model.gain_bounds_report()
+    if bounds is not None:
+        model.history["gain_bounds"] = bounds
+        # An axis the demos hold still (e.g. a drawing's height) may sit at its bound harmlessly.
+        moving = demos.velocities.reshape(-1, demos.control_dim).var(0)
+        moving = moving > 1e-6 * moving.max()
+        bounds["moving_axes"] = moving.tolist()
+        for gain in ("kp", "kv"):
+            share = np.asarray(bounds[f"{gain}_at_bound_fraction"])
+            busy = [int(i) for i in np.flatnonzero((share > 0.5) & moving)]
+            if busy:
+                warnings.warn(f"{gain}_max = {bounds[f'{gain}_max']:.4g} is active on "
+                              f"{', '.join(f'{100 * share[i]:.0f} %' for i in busy)} of the steps of axis "
+                              f"{', '.join(map(str, busy))}: raise {gain}_max_factor (FitConfig) if the demos "
+                              f"need stiffer or more damped feedback", stacklevel=3)
+    return model
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None,
+                                distribution=None) -> RobustTrainer:
+    """Algorithm 1 for an eq.-15 policy initialized from the demos (what `fit` trains)."""
+    dynamics = dynamics or DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
+    kp_max, kv_max = cfg.gain_bounds(demos.dt)
+    kp_init = cfg.kp_init * cfg.mass
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=kp_init,
+                                                    kv_init=2.0 * np.sqrt(kp_init * cfg.mass),
+                                                    std_init=cfg.noise_std_init, full_noise=cfg.full_noise,
+                                                    kp_max=kp_max, kv_max=kv_max)
+    distribution = distribution or UniformParameterDistribution(
+        cfg.noise_uniform_in, force_noise_std=cfg.force_noise_std,
+        init_position_noise_std=cfg.init_position_noise_std)
+    return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos), distribution,
+                         demos, replace(cfg.algorithm, seed=cfg.seed))
+
+
+def discriminator_maps(demos):
+    """The task spaces of a time-independent fit's discriminator: the demos' own space, and
+    the object's frame when the demos carry object poses (eqs. 6–7)."""
+    d = demos.control_dim
+    maps = [FixedFrameMap(np.eye(d), np.zeros(d))]
+    if demos.context is not None:
+        maps.append(ObjectFrameMap(d))
+    return maps
+
+
+def chunk_config(cfg: FitConfig) -> ChunkedConfig:
+    return replace(cfg.chunks, seed=cfg.seed, position_noise_std=cfg.init_position_noise_std[1],
+                   velocity_noise_std=cfg.chunk_velocity_noise_std, force_noise_std=cfg.force_noise_std[1])
+
+
+def _imitation(demos, cfg: FitConfig):
+    """The time-independent policy of cfg.policy, initialized by maximum likelihood."""
+    d = demos.control_dim
+    context_dim = 0 if demos.context is None else demos.context.shape[1]
+    if cfg.policy == "product":
+        if demos.context is None or context_dim != d + d * d:
+            raise ValueError(f"demos.context: a product policy adapts to an object pose [position ({d}), "
+                             f"row-major rotation ({d}×{d})] per demo, width {d + d * d}; got "
+                             f"{'none' if demos.context is None else context_dim}")
+        policy = ProductOfPolicies.with_mlp_experts([FixedFrameMap(np.eye(d), np.zeros(d)), ObjectFrameMap(d)],
+                                                    d, context_dim=context_dim, hidden=cfg.hidden,
+                                                    covariance=cfg.covariance, init_log_std=cfg.init_log_std,
+                                                    mass=cfg.mass, control="force")
+    else:
+        policy = MLPGaussianPolicy(demos.state_dim, d, context_dim=context_dim, hidden=cfg.hidden,
+                                   covariance=cfg.covariance, init_log_std=cfg.init_log_std)
+    policy.normalize_to_demonstrations(demos)
+    seconds = None if cfg.seconds is None else cfg.seconds * IMITATION_SHARE
+    start = time.perf_counter()
+    losses = fit_behaviour_cloning(policy, demos, iterations=cfg.imitation_iterations,
+                                   learning_rate=cfg.imitation_learning_rate, seconds=seconds,
+                                   batch_size=cfg.imitation_batch, seed=cfg.seed)
+    return policy, {"iterations": len(losses), "seconds": time.perf_counter() - start,
+                    "final_nll": losses[-1] if losses else None}
+
+
+def _history(trainer, setup_seconds: float) -> dict:
+    return {"loss": list(trainer.history["loss"]), "iterations": trainer.iteration,
+            "train_seconds": float(sum(trainer.history["seconds"])),
+            "setup_seconds": float(setup_seconds + sum(trainer.history.get("warmup_seconds", [])))}
+
+
+def _check_number(value, name: str, low: float | None = None, open_low: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(value) or (low is not None and (value <= low if open_low else value < low)):
+        bound = "" if low is None else (f" > {low}" if open_low else f" ≥ {low}")
+        raise ValueError(f"{name}: expected a finite number{bound}, got {value!r}")
+
+
+def _check_int(value, name: str, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")

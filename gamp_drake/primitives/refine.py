@@ -1,0 +1,100 @@
+"""`refine`: Algorithm 2 (paper, section 3) with the user's own system in the loop."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..data import as_execution_records
+from ..metrics import distribution_metrics
+from ..training import Algorithm2, Algorithm2Config
+from .model import GampModel
+
+#: The initial learned perturbation and force noise of the ensemble's members, as shares of
+#: the demos' rms force: panda-draw's 5 N and 1 N on its 3 kg model drawing G (7.3 N rms).
+PERTURBATION_SHARE = 0.7
+FORCE_NOISE_SHARE = 0.14
+
+
+def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10, seed: int = 0, *,
+           config: Algorithm2Config | None = None, progress: bool = True, callback=None,
+           evaluate_final: bool = True, **options):
+    """Refine a time-feedback model from executions on a system: returns (refined model, report).
+
+    execute(model, n, seed) → Demonstrations (or a list of ExecutionRecord, with `stopped` set
+    for runs that ended early): n executions of `model`'s policy on the user's system (typically
+    their own Drake diagram with `gamp_drake.systems.add_policy`), seeded by `seed`.
+    Each iteration: (a) the policy is trained against an ensemble of learned models (point mass
+    of the model's mass + MLP perturbation force + force noise, apparent mass learned per axis),
+    (b) executed `executions` times, (c–d) the ensemble is fitted to the executions. After the
+    last iteration the policy is trained once more on the updated ensemble, and (evaluate_final)
+    executed for the report's `final` figures. The refined model samples through the ensemble.
+    options: Algorithm2Config fields (policy_seconds, dynamics_seconds, policy_iterations,
+    dynamics_iterations, n_members, ...). report: {"iterations": [per-iteration figures of
+    Algorithm2.iterate], "final": {...}, "config": {...}}.
+    """
+    if not isinstance(model, GampModel):
+        raise TypeError(f"model: expected a GampModel, got {type(model).__name__}")
+    if model.kind != "time_feedback":
+        raise ValueError(f"model.kind: refine trains eq.-15 policies (time_feedback), got {model.kind!r}")
+    if not callable(execute):
+        raise TypeError("execute: expected a function execute(model, n, seed) → Demonstrations")
+    for name, value, low in (("iterations", iterations, 1), ("executions", executions, 2), ("seed", seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
+    cfg = _config(model, executions, seed, config, options)
+    ensemble = copy.deepcopy(model.dynamics) if model.is_ensemble else None
+
+    def executor(policy, starts, seeds, discriminator):
+        return execute(model.with_policy(policy, dynamics=loop.ensemble), len(seeds), int(seeds[0]))
+
+    loop = Algorithm2(model.demos, executor, cfg, policy=copy.deepcopy(model.policy), ensemble=ensemble)
+    report = {"config": dataclasses.asdict(cfg), "iterations": []}
+    bar = tqdm(total=iterations, desc="refine (Algorithm 2)", disable=None if progress else True, leave=False)
+    try:
+        for i in range(iterations):
+            report["iterations"].append(loop.iterate(progress=progress))
+            bar.update(1)
+            if callback is not None:
+                callback(loop, i)
+    finally:
+        bar.close()
+    gains = loop.update_policy(progress)
+    refined = model.with_policy(loop.policy, dynamics=loop.ensemble)
+    final = {"gains": gains, "policy_iterations": loop.policy_trainer.iteration}
+    if evaluate_final:
+        final_seed = cfg.seed * 100_000 + iterations * 1_000 + 500
+        records = as_execution_records(execute(refined, executions, final_seed))
+        good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
+        final.update({"n_executions": len(records), "n_used": len(good),
+                      "stopped": [r.stopped for r in records if r.stopped is not None],
+                      "real": distribution_metrics(model.demos.state, np.stack([r.state[:model.n_steps] for r in good]))
+                      if len(good) >= 2 else None})
+    report["final"] = final
+    refined.history = {**model.history, "refine": report}
+    return refined, report
+
+
+def _config(model: GampModel, executions: int, seed: int, config, options) -> Algorithm2Config:
+    """Algorithm2Config for this model: its mass, member forces scaled to the demos, the
+    apparent mass learned per axis (the system's inertia is what a model gets wrong first)."""
+    mass = float(model.dynamics.mass)
+    rms_force = float(np.sqrt(np.mean(model.demos.control ** 2)))  # the model's commands: forces
+    defaults = {"mass": mass, "n_executions": int(executions), "seed": int(seed), "learn_mass": True,
+                "mass_spread": 0.3, "n_basis": model.policy.basis.n_basis,
+                "perturbation_std": PERTURBATION_SHARE * rms_force,
+                "force_noise_std": max(FORCE_NOISE_SHARE * rms_force, 1e-3)}
+    if model.is_ensemble:
+        defaults["n_members"] = model.dynamics.n_members
+    base = dataclasses.asdict(config) if config is not None else defaults
+    fields = {f.name for f in dataclasses.fields(Algorithm2Config)}
+    unknown = sorted(set(options) - fields)
+    if unknown:
+        raise TypeError(f"refine: unknown option(s) {unknown}; see gamp_drake.Algorithm2Config")
+    base.update(options)
+    if config is None:
+        base.update(n_executions=int(executions), seed=int(seed))
+    return Algorithm2Config(**base)
