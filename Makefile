@@ -31,6 +31,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_drake.py
 	$(BIN)/python benchmarks/bench_algorithm2.py --full
 	$(BIN)/python benchmarks/bench_painting.py
+	$(BIN)/python benchmarks/bench_cold_start.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

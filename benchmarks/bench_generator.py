@@ -24,16 +24,17 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
+    import gamp_drake as gd
     from gamp_drake.data import default_data_dir, load_lasa, load_letters
-    from gamp_drake.experiments.letters import (PAPER_ENVIRONMENTS, LettersConfig, build_gamp,
-                                                evaluate_sampler, gamp_sampler)
+    from gamp_drake.metrics import evaluate_in_environments
+    from gamp_drake.primitives.fit import build_time_feedback_trainer
     data_dir = args.data_dir or default_data_dir()
     if data_dir is not None:
         demos, source = load_letters(data_dir, "G")["G"], "letters2d/G"
     else:
         demos, source = load_lasa(["GShape"])["GShape"], "LASA/GShape"
-    config = LettersConfig()
-    trainer = build_gamp(demos, config)
+    config = gd.FitConfig(iterations=args.iterations)  # what gd.fit trains
+    trainer = build_time_feedback_trainer(demos, config)
     for _ in range(30):  # warm-up: compiled kernels, allocator
         trainer.step()
     times = []
@@ -41,12 +42,12 @@ def main(argv=None) -> None:
         start = time.perf_counter()
         trainer.step()
         times.append(time.perf_counter() - start)
-    sampler = gamp_sampler(trainer)
-    env = {"theta2": PAPER_ENVIRONMENTS["theta2"]}
+    sampler = lambda params, n, seed: trainer.generator.sample([params], n, seed)[0][0]
+    env = {"theta2": gd.TEST_ENVIRONMENTS["theta2"]}
     evals = []
     for seed in range(50):
         start = time.perf_counter()
-        evaluate_sampler(sampler, demos, env, n_samples=20, seed=seed)
+        evaluate_in_environments(sampler, demos, env, n_samples=20, seed=seed)
         evals.append(time.perf_counter() - start)
     print(json.dumps({
         "alg1_iteration_ms": round(1e3 * float(np.median(times)), 3),

@@ -41,17 +41,19 @@ def main() -> None:
 def pogp_iteration_ms(iterations: int = 20):
     import os
     from pathlib import Path
-    from gamp_drake.dynamics import DoubleIntegrator
-    from gamp_drake.experiments.moving_object import (MovingObjectConfig, build_policy,
-                                                      discriminator_maps, load_dataset)
+    import gamp_drake as gd
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.primitives.fit import chunk_config, discriminator_maps, time_independent_policy
     from gamp_drake.training import ChunkedAdversarialTrainer
     data = os.environ.get("GAMP_DATA_DIR") or str(Path(__file__).resolve().parents[2] / "shared" / "data")
     if not (Path(data) / "letters2d").is_dir():
         return None
-    config = MovingObjectConfig(data_dir=data)
-    train, _ = load_dataset(config)
-    trainer = ChunkedAdversarialTrainer(build_policy("task_space", config, train),
-                                        DoubleIntegrator(2, train.dt), train, discriminator_maps(), config.chunks)
+    letters = load_letters(data, "S,J")
+    train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    # What gd.fit(policy="product") trains: MLP experts 2 × 150 (expm), 64 chunks × 25 steps, K = 10.
+    config = gd.FitConfig(policy="product", iterations=1)
+    trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
+                                        train, discriminator_maps(train), chunk_config(config))
     trainer.train(iterations=3, progress=False)  # warm-up: compilation, first q_samples fit
     times = []
     for _ in range(iterations):

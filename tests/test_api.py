@@ -237,8 +237,8 @@ def test_wall_clock_budget_excludes_warm_up():
 
 def test_gain_bounds_scale_with_mass_and_dt_and_are_reported(shape):
     cfg = gd.FitConfig(iterations=1, mass=3.0)
-    assert cfg.gain_bounds(0.01) == pytest.approx((3000.0, 300.0))
-    assert cfg.gain_bounds(0.02) == pytest.approx((750.0, 150.0))
+    assert cfg.gain_bounds(0.01) == pytest.approx((3000.0, 450.0))
+    assert cfg.gain_bounds(0.02) == pytest.approx((750.0, 225.0))
     with pytest.warns(UserWarning, match="kv_max"):
         tight = gd.fit(shape, iterations=5, seed=0, kv_max_factor=0.05, progress=False)
     bounds = tight.history["gain_bounds"]

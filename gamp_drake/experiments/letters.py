@@ -201,7 +201,10 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     """Train and evaluate GAMP on each letter; returns (and writes) the results dictionary."""
     torch.set_num_threads(1)  # small batched ops: threads cost more than they bring
     dataset = load_dataset(config)
-    results = {"config": asdict(config), "letters": {}, "train_seconds": {}, "iterations": {}}
+    # train_seconds: Algorithm 1's clock (the budget); setup_seconds: the rest of the fit
+    # (initialization, q_data, the kernels' warm-up).
+    results = {"config": asdict(config), "letters": {}, "train_seconds": {}, "setup_seconds": {},
+               "iterations": {}}
     results["fit_seconds"] = {}
     for name, demos in dataset.items():
         generators, fit_seconds = {}, {}
@@ -211,6 +214,7 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
                 trainer = build_gamp(demos, config)
                 trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
                 results["iterations"][name] = trainer.iteration
+                results["train_seconds"][name] = float(sum(trainer.history["seconds"]))
                 results.setdefault("gamp_gains", {})[name] = trainer.policy.gains_summary(demos.n_steps)
                 generators[method] = trainer.generator
                 if checkpoints is not None:
@@ -221,7 +225,7 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
                 generators[method] = fit_baseline(method, demos, config)
             fit_seconds[method] = time.perf_counter() - start
         if "gamp" in fit_seconds:
-            results["train_seconds"][name] = fit_seconds["gamp"]
+            results["setup_seconds"][name] = fit_seconds["gamp"] - results["train_seconds"][name]
         results["fit_seconds"][name] = fit_seconds
         # Every method is evaluated on the same environments with the same noise draws.
         results["letters"][name] = {

@@ -32,13 +32,17 @@ class FitConfig:
 
     Robustness p(θ_f): force noise std and extra initial-position noise std, each uniform in
     variance over its (low, high) range (letters' units: metres, newtons on unit mass; measured
-    on the 14 letters: BD θ2 0.52 → 0.45 against ranges uniform in std). For time-independent
-    kinds, the initial-position range's high end perturbs the chunks' starts (with
-    `chunk_velocity_noise_std`) and the force range's high end is their force noise.
+    on the 14 letters: BD θ2 0.52 → 0.45 against ranges uniform in std). Time-independent kinds
+    train on chunks whose starts are perturbed instead (chunk_position_noise_std,
+    chunk_velocity_noise_std: the moving-object experiment's "GAMP + noise").
     Gain bounds of eq.-15 policies: kp_max = kp_max_factor · m / dt², kv_max = kv_max_factor · m /
-    dt (m the mass, dt the demos' step); the defaults give 1000 N/m and 100 N·s/m at 1 kg and
-    10 ms (the letters'). kv_max = m / dt is half the velocity loop's discrete stability limit
-    2 m / dt; a fit reports the share of steps a bound is active on (`history["gain_bounds"]`).
+    dt (m the mass, dt the demos' step): 1000 N/m and 150 N·s/m at 1 kg and 10 ms. kv_max at
+    1.5 m / dt is three quarters of the discrete velocity loop's stability limit 2 m / dt
+    (closed-loop eigenvalues ≤ 0.93 in modulus with kp_max). Measured at 4000 iterations: with
+    m / dt (100) the damping sat at its bound on 59 % and 94 % of the steps of LASA's GShape and
+    Angle, with 1.5 m / dt on none, mean BD unchanged (θ1/θ2/θ3 0.540/0.465/0.521 vs
+    0.539/0.464/0.521 on GShape, Angle, G, W). A fit reports the share of steps a bound is
+    active on (`history["gain_bounds"]`) and warns where it is most of an axis the demos move.
     """
 
     policy: str = "time_feedback"
@@ -55,7 +59,7 @@ class FitConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     full_noise: bool = True
     kp_max_factor: float = 0.1
-    kv_max_factor: float = 1.0
+    kv_max_factor: float = 1.5
     # Algorithm 1: state features and q_data shrinkage 0.3 (measured on the 14 letters: mean BD
     # θ1 0.475 → 0.363; [ξ, u] features left 18 % of the demos' spread on G, ξ 58 %).
     algorithm: Algorithm1Config = field(
@@ -67,6 +71,7 @@ class FitConfig:
     imitation_iterations: int = 300
     imitation_batch: int = 512
     imitation_learning_rate: float = 3e-3
+    chunk_position_noise_std: float = 0.03
     chunk_velocity_noise_std: float = 0.1
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=10, learning_rate=1e-3))
@@ -104,6 +109,7 @@ class FitConfig:
         _check_int(self.imitation_iterations, "imitation_iterations", 0)
         _check_int(self.imitation_batch, "imitation_batch", 1)
         _check_number(self.imitation_learning_rate, "imitation_learning_rate", low=0.0, open_low=True)
+        _check_number(self.chunk_position_noise_std, "chunk_position_noise_std", low=0.0)
         _check_number(self.chunk_velocity_noise_std, "chunk_velocity_noise_std", low=0.0)
         self.hidden = tuple(int(h) for h in self.hidden)
         if not self.hidden or min(self.hidden) < 1:
@@ -230,12 +236,13 @@ def discriminator_maps(demos):
 
 
 def chunk_config(cfg: FitConfig) -> ChunkedConfig:
-    return replace(cfg.chunks, seed=cfg.seed, position_noise_std=cfg.init_position_noise_std[1],
-                   velocity_noise_std=cfg.chunk_velocity_noise_std, force_noise_std=cfg.force_noise_std[1])
+    return replace(cfg.chunks, seed=cfg.seed, position_noise_std=cfg.chunk_position_noise_std,
+                   velocity_noise_std=cfg.chunk_velocity_noise_std)
 
 
-def _imitation(demos, cfg: FitConfig):
-    """The time-independent policy of cfg.policy, initialized by maximum likelihood."""
+def time_independent_policy(demos, cfg: FitConfig):
+    """The untrained time-independent policy of cfg.policy ("mlp", or "product": fixed frame ×
+    object frame from the demos' contexts), normalized to the demos."""
     d = demos.control_dim
     context_dim = 0 if demos.context is None else demos.context.shape[1]
     if cfg.policy == "product":
@@ -250,7 +257,12 @@ def _imitation(demos, cfg: FitConfig):
     else:
         policy = MLPGaussianPolicy(demos.state_dim, d, context_dim=context_dim, hidden=cfg.hidden,
                                    covariance=cfg.covariance, init_log_std=cfg.init_log_std)
-    policy.normalize_to_demonstrations(demos)
+    return policy.normalize_to_demonstrations(demos)
+
+
+def _imitation(demos, cfg: FitConfig):
+    """The time-independent policy of cfg.policy, initialized by maximum likelihood."""
+    policy = time_independent_policy(demos, cfg)
     seconds = None if cfg.seconds is None else cfg.seconds * IMITATION_SHARE
     start = time.perf_counter()
     losses = fit_behaviour_cloning(policy, demos, iterations=cfg.imitation_iterations,

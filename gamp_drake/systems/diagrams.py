@@ -30,7 +30,7 @@ class NoiseReplay(LeafSystem):
 
 def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, start_time: float = 0.0,
                period: float | None = None, noise_period: float | None = None, context=None,
-               name: str = "policy") -> PolicySystem:
+               duration: float | None = None, noise=None, name: str = "policy") -> PolicySystem:
     """Add a trained model's policy to the user's `builder`, with its exploration noise source;
     returns the PolicySystem (input port `state`, output port `command`; connect them to the
     plant). In the style of the manipulation course's Add… helpers.
@@ -44,9 +44,14 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
     step at which the policy's noise was trained; redrawn faster it would average out).
     context: a constant context (e.g. an object pose) for policies that take one; leave None
     to connect the `context` input port yourself.
+    model: a GampModel, or a bare policy (give `duration`, the movement's length, where the
+    policy has none; its noise is then held 10 ms by default).
+    noise: a given standard-normal sequence (n, d_u), sample k held on [k, k + 1) · noise_period,
+    instead of the RandomSource (to replay a torch rollout's noise).
     Seed a run with `diagram.SetRandomContext(context, RandomGenerator(seed))`.
     """
-    policy, dt, duration = _policy_timing(model)
+    policy, dt, model_duration = _policy_timing(model)
+    duration = model_duration if duration is None else float(duration)
     noise_period = dt if noise_period is None else float(noise_period)
     if not (np.isfinite(noise_period) and noise_period > 0):
         raise ValueError(f"noise_period: expected > 0 seconds, got {noise_period}")
@@ -55,10 +60,13 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
                                                        hold=hold, start_time=start_time))
     du = system.noise_port.size()
     if deterministic:
-        noise = builder.AddNamedSystem(f"{name}_noise", ConstantVectorSource(np.zeros(du)))
+        source = ConstantVectorSource(np.zeros(du))
+    elif noise is not None:
+        source = NoiseReplay(noise, noise_period)
     else:
-        noise = builder.AddNamedSystem(f"{name}_noise", RandomSource(RandomDistribution.kGaussian, du, noise_period))
-    builder.Connect(noise.get_output_port(), system.noise_port)
+        source = RandomSource(RandomDistribution.kGaussian, du, noise_period)
+    noise_system = builder.AddNamedSystem(f"{name}_noise", source)
+    builder.Connect(noise_system.get_output_port(), system.noise_port)
     if context is not None:
         if system.context_port is None:
             raise ValueError("context: this policy takes no context")

@@ -8,18 +8,19 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.common import RandomDistribution, RandomGenerator
+from pydrake.common import RandomGenerator
 from pydrake.geometry import Meshcat, MeshcatVisualizer
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, ContactModel, MultibodyPlant
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import RandomSource, VectorLogSink
+from pydrake.systems.primitives import VectorLogSink
 
 from ..data import Demonstrations, ExecutionRecord, executions_to_demonstrations  # noqa: F401 (re-exported)
 from ..policies import LinearGaussianController
 from .controllers import CartesianForceController, TaskSpaceState
 from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
+from .diagrams import add_policy
 from .policy_system import PolicySystem
 
 PEN_TIP_RADIUS = 0.005
@@ -111,17 +112,14 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
         "force_controller", CartesianForceController(model_plant, model_panda.model,
                                                      model_panda.frames["pen_tip"],
                                                      **(force_controller or {})))
-    pol = builder.AddNamedSystem("policy", PolicySystem(policy, period=policy_period,
-                                                        duration=duration, hold=True))
     noise_period = record_period if noise_period is None else float(noise_period)
     if not noise_period >= policy_period:
         raise ValueError(f"noise_period: expected ≥ policy_period ({policy_period}), got {noise_period}")
-    noise = builder.AddNamedSystem("policy_noise", RandomSource(RandomDistribution.kGaussian, 3, noise_period))
+    pol = add_policy(builder, policy, period=policy_period, duration=duration, noise_period=noise_period)
     robot_state = plant.get_state_output_port(panda.model)
     builder.Connect(robot_state, task_state.GetInputPort("robot_state"))
     builder.Connect(robot_state, controller.GetInputPort("robot_state"))
     builder.Connect(task_state.GetOutputPort("state"), pol.GetInputPort("state"))
-    builder.Connect(noise.get_output_port(), pol.GetInputPort("noise"))
     builder.Connect(pol.GetOutputPort("command"), controller.GetInputPort("force"))
     builder.Connect(controller.GetOutputPort("torque"), plant.get_actuation_input_port(panda.model))
     state_log = builder.AddNamedSystem("state_log", VectorLogSink(6, record_period))

@@ -10,21 +10,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from pydrake.common import RandomDistribution
 from pydrake.geometry import MeshcatVisualizer
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, RandomSource, VectorLogSink
+from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from ..data.painting import CONTAINER_XY, DT, TABLE_HEIGHT
 from ..gaussian import bhattacharyya
 from ..taskspaces import IdentityMap, KinematicChain, PoseMap
 from .controllers import JointAccelerationController
-from .diagrams import NoiseReplay
+from .diagrams import add_policy
 from .hardware import HardwareDiagram, run_hardware
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda, add_scene_model, filter_self_collisions
-from .policy_system import PolicySystem
 
 TABLE_CENTRE = (0.5, 0.0)  # the 0.6 × 0.8 m table under the container and the box
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # the tool's z axis pointing down: the rotation-vector origin
@@ -103,15 +101,11 @@ def build_painting_diagram(policy, context, duration: float, policy_period: floa
     add_brush(model_plant, model_panda)
     model_plant.Finalize()
     controller = builder.AddNamedSystem("inverse_dynamics", JointAccelerationController(model_plant, model_panda.model))
-    pol = builder.AddNamedSystem("policy", PolicySystem(policy, period=policy_period, duration=duration, hold=True))
-    if policy_noise is None:
-        noise = builder.AddNamedSystem("policy_noise", RandomSource(RandomDistribution.kGaussian, 7, policy_period))
-    else:
-        noise = builder.AddNamedSystem("policy_noise", NoiseReplay(policy_noise, policy_period))
+    pol = add_policy(builder, policy, period=policy_period, duration=duration, noise_period=policy_period,
+                     noise=policy_noise)
     robot_state = plant.get_state_output_port(panda.model)
     builder.Connect(robot_state, controller.GetInputPort("robot_state"))
     builder.Connect(robot_state, pol.GetInputPort("state"))
-    builder.Connect(noise.get_output_port(), pol.GetInputPort("noise"))
     if pol.context_port is not None:
         source = builder.AddNamedSystem("box_pose", ConstantVectorSource(np.asarray(context, float)))
         builder.Connect(source.get_output_port(), pol.context_port)

@@ -1,0 +1,35 @@
+"""The README's Python blocks run as written, in order, in a fresh folder (the API block
+writes f8.gamp, which the Drake and refine blocks read)."""
+
+import re
+
+import pytest
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def readme_blocks():
+    text = (REPO / "README.md").read_text()
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_has_the_api_drake_and_refine_blocks():
+    blocks = readme_blocks()
+    assert len(blocks) == 3
+    assert "gd.fit(demos, seconds=10, seed=0)" in blocks[0] and "gd.load(\"f8.gamp\")" in blocks[0]
+    assert "add_policy(builder, model)" in blocks[1] and "gd.refine(" in blocks[2]
+
+
+@pytest.mark.slow
+def test_readme_blocks_run_as_written(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    namespace = {}
+    for i, block in enumerate(readme_blocks()):
+        exec(compile(block, f"README.md python block {i}", "exec"), namespace)
+    model = namespace["model"]
+    assert model.is_ensemble  # the refine block ran
+    report = namespace["report"]
+    assert report["final"]["real"]["bd"] < report["iterations"][0]["real"]["bd"]
+    assert (tmp_path / "f8.gamp").is_file()
