@@ -85,7 +85,7 @@ def _import(args) -> int:
     check_output_file(args.out)
     demos = import_demonstrations(mat=args.mat, lasa=args.lasa, npy=args.npy, csv_files=args.csv, dt=args.dt,
                                   scale=args.scale, n_steps=args.n_steps, plane=args.plane, mass=args.mass,
-                                  name=args.name)
+                                  name=args.name, context=args.context)
     demos.save(args.out)
     span = demos.positions.max(axis=(0, 1)) - demos.positions.min(axis=(0, 1))
     print(f"import: {demos.name}: {demos.n_demos} demos × {demos.n_steps} steps of {demos.dt:g} s in "
@@ -114,9 +114,8 @@ def _simulate(args) -> int:
 
 def _refine(args) -> int:
     from .workflow import refine
-    options = {k: v for k, v in (("policy_seconds", args.policy_seconds), ("dynamics_seconds", args.dynamics_seconds),
-                                 ("policy_iterations", args.policy_iterations),
-                                 ("dynamics_iterations", args.dynamics_iterations)) if v is not None}
+    options = {"policy_seconds": args.policy_seconds, "dynamics_seconds": args.dynamics_seconds,
+               "policy_iterations": args.policy_iterations, "dynamics_iterations": args.dynamics_iterations}
     refine(args.model, args.out, robot=args.robot, iterations=args.iterations, executions=args.executions,
            seed=args.seed, mass=args.mass, progress=not args.no_progress, **options)
     return 0
@@ -154,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="place 2-D positions in the Panda's drawing plane (3-D, half scale, 3 kg controls)")
     p.add_argument("--mass", type=float, default=1.0, help="controls as forces on this point mass (kg)")
     p.add_argument("--name", help="the demonstrations' name (default: from the source)")
+    p.add_argument("--context", help="a .npy of one context per demo (n_demos, c), e.g. object poses "
+                   "[position, row-major rotation] for --policy product")
     p.add_argument("--out", required=True, help="output .npz")
     p.set_defaults(func=_import)
 
@@ -192,8 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mass", type=float, default=None, help="pointmass: the real mass (default: the model's)")
     p.add_argument("--iterations", type=int, default=1)
     p.add_argument("--executions", type=int, default=10)
-    p.add_argument("--policy-seconds", type=float, default=None, help="default 10")
-    p.add_argument("--dynamics-seconds", type=float, default=None, help="default 10")
+    p.add_argument("--policy-seconds", type=float, default=10.0, help="(a): Algorithm 1's budget per policy update")
+    p.add_argument("--dynamics-seconds", type=float, default=10.0, help="(d): the dynamics update's budget")
     p.add_argument("--policy-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--dynamics-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--seed", type=int, default=0)

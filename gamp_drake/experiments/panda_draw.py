@@ -19,7 +19,6 @@ first policy and execution seeds.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -27,9 +26,11 @@ import numpy as np
 import torch
 
 from ..data import default_data_dir, letters_in_plane, load_letters
-from ..systems.executions import ExecutionSetup, execute, execute_many
+from ..policies import TimeFeedbackPolicy
+from ..primitives import GampModel, refine
+from ..systems.executions import ExecutionSetup, execute, panda_executor
 from ..systems.hardware import reference_tip_position
-from ..training import Algorithm2, Algorithm2Config, save_checkpoint
+from ..training import Algorithm2Config, save_checkpoint
 from .common import write_json
 
 ENVIRONMENTS = ("free", "push", "obstacle", "paper")
@@ -121,14 +122,24 @@ def load_task(config: PandaDrawConfig):
     return demos, ExecutionSetup(environment=config.environment, box_pose=box, push=push), surface
 
 
+def initial_model(demos, algorithm_config: Algorithm2Config) -> GampModel:
+    """The model Algorithm 2 starts from: the eq.-15 policy initialized from the demos on the
+    config's point mass."""
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=algorithm_config.n_basis,
+                                                    kp_init=algorithm_config.kp_init)
+    return GampModel.untrained(demos, policy, algorithm_config.mass)
+
+
 def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, progress: bool, log,
-             record=None):
-    def executor(policy, starts, seeds, discriminator):
-        return execute_many(policy, starts, seeds, setup, processes=processes, discriminator=discriminator)
-    loop = Algorithm2(demos, executor, algorithm_config)
-    snapshots = []
-    for i in range(iterations):
-        figures = loop.iterate(progress=progress)
+             record=None, final_update: bool = False):
+    """gamp_drake.refine on the Panda with panda-draw's per-iteration figures; returns the
+    Algorithm2 loop and, per iteration, its policy's gain profiles and the updated ensemble's
+    samples."""
+    snapshots, state = [], {}
+
+    def after_iteration(loop, i):
+        state["loop"] = loop
+        figures = loop.history[-1]
         # The policy of this iteration (trained on the models before this iteration's update).
         snapshots.append({"gains": _gain_profiles(loop.policy, demos.n_steps),
                           "model_samples": loop.model_samples(seed=99)})
@@ -138,7 +149,10 @@ def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, pr
             f"{_fmt(figures, 'model_vs_real_bd_before')} → {_fmt(figures, 'model_vs_real_bd_after')} | "
             f"kp {figures['gains']['kp_mean']:.0f} kv {figures['gains']['kv_mean']:.0f} | log D_q "
             f"{figures['log_dq_mean']:.3g} | stopped {len(figures['stopped'])} | {figures['seconds']:.1f} s")
-    return loop, snapshots
+    refine(initial_model(demos, algorithm_config), panda_executor(setup, processes), iterations=iterations,
+           executions=algorithm_config.n_executions, seed=algorithm_config.seed, config=algorithm_config,
+           progress=progress, callback=after_iteration, final_update=final_update, evaluate_final=False)
+    return state["loop"], snapshots
 
 
 def _fmt(d, key):
@@ -224,24 +238,21 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
     The paper's claim (in `push`, the update infers a higher stochasticity and the next policy
     has higher gains) compares the policies before and after an update, but a loop's gains also
     move with what the first update corrects in every environment (the apparent mass, the
-    members' disagreement) and with training time. The control isolates the pushes: one loop
-    with step caps (reproducible, unlike wall-clock budgets) is copied before its first
-    iteration; both copies train the same first policy and execute it with the same seeds, one
-    with the pushes and one without (`free`), update their ensembles the same number of steps
-    and train the next policy. Returns (figures, (next gains without, next gains with))."""
+    members' disagreement) and with training time. The control isolates the pushes: two runs of
+    the same loop with step caps (reproducible, unlike wall-clock budgets) train the same first
+    policy and execute it with the same seeds, one with the pushes and one without (`free`),
+    update their ensembles the same number of steps and train the next policy. Returns (figures, (next gains without, next gains with))."""
     acfg = replace(config.algorithm(config.ensemble, config.seed, surface),
                    policy_iterations=config.policy_iterations or config.control_policy_steps,
                    dynamics_iterations=config.dynamics_iterations or config.control_dynamics_steps,
                    policy_seconds=1e9, dynamics_seconds=1e9)
-    base = Algorithm2(demos, None, acfg)
     branches, profiles = {}, {}
     for name, branch_setup in (("without_pushes", replace(setup, environment="free")), ("with_pushes", setup)):
-        loop = copy.deepcopy(base)
-        loop.executor = (lambda policy, starts, seeds, disc, s=branch_setup:
-                         execute_many(policy, starts, seeds, s, processes=config.processes, discriminator=disc))
-        first = loop.iterate()
-        first_gains = _gain_profiles(loop.policy, demos.n_steps)
-        loop.update_policy()
+        # Step caps make both branches start from the same first policy (a deterministic run).
+        loop, snapshots = run_loop(demos, branch_setup, acfg, 1, config.processes, False, lambda *_: None,
+                                   final_update=True)
+        first = loop.history[0]
+        first_gains = snapshots[0]["gains"]
         profiles[name] = _gain_profiles(loop.policy, demos.n_steps)
         branches[name] = {
             "first": _axis_gains(first_gains),

@@ -30,12 +30,14 @@ PANDA_MASS = 3.0
 # import ------------------------------------------------------------------------------------
 def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=None, scale=None,
                           n_steps: int = 200, plane: str | None = None, mass: float = 1.0,
-                          name: str | None = None) -> gd.Demonstrations:
+                          name: str | None = None, context=None) -> gd.Demonstrations:
     """Demonstrations from one source: a PbDlib `.mat` letter (positions × `scale`, required:
     PbDlib files carry no unit), a LASA shape name (resampled to n_steps; `scale` default 0.01),
     a `.npy` array of positions (n_demos, n_steps, d) or `.csv` files of one demo each (rows:
     steps, columns: coordinates; a header row is skipped), both with `dt` given. plane="panda"
-    places 2-D positions in the Panda's drawing plane (3-D, metres, PANDA_MASS kg controls)."""
+    places 2-D positions in the Panda's drawing plane (3-D, metres, PANDA_MASS kg controls).
+    context: a .npy file of one context vector per demo (n_demos, c), e.g. the object pose
+    [position (d), row-major rotation (d × d)] that a product policy adapts to."""
     sources = [s for s in (mat, lasa, npy, csv_files) if s]
     if len(sources) != 1:
         raise ValueError("source: give exactly one of --mat, --lasa, --npy, --csv")
@@ -63,6 +65,14 @@ def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=N
         raise ValueError(f"plane: expected 'panda' or none, got {plane!r}")
     else:
         demos = demos.with_mass(mass)
+    if context is not None:
+        contexts = np.load(context, allow_pickle=False) if Path(context).is_file() else None
+        if contexts is None:
+            raise FileNotFoundError(f"{context}: no such file")
+        if contexts.ndim != 2 or contexts.shape[0] != demos.n_demos:
+            raise ValueError(f"{context}: expected one context per demo, shape ({demos.n_demos}, c), got "
+                             f"{contexts.shape}")
+        demos = gd.Demonstrations(demos.state, demos.control, demos.dt, contexts, demos.name, demos.metadata)
     return demos
 
 
@@ -157,9 +167,14 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
     if meshcat:
         log(f"simulate: Meshcat at {viewer.web_url()}")
     if robot == "pointmass":
-        runner = PointMassRunner(model, mass, deterministic=deterministic)
         starts = model.sample(executions, seed, deterministic=deterministic)[0][:, 0]
-        records = [runner.run(seed + i, x0) for i, x0 in enumerate(starts)]
+        if model.context_dim:  # run i at demo i's object pose (in turn), from that demo's start
+            contexts = model.demos.context[np.arange(executions) % model.demos.n_demos]
+            records = [PointMassRunner(model, mass, deterministic, c).run(seed + i, x0)
+                       for i, (x0, c) in enumerate(zip(starts, contexts))]
+        else:
+            runner = PointMassRunner(model, mass, deterministic=deterministic)
+            records = [runner.run(seed + i, x0) for i, x0 in enumerate(starts)]
         record_point_mass(viewer, model.demos, records, model.dt)
     else:
         if model.control_dim != 3:
@@ -223,7 +238,8 @@ def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, execut
     refined, report = gd.refine(model, remember, iterations=iterations, executions=executions, seed=seed,
                                 progress=progress, **options)
     refined.save(out / "model.gamp")
-    write_json(out / "refine.json", report)
+    write_json(out / "refine.json", {"robot": robot, "real_mass": mass if robot == "pointmass" else None,
+                                      "model": str(model_path), **report})
     panels = {label: np.stack([r.state[:model.n_steps] for r in kept[key]
                                if r.stopped is None and len(r.state) >= model.n_steps])
               for label, key in (("first policy", "first"), ("refined policy", "last"))}

@@ -20,7 +20,8 @@ from .serialization import (dynamics_from_spec, dynamics_spec, module_spec, poli
 
 MODEL_KIND = "model"
 
-#: The paper's three test environments (letters' units: metres, newtons, unit mass).
+#: The paper's three test environments (letters' units: metres, newtons, unit mass): nominal
+#: dynamics, a force noise of std 10 N on every step, an initial-position noise of std 3.5 cm.
 TEST_ENVIRONMENTS = {
     "theta1": DynamicsParameters(),                              # deterministic dynamics
     "theta2": DynamicsParameters(force_noise_std=10.0),          # force noise, std 10 N
@@ -47,6 +48,15 @@ class GampModel:
     q_data: object = None
     config: dict = field(default_factory=dict)
     history: dict = field(default_factory=dict)
+
+    @classmethod
+    def untrained(cls, demos: Demonstrations, policy, mass: float = 1.0) -> "GampModel":
+        """A model of `policy` (e.g. initialized from the demos) on a point mass, with p(ξ1) from
+        the demos and the nominal dynamics as p(θ_f): what Algorithm 2 starts from when no
+        trained model is given."""
+        from ..dynamics import FixedParameterSets
+        return cls(policy, DoubleIntegrator(demos.control_dim, demos.dt, mass), GaussianInitialState.fit(demos),
+                   FixedParameterSets([DynamicsParameters()]), demos)
 
     # Shape ---------------------------------------------------------------------------------
     @property
@@ -103,8 +113,9 @@ class GampModel:
         on every step, N; of an extra initial-position noise, m). deterministic: no policy, force
         or initial-state noise (the mean motion). initial_state: ξ1 (n_ξ,) or (n, n_ξ) instead
         of draws from p(ξ1). context (c,) or (n, c): the object pose for policies that take one
-        (default: the demonstrations' contexts in turn). After `refine`, samples go through the
-        learned ensemble's members in turn, with their learned force noise.
+        (default: the demonstrations' contexts in turn, each with its demo's start). After
+        `refine`, samples go through the learned ensemble's members in turn, with their learned
+        force noise (force_noise_std must then be 0).
         """
         n = _positive_int(n, "n")
         params = DynamicsParameters(float(force_noise_std), float(init_position_noise_std))
@@ -159,7 +170,13 @@ class GampModel:
             z = torch.randn((1, n, self.state_dim), generator=generator, dtype=torch.float64)
             if deterministic:
                 z.zero_()
-            x0 = self.initial_state.sample(z, [params.init_position_noise_std])[0]
+            if self.context_dim and context is None:
+                # Each demo's start with its own object pose (the start depends on the pose), plus
+                # the environment's initial-position noise.
+                x0 = self.demos.state[np.arange(n) % self.demos.n_demos, 0].copy()
+                x0[:, :self.control_dim] += params.init_position_noise_std * z[0, :, :self.control_dim].numpy()
+            else:
+                x0 = self.initial_state.sample(z, [params.init_position_noise_std])[0]
         with torch.no_grad():
             states, controls = rollout_time_independent(
                 self.policy, self.dynamics, torch.as_tensor(np.array(x0, float)), self.n_steps, contexts,
@@ -188,15 +205,23 @@ class GampModel:
     # Evaluation ----------------------------------------------------------------------------
     def evaluate(self, environments=None, n_samples: int = 20, seed: int = 1) -> dict:
         """MSE of means and Bhattacharyya distance between the demos' states and samples in each
-        test environment (default: the paper's three; {name: DynamicsParameters}), with the
-        number of diverged samples where some left the finite range."""
+        test environment (default: the paper's three, TEST_ENVIRONMENTS: theta1 nominal, theta2
+        a 10 N force noise, theta3 a 3.5 cm initial-position noise; {name: DynamicsParameters}),
+        with the number of diverged samples where some left the finite range. The BD compares
+        Gaussians per step: it needs about ten samples or more to mean anything."""
         from ..metrics import evaluate_in_environments
+        environments = environments or TEST_ENVIRONMENTS
+        skipped = {}
+        if self.is_ensemble:  # its members carry their own learned force noise
+            skipped = {k: {"skipped": "a refined model's members carry their own learned force noise"}
+                       for k, p in environments.items() if p.force_noise_std > 0}
+            environments = {k: p for k, p in environments.items() if k not in skipped}
 
         def sample(params, m, s):
-            states, _ = self.sample(m, s, force_noise_std=0.0 if self.is_ensemble else params.force_noise_std,
+            states, _ = self.sample(m, s, force_noise_std=params.force_noise_std,
                                     init_position_noise_std=params.init_position_noise_std)
             return states
-        return evaluate_in_environments(sample, self.demos, environments or TEST_ENVIRONMENTS, n_samples, seed)
+        return {**evaluate_in_environments(sample, self.demos, environments, n_samples, seed), **skipped}
 
     def gain_bounds_report(self) -> dict | None:
         """For eq.-15 policies: the gain bounds and, per axis, the fraction of steps on which

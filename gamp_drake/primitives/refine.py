@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
+import warnings
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -21,20 +23,27 @@ FORCE_NOISE_SHARE = 0.14
 
 def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10, seed: int = 0, *,
            config: Algorithm2Config | None = None, progress: bool = True, callback=None,
-           evaluate_final: bool = True, **options):
+           final_update: bool = True, evaluate_final: bool = True, **options):
     """Refine a time-feedback model from executions on a system: returns (refined model, report).
 
     execute(model, n, seed) → Demonstrations (or a list of ExecutionRecord, with `stopped` set
     for runs that ended early): n executions of `model`'s policy on the user's system (typically
-    their own Drake diagram with `gamp_drake.systems.add_policy`), seeded by `seed`.
+    their own Drake diagram with `gamp_drake.systems.add_policy`), seeded by `seed`. An execute
+    that takes the keywords `starts` (the n initial positions Algorithm 2 drew among the demos'
+    starts) or `discriminator` ((q_data, q_samples) to monitor the runs, see
+    DiscriminatorSystem) gets them; starts are positions (n, d), the first half of ξ1.
     Each iteration: (a) the policy is trained against an ensemble of learned models (point mass
     of the model's mass + MLP perturbation force + force noise, apparent mass learned per axis),
     (b) executed `executions` times, (c–d) the ensemble is fitted to the executions. After the
-    last iteration the policy is trained once more on the updated ensemble, and (evaluate_final)
-    executed for the report's `final` figures. The refined model samples through the ensemble.
+    last iteration (final_update) the policy is trained once more on the updated ensemble, and
+    (evaluate_final) executed for the report's `final` figures. The refined model samples
+    through the ensemble. callback(loop, i): after iteration i, with the Algorithm2 loop.
     options: Algorithm2Config fields (policy_seconds, dynamics_seconds, policy_iterations,
     dynamics_iterations, n_members, ...). report: {"iterations": [per-iteration figures of
-    Algorithm2.iterate], "final": {...}, "config": {...}}.
+    Algorithm2.iterate: real (the executions' MSE and BD to the demos), model_vs_real_bd_before
+    and _after (the ensemble's samples against the executions), gains, apparent_mass and
+    force_noise_std per member and axis, log_dq (the DiscriminatorSystem's log D_q per execution
+    where the executions were monitored, None otherwise), ...], "final": {...}, "config": {...}}.
     """
     if not isinstance(model, GampModel):
         raise TypeError(f"model: expected a GampModel, got {type(model).__name__}")
@@ -47,9 +56,11 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
             raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
     cfg = _config(model, executions, seed, config, options)
     ensemble = copy.deepcopy(model.dynamics) if model.is_ensemble else None
+    keywords = set(inspect.signature(execute).parameters)
 
     def executor(policy, starts, seeds, discriminator):
-        return execute(model.with_policy(policy, dynamics=loop.ensemble), len(seeds), int(seeds[0]))
+        extra = {k: v for k, v in (("starts", starts), ("discriminator", discriminator)) if k in keywords}
+        return execute(model.with_policy(policy, dynamics=loop.ensemble), len(seeds), int(seeds[0]), **extra)
 
     loop = Algorithm2(model.demos, executor, cfg, policy=copy.deepcopy(model.policy), ensemble=ensemble)
     report = {"config": dataclasses.asdict(cfg), "iterations": []}
@@ -62,18 +73,25 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
                 callback(loop, i)
     finally:
         bar.close()
-    gains = loop.update_policy(progress)
+    final = {}
+    if final_update:
+        before = loop.policy_trainer.iteration
+        final = {"gains": loop.update_policy(progress), "policy_iterations": loop.policy_trainer.iteration - before}
     refined = model.with_policy(loop.policy, dynamics=loop.ensemble)
-    final = {"gains": gains, "policy_iterations": loop.policy_trainer.iteration}
     if evaluate_final:
         final_seed = cfg.seed * 100_000 + iterations * 1_000 + 500
-        records = as_execution_records(execute(refined, executions, final_seed))
+        picks = np.random.default_rng(final_seed).integers(0, model.demos.n_demos, executions)
+        starts = model.demos.state[picks, 0, :model.control_dim]
+        extra = {k: v for k, v in (("starts", starts), ("discriminator", loop.discriminator_models()))
+                 if k in keywords}
+        records = as_execution_records(execute(refined, executions, final_seed, **extra))
         good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
         final.update({"n_executions": len(records), "n_used": len(good),
                       "stopped": [r.stopped for r in records if r.stopped is not None],
                       "real": distribution_metrics(model.demos.state, np.stack([r.state[:model.n_steps] for r in good]))
                       if len(good) >= 2 else None})
     report["final"] = final
+    _warn_if_identical(loop)
     refined.history = {**model.history, "refine": report}
     return refined, report
 
@@ -98,3 +116,12 @@ def _config(model: GampModel, executions: int, seed: int, config, options) -> Al
     if config is None:
         base.update(n_executions=int(executions), seed=int(seed))
     return Algorithm2Config(**base)
+
+
+def _warn_if_identical(loop) -> None:
+    """Executions without any spread are almost always a bug in `execute` (the same run
+    returned n times, e.g. a logger's buffer stored without a copy)."""
+    for executions in loop.executions:
+        if np.allclose(executions.state, executions.state[:1], rtol=0.0, atol=1e-12):
+            warnings.warn(f"execute: the {executions.n_demos} executions of {executions.name} are identical; "
+                          "check that each run is seeded and its logs copied", stacklevel=3)

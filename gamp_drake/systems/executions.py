@@ -143,20 +143,23 @@ def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, proces
 
 
 def panda_executor(setup: ExecutionSetup | None = None, processes: int = 2):
-    """`execute(model, n, seed)` for gamp_drake.refine on the hardware-equivalent Panda: n
-    executions of the model's policy (a 3-D pen-tip force policy) from the starts of random
-    demonstrations (picked with `seed`), each in a random arm configuration, in a process pool.
-    Stopped executions come back with `stopped` set."""
+    """`execute(model, n, seed, starts=None, discriminator=None)` for gamp_drake.refine on the
+    hardware-equivalent Panda: n executions of the model's policy (a 3-D pen-tip force policy)
+    from `starts` (tip positions; default: the starts of demonstrations picked with `seed`),
+    each in a random arm configuration, in a process pool, seeded seed, seed + 1, …; a
+    discriminator (q_data, q_samples) monitors the runs (ExecutionRecord.log_dq). Stopped
+    executions come back with `stopped` set."""
     setup = setup or ExecutionSetup()
 
-    def execute_on_panda(model, n, seed):
+    def execute_on_panda(model, n, seed, starts=None, discriminator=None):
         if model.control_dim != 3:
             raise ValueError(f"model: the Panda executes 3-D pen-tip force policies, got {model.control_dim}-D "
                              "(place 2-D demos in the drawing plane: gamp-drake import --plane panda)")
-        rng = np.random.default_rng(seed)
-        picks = rng.integers(0, model.demos.n_demos, n)
+        if starts is None:
+            picks = np.random.default_rng(seed).integers(0, model.demos.n_demos, n)
+            starts = model.demos.state[picks, 0, :3]
         # Each execution lasts the movement (the model's n_steps at its dt).
         timed = replace(setup, duration=max(setup.duration, model.n_steps * model.dt))
-        return execute_many(model.policy, model.demos.state[picks, 0, :3], int(seed) + np.arange(n), timed,
-                            processes=processes)
+        return execute_many(model.policy, starts, int(seed) + np.arange(n), timed, processes=processes,
+                            discriminator=discriminator)
     return execute_on_panda

@@ -27,15 +27,18 @@ def add_point_mass(builder: DiagramBuilder, dim: int, dt: float, mass: float = 1
 
 class PointMassRunner:
     """A built diagram: the model's policy (add_policy) driving a point mass of `mass` kg, with
-    the state and command logged at the model's dt. run(seed, initial_state) → one execution."""
+    the state and command logged at the model's dt. run(seed, initial_state) → one execution.
+    context: the object pose of a policy that takes one (a constant source)."""
 
-    def __init__(self, model, mass: float | None = None, deterministic: bool = False):
+    def __init__(self, model, mass: float | None = None, deterministic: bool = False, context=None):
         self.model = model
         dim = model.control_dim
         mass = float(model.dynamics.mass if mass is None else mass)
         builder = DiagramBuilder()
         self.plant = add_point_mass(builder, dim, model.dt, mass)
-        self.policy = add_policy(builder, model, deterministic=deterministic)
+        if model.context_dim and context is None:
+            raise ValueError(f"context: this model's policy takes an object pose (width {model.context_dim})")
+        self.policy = add_policy(builder, model, deterministic=deterministic, context=context)
         builder.Connect(self.plant.get_output_port(), self.policy.GetInputPort("state"))
         builder.Connect(self.policy.GetOutputPort("command"), self.plant.get_input_port())
         self.state_log = builder.AddNamedSystem("state_log", VectorLogSink(2 * dim, model.dt))

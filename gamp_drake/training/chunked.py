@@ -121,7 +121,9 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.q_data, self.q_regs = [], []
         for z in self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context())):
             points = z.reshape(-1, z.shape[-1]).numpy()
-            reg = cfg.q_reg * points.var(0)
+            var = points.var(0)
+            # A feature the demos never vary (e.g. an axis held still) still gets a floor.
+            reg = cfg.q_reg * np.maximum(var, 1e-9 * var.max() + 1e-12)
             self.q_regs.append(reg)
             self.q_data.append(BatchedGMM.fit(points, cfg.n_components, cfg.q_data_iterations,
                                               reg=reg, generator=generator))
