@@ -19,27 +19,17 @@ import torch
 
 
 def main() -> None:
-    from gamp_drake.baselines.promp import ContextualProMP
+    from gamp_drake.baselines import ContextualProMP, promp_tracker
     from gamp_drake.data.painting import build_painting_dataset
-    from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
-    from gamp_drake.experiments.painting import PaintingConfig, painting_task_maps, promp_tracker
-    from gamp_drake.policies import TimeProductOfPolicies
-    from gamp_drake.systems.painting import execute_painting
-    from gamp_drake.training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning
-    cfg = PaintingConfig()
-    demos = build_painting_dataset(cfg.n_demos, seed=0)
-    policy = TimeProductOfPolicies.from_demonstrations(painting_task_maps(), demos, n_basis=cfg.n_basis,
-                                                       kp_init=cfg.kp_init, kp_max=cfg.kp_max, kv_max=cfg.kv_max,
-                                                       full_noise=cfg.full_noise)
+    from gamp_drake.dynamics import DynamicsParameters
+    from gamp_drake.systems.painting import execute_painting, painting_task_maps
+    from gamp_drake.training import TimeProductConfig, build_time_product_trainer
+    cfg = TimeProductConfig()  # the painting task's measured settings
+    demos = build_painting_dataset(7, seed=0)
     start = time.perf_counter()
-    fit_behaviour_cloning(policy, demos, iterations=cfg.bc_iterations, learning_rate=cfg.bc_learning_rate)
+    trainer, _ = build_time_product_trainer(demos, painting_task_maps(), cfg)
+    policy, generator = trainer.policy, trainer.generator
     figures = {"bc_seconds": round(time.perf_counter() - start, 2)}
-    dynamics = DoubleIntegrator(7, demos.dt)
-    initial = GaussianInitialState.fit(demos)
-    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
-    trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
-                            Algorithm1Config(n_dynamics=1, n_samples=cfg.n_samples, learning_rate=cfg.learning_rate,
-                                             q_data_shrinkage=cfg.q_data_shrinkage), generator=generator)
     trainer.train(iterations=1, progress=False)
     start = time.perf_counter()
     trainer.train(iterations=5, progress=False)
@@ -56,13 +46,14 @@ def main() -> None:
     start = time.perf_counter()
     execute_painting(policy, demos.context[0], [1, 2, 3], duration)
     figures["execution_s"] = round((time.perf_counter() - start) / 3, 3)
-    joint = ContextualProMP.fit(demos, n_basis=cfg.promp_basis, context_reg=cfg.promp_context_reg)
-    trackers = promp_tracker(joint.condition(demos.context[0]), demos.n_steps, demos.dt, cfg.promp_gains,
+    joint = ContextualProMP.fit(demos, n_basis=cfg.n_basis)
+    # Joint PD gains (1/s², 1/s) of the painting baseline: its execution cost does not depend on them.
+    trackers = promp_tracker(joint.condition(demos.context[0]), demos.n_steps, demos.dt, (100.0, 20.0),
                              np.random.default_rng(0), 3)
     start = time.perf_counter()
     execute_painting(trackers, demos.context[0], [1, 2, 3], duration)
     figures["promp_execution_s"] = round((time.perf_counter() - start) / 3, 3)
-    figures["train_seconds_estimate"] = round(figures["bc_seconds"] + cfg.gamp_seconds, 1)
+    figures["train_seconds_estimate_90s_budget"] = round(figures["bc_seconds"] + 90.0, 1)
     print(json.dumps(figures))
 
 

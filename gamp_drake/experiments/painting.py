@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..data.painting import box_context, build_painting_dataset
+from ..training import TimeProductConfig, build_time_product_trainer
 from ..baselines import promp_tracker  # noqa: F401 (re-exported)
 from ..systems.painting import (TOOL_DOWN, final_box_poses, final_pose_bd,  # noqa: F401 (re-exported)
                                 painting_task_maps)
@@ -45,20 +45,21 @@ class PaintingConfig:
     n_test_contexts: int = 20
     sigma_scales: tuple = (1.0, math.sqrt(2.0), 2.0)
     n_executions: int = 10
-    # GAMP: the product of three eq.-15 experts, BC initialization, then Algorithm 1.
-    n_basis: int = 20
-    kp_init: float = 50.0
-    kp_max: float = 400.0             # bounds keep the discrete closed loop stable at dt = 0.02 s
-    kv_max: float = 40.0
-    full_noise: bool = False          # diagonal Σ_p(t): full factors overfit 7 demos (test BD ×2)
-    bc_iterations: int = 300          # diagonal noise: 250–400 fit best (600 overfits the 7 demos)
-    bc_learning_rate: float = 0.05
+    # GAMP: the product of three eq.-15 experts, BC initialization, then Algorithm 1 (defaults:
+    # TimeProductConfig's, measured on this task).
+    n_basis: int = TimeProductConfig.n_basis
+    kp_init: float = TimeProductConfig.kp_init
+    kp_max: float = TimeProductConfig.kp_max
+    kv_max: float = TimeProductConfig.kv_max
+    full_noise: bool = TimeProductConfig.full_noise
+    bc_iterations: int = TimeProductConfig.bc_iterations
+    bc_learning_rate: float = TimeProductConfig.bc_learning_rate
     gamp_seconds: float = 90.0        # wall-clock budget of the adversarial phase
     gamp_iterations: int | None = None
-    n_samples: int = 28               # rollouts per iteration (four per demonstrated box pose)
-    learning_rate: float = 0.001
-    q_reg: float = 0.01
-    q_data_shrinkage: float = 0.3
+    n_samples: int = TimeProductConfig.n_samples
+    learning_rate: float = TimeProductConfig.learning_rate
+    q_reg: float = TimeProductConfig.q_reg
+    q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
     # ProMP baseline.
     promp_basis: int = 20
     promp_context_reg: float = 1e-4   # ridge on the context covariance (7 poses, 12-D context):
@@ -69,6 +70,9 @@ class PaintingConfig:
     processes: int = 2
     record_html: bool = True
     evaluate_imitation: bool = True   # also execute the BC initialization (the "imitation" row)
+
+    def gamp(self) -> TimeProductConfig:
+        return TimeProductConfig(**{f.name: getattr(self, f.name) for f in fields(TimeProductConfig)})
 
     def __post_init__(self):
         for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
@@ -94,36 +98,21 @@ def draw_test_contexts(demos, config: PaintingConfig) -> dict:
 
 def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
     """(policy, its BC initialization, figures): BC of the product, then Algorithm 1 with the
-    per-space discriminator."""
+    per-space discriminator (gamp_drake.training.build_time_product_trainer)."""
     import copy
-    from ..dynamics import DoubleIntegrator, DynamicsParameters, FixedParameterSets, GaussianInitialState
-    from ..policies import TimeProductOfPolicies
-    from ..training import Algorithm1Config, ProductTrajectoryGenerator, RobustTrainer, fit_behaviour_cloning
-    torch.manual_seed(config.seed)
     start = time.perf_counter()
-    policy = TimeProductOfPolicies.from_demonstrations(painting_task_maps(), demos, n_basis=config.n_basis,
-                                                       kp_init=config.kp_init, kp_max=config.kp_max,
-                                                       kv_max=config.kv_max, full_noise=config.full_noise)
-    nll = fit_behaviour_cloning(policy, demos, iterations=config.bc_iterations,
-                                learning_rate=config.bc_learning_rate)
+    trainer, nll = build_time_product_trainer(demos, painting_task_maps(), config.gamp())
     bc_seconds = time.perf_counter() - start
-    imitation = copy.deepcopy(policy)
-    dynamics = DoubleIntegrator(7, demos.dt)
-    initial = GaussianInitialState.fit(demos)
-    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
-    trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
-                            Algorithm1Config(n_dynamics=1, n_samples=config.n_samples,
-                                             learning_rate=config.learning_rate, q_reg=config.q_reg,
-                                             q_data_shrinkage=config.q_data_shrinkage, seed=config.seed),
-                            generator=generator)
+    imitation = copy.deepcopy(trainer.policy)
     trainer.progress_label = "GAMP (painting)"
     trainer.train(iterations=config.gamp_iterations, seconds=config.gamp_seconds, progress=progress)
     seconds = time.perf_counter() - start
     log(f"painting: GAMP trained in {seconds:.1f} s (BC {bc_seconds:.1f} s, NLL {nll[0]:.1f} → {nll[-1]:.2f}; "
         f"{trainer.iteration} adversarial iterations, loss {trainer.history['loss'][0]:.2f} → "
         f"{trainer.history['loss'][-1]:.2f})")
-    return policy, imitation, {"train_seconds": seconds, "bc_seconds": bc_seconds, "bc_nll": [nll[0], nll[-1]],
-                    "gamp_iterations": trainer.iteration, "gamp_loss": trainer.history["loss"]}
+    return trainer.policy, imitation, {"train_seconds": seconds, "bc_seconds": bc_seconds,
+                                       "bc_nll": [nll[0], nll[-1]], "gamp_iterations": trainer.iteration,
+                                       "gamp_loss": trainer.history["loss"]}
 
 
 def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: PaintingConfig,
