@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 FORMAT_VERSION = 1
+#: The largest |value| accepted in states and controls (SI units: a robot's positions are metres,
+#: its forces newtons); larger values are a unit mistake, and the fits lose precision on them.
+MAX_MAGNITUDE = 1e6
 
 
 class DemonstrationsError(ValueError):
@@ -39,6 +44,10 @@ class Demonstrations:
         object.__setattr__(self, "control", _as_float_array(self.control, "control"))
         if self.context is not None:
             object.__setattr__(self, "context", _as_float_array(self.context, "context"))
+        if not isinstance(self.name, str):
+            raise DemonstrationsError(f"name: expected a string, got {type(self.name).__name__}")
+        if not isinstance(self.metadata, dict) or not all(isinstance(k, str) for k in self.metadata):
+            raise DemonstrationsError("metadata: expected a dictionary with string keys")
         validate(self)
 
     # Shapes -------------------------------------------------------------------------------
@@ -143,8 +152,7 @@ class Demonstrations:
         path = Path(path)
         arrays = dict(format_version=np.int64(FORMAT_VERSION), state=self.state,
                       control=self.control, dt=np.float64(self.dt), name=np.str_(self.name),
-                      metadata_keys=np.array(list(self.metadata.keys()), dtype=str),
-                      metadata_values=np.array([str(v) for v in self.metadata.values()], dtype=str))
+                      metadata_json=np.str_(json.dumps(self.metadata, default=str)))
         if self.context is not None:
             arrays["context"] = self.context
 
@@ -158,6 +166,15 @@ class Demonstrations:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"demonstrations file not found: {path}")
+        try:
+            return cls._load(path)
+        except DemonstrationsError:
+            raise
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+            raise DemonstrationsError(f"{path}: not a readable gamp_drake .npz ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def _load(cls, path: Path) -> "Demonstrations":
         with np.load(path, allow_pickle=False) as f:
             if "format_version" not in f:
                 raise DemonstrationsError(f"format_version: missing in {path}; not a gamp_drake file")
@@ -169,8 +186,17 @@ class Demonstrations:
             for key in ("state", "control", "dt"):
                 if key not in f:
                     raise DemonstrationsError(f"{key}: missing in {path}")
-            metadata = dict(zip(f["metadata_keys"].tolist(), f["metadata_values"].tolist())) \
-                if "metadata_keys" in f else {}
+            if "metadata_json" in f:
+                metadata = json.loads(str(f["metadata_json"]))
+                if not isinstance(metadata, dict):
+                    raise DemonstrationsError(f"metadata_json: {path} holds no dictionary")
+            elif "metadata_keys" in f:  # files written before the typed metadata
+                keys, values = f["metadata_keys"].tolist(), f["metadata_values"].tolist()
+                if len(keys) != len(values):
+                    raise DemonstrationsError(f"metadata_keys: {path} has {len(keys)} keys and {len(values)} values")
+                metadata = dict(zip(keys, values))
+            else:
+                metadata = {}
             return cls(state=f["state"], control=f["control"], dt=float(f["dt"]),
                        context=f["context"] if "context" in f else None,
                        name=str(f["name"]) if "name" in f else "", metadata=metadata)
@@ -225,6 +251,12 @@ def validate(demos: Demonstrations) -> None:
             demo, step, dim = np.argwhere(bad)[0]
             raise DemonstrationsError(
                 f"{label}: non-finite value (NaN or inf) at demo {demo}, step {step}, dim {dim}")
+        big = np.abs(arr) > MAX_MAGNITUDE
+        if big.any():
+            demo, step, dim = np.argwhere(big)[0]
+            raise DemonstrationsError(
+                f"{label}: |value| {abs(arr[demo, step, dim]):.3g} > {MAX_MAGNITUDE:g} at demo {demo}, step {step}, "
+                f"dim {dim}; expected SI units (metres, m/s, newtons): rescale the data")
     _check_dt(demos.dt)
     if demos.context is not None:
         ctx = demos.context
@@ -236,10 +268,9 @@ def validate(demos: Demonstrations) -> None:
 
 
 def _check_dt(dt) -> None:
-    try:
-        value = float(dt)
-    except (TypeError, ValueError):
-        raise DemonstrationsError(f"dt: expected a positive number of seconds, got {dt!r}") from None
+    if isinstance(dt, (bool, np.bool_)) or not isinstance(dt, (int, float, np.integer, np.floating)):
+        raise DemonstrationsError(f"dt: expected a positive number of seconds, got {dt!r} ({type(dt).__name__})")
+    value = float(dt)
     if not np.isfinite(value) or value <= 0:
         raise DemonstrationsError(f"dt: expected a positive number of seconds, got {dt!r}")
 
@@ -251,6 +282,13 @@ def _as_float_array(value, label: str) -> np.ndarray:
             raise DemonstrationsError(
                 f"{label}: ragged demonstrations (lengths {sorted(l[0] for l in lengths if l)}); "
                 "time-align or resample them to a common number of steps first")
+    if np.iscomplexobj(value):
+        raise DemonstrationsError(f"{label}: complex values; expected real numbers")
+    raw = np.asarray(value) if not isinstance(value, np.ndarray) else value
+    if raw.dtype.kind not in "biuf" and raw.dtype != object:
+        raise DemonstrationsError(f"{label}: expected real numbers, got dtype {raw.dtype}")
+    if raw.dtype.kind == "b":
+        raise DemonstrationsError(f"{label}: expected real numbers, got booleans")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

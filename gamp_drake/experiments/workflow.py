@@ -221,6 +221,8 @@ def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, execut
     out = Path(out)
     for name in ("model.gamp", "refine.json", "refine.png"):
         check_output_file(out / name)
+    if (out / "model.gamp").resolve() == Path(model_path).resolve():
+        raise ValueError(f"--out: {out} holds the input model; give another folder for the refined one")
     model = gd.load(model_path)
     if robot == "panda":
         execute_fn = panda_executor()
@@ -237,14 +239,17 @@ def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, execut
         return records
     refined, report = gd.refine(model, remember, iterations=iterations, executions=executions, seed=seed,
                                 progress=progress, **options)
+    panels = {}
+    for label, key in (("first policy", "first"), ("refined policy", "last")):
+        good = [r.state[:model.n_steps] for r in kept[key] if r.stopped is None and len(r.state) >= model.n_steps]
+        if good:
+            panels[f"{label} ({len(good)} of {len(kept[key])} finished)"] = np.stack(good)
+    if panels:
+        plot_samples(out / "refine.png", model.demos, panels, "executions (colour) over the demos (dark)")
     refined.save(out / "model.gamp")
     write_json(out / "refine.json", {"robot": robot, "real_mass": mass if robot == "pointmass" else None,
                                       "model": str(model_path), **report})
-    panels = {label: np.stack([r.state[:model.n_steps] for r in kept[key]
-                               if r.stopped is None and len(r.state) >= model.n_steps])
-              for label, key in (("first policy", "first"), ("refined policy", "last"))}
-    plot_samples(out / "refine.png", model.demos, panels, "executions (colour) over the demos (dark)")
-    first = report["iterations"][0]["real"]
+    first = report["iterations"][0].get("real")
     final = report["final"].get("real")
     log(f"refine: {robot}, {iterations} iteration(s): executions' BD to the demos "
         f"{first['bd'] if first else float('nan'):.3f} (first policy) → "

@@ -73,6 +73,9 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
                 callback(loop, i)
     finally:
         bar.close()
+    if not any(it.get("real") is not None for it in report["iterations"]):
+        raise ValueError("execute: fewer than 2 finished executions in every iteration, so nothing was learned "
+                         f"about the system (stopped: {[it['stopped'] for it in report['iterations']]})")
     final = {}
     if final_update:
         before = loop.policy_trainer.iteration

@@ -10,7 +10,7 @@ import torch
 from ..discriminators import (TIME_REDUCTIONS, TimeGaussian, fused_generator_loss, relative_reg,
                               trajectory_features)
 from .generator import TrajectoryGenerator
-from .loop import TrainingLoop, clip_grad_norm
+from .loop import TrainingLoop
 
 
 FEATURES = ("state_control", "state")
@@ -140,17 +140,15 @@ class RobustTrainer(TrainingLoop):
         redrawn = self._draw_parameters()
         noise = self.generator.noise(cfg.n_dynamics, cfg.n_samples, self.noise_rng)
         trajectory = self.generator.rollout_time_major(self.params, noise)  # (T, n + d_u, L·M)
+        if not torch.isfinite(trajectory).all():
+            return self.reject_step("the rollouts diverged to non-finite states")
         z = self.features(trajectory)  # (T, D, L·M)
         T, D, N = z.shape
         z_groups = z.view(T, D, cfg.n_dynamics, cfg.n_samples)
-        self.train_discriminator(z_groups.permute(2, 3, 0, 1), restart=redrawn)
+        try:
+            self.train_discriminator(z_groups.permute(2, 3, 0, 1), restart=redrawn)
+        except np.linalg.LinAlgError:  # samples so spread (or collapsed) that no Gaussian fits them
+            self.q_samples = None
+            return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
         loss = fused_generator_loss(z_groups, self.q_data, self.q_samples, cfg.time_reduction)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            clip_grad_norm(self.parameters, cfg.grad_clip)
-        self.optimizer.step()
-        self.iteration += 1
-        loss_value = float(loss.detach())
-        self.history["loss"].append(loss_value)
-        return loss_value
+        return self.descend(loss, self.parameters, cfg.grad_clip)

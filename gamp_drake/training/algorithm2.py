@@ -185,13 +185,23 @@ class Algorithm2:
         figures["model_vs_real_bd_before"] = bhattacharyya_distance(
             executions.state, self.model_samples(exec_init, seed=self.iteration))
         generator = EnsembleTrajectoryGenerator(self.policy, self.ensemble, exec_init, T, freeze_policy=True)
-        dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
-                            replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
-                            generator=generator, parameters=self.ensemble.parameters())
+        try:
+            dyn = RobustTrainer(self.policy, None, exec_init, self.parameter_sets, executions,
+                                replace(cfg.dynamics, n_dynamics=cfg.n_members, seed=cfg.seed + self.iteration),
+                                generator=generator, parameters=self.ensemble.parameters())
+        except np.linalg.LinAlgError:  # executions without spread: no q_θ,data to fit the models to
+            figures.update({"dynamics_update": "skipped: the executions have no spread to fit q_θ,data on",
+                            "model_vs_real_bd_after": None, "seconds": time.perf_counter() - start})
+            self.history.append(figures)
+            self.iteration += 1
+            return figures
         selection = (_BestModel(self, executions.state, exec_init, seed=7_000 + self.iteration)
                      if cfg.keep_best_model else None)
-        dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress,
-                  callback=selection)
+        try:
+            dyn.train(iterations=cfg.dynamics_iterations, seconds=cfg.dynamics_seconds, progress=progress,
+                      callback=selection)
+        except FloatingPointError as exc:  # the ensemble keeps its last good parameters
+            figures["dynamics_update"] = f"stopped early: {exc}"
         if selection is not None:
             selection.restore()
             figures["dynamics_selected_iteration"] = selection.iteration

@@ -19,7 +19,7 @@ from ..data.chunks import sample_chunks
 from ..discriminators import BatchedGMM, generator_loss
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.maps import IdentityMap, task_space_states
-from .loop import TrainingLoop, clip_grad_norm
+from .loop import TrainingLoop
 
 
 @dataclass
@@ -167,19 +167,15 @@ class ChunkedAdversarialTrainer(TrainingLoop):
                                self.initial_noise_std())
         states, _ = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
         if not torch.isfinite(states).all():
-            raise FloatingPointError(f"rollouts diverged to non-finite states at iteration {self.iteration}")
+            return self.reject_step("the rollouts diverged to non-finite states")
         context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
             (cfg.chunk_length,) + chunks.context.shape)
         z = self.features(states, context)  # each (T, N, D_p)
-        self.train_discriminator(z)
+        try:
+            self.train_discriminator(z)
+        except np.linalg.LinAlgError:  # samples so spread (or collapsed) that no GMM fits them
+            self.q_samples = None
+            return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
         loss = generator_loss(self.log_densities(z, self.q_data), self.log_densities(z, self.q_samples),
                               "mean", time_axis=0)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            clip_grad_norm(self.policy.parameters(), cfg.grad_clip)
-        self.optimizer.step()
-        self.iteration += 1
-        value = float(loss.detach())
-        self.history["loss"].append(value)
-        return value
+        return self.descend(loss, list(self.policy.parameters()), cfg.grad_clip)

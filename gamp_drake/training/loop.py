@@ -13,9 +13,13 @@ from tqdm.auto import tqdm
 
 class TrainingLoop:
     """Mixin: subclasses define step() → loss, `iteration` and `history` (with "loss" and
-    "seconds" lists), and a `progress_label`."""
+    "seconds" lists), and a `progress_label`. Their steps end in `descend(loss)` (or
+    `reject_step` when the rollouts diverged), which never lets a non-finite loss, gradient or
+    parameter replace good parameters."""
 
     progress_label = "GAMP (Algorithm 1)"
+    #: Consecutive rejected steps after which training stops with an error.
+    max_rejected_steps = 5
 
     #: Steps of the warm-up (on a copy) that compile every kernel a step uses: the first step
     #: refits q_samples from scratch, the second updates it with memory.
@@ -58,8 +62,6 @@ class TrainingLoop:
                 if seconds is not None and elapsed >= seconds:
                     break
                 loss = self.step()
-                if not np.isfinite(loss):
-                    raise FloatingPointError(f"loss became {loss} at iteration {self.iteration}")
                 done += 1
                 bar.update(1)
                 if done % 50 == 0:
@@ -72,6 +74,58 @@ class TrainingLoop:
         return self.history
 
 
+
+
+    # Guarded optimizer steps -------------------------------------------------------------
+    def descend(self, loss, parameters, grad_clip: float) -> float:
+        """Backpropagate `loss` and take the optimizer step on `parameters`, unless the loss or a
+        gradient is not finite or the step makes a parameter non-finite: then the parameters
+        (and the optimizer's moments) go back to the last good ones, the step counts as
+        rejected, and `max_rejected_steps` rejections in a row raise. Returns the loss."""
+        value = float(loss.detach())
+        self.optimizer.zero_grad(set_to_none=True)
+        if not np.isfinite(value):
+            return self.reject_step(f"the loss is {value}")
+        good = [p.detach().clone() for p in parameters]
+        state = self.optimizer.state
+        moments = {p: {k: v.clone() if torch.is_tensor(v) else v for k, v in state[p].items()}
+                   for p in parameters if p in state}
+        loss.backward()
+        if not _all_finite(p.grad for p in parameters if p.grad is not None):
+            return self.reject_step("a gradient is not finite")
+        if grad_clip > 0:
+            clip_grad_norm(parameters, grad_clip)
+        self.optimizer.step()
+        if not _all_finite(parameters):
+            with torch.no_grad():
+                for p, g in zip(parameters, good):
+                    p.copy_(g)
+            state.clear()
+            state.update(moments)
+            return self.reject_step("the step made a parameter non-finite")
+        self.rejected_in_a_row = 0
+        self.iteration += 1
+        self.history["loss"].append(value)
+        return value
+
+    def reject_step(self, reason: str) -> float:
+        """Count a step that changed nothing (the parameters are the last good ones); raise after
+        max_rejected_steps in a row, naming the iteration and the likely cause."""
+        self.rejected_in_a_row = getattr(self, "rejected_in_a_row", 0) + 1
+        self.history.setdefault("rejected_steps", []).append([self.iteration, reason])
+        self.optimizer.zero_grad(set_to_none=True)
+        self.optimizer.state.clear()  # Adam's moments may carry the divergence
+        if self.rejected_in_a_row >= self.max_rejected_steps:
+            raise FloatingPointError(
+                f"training diverged at iteration {self.iteration}: {self.rejected_in_a_row} steps in a row rejected "
+                f"({reason}); the parameters are the last good ones. Likely cause: a learning rate too large "
+                f"for these demonstrations (lower learning_rate), or dynamics that amplify the policy's noise")
+        return float("nan")
+
+
+def _all_finite(tensors) -> bool:
+    """No NaN or infinity in any of the tensors (one reduction each: NaN and ±inf survive a sum)."""
+    return bool(np.isfinite(float(sum(t.detach().sum() for t in tensors))))
 
 
 def clip_grad_norm(parameters, max_norm: float) -> None:
