@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import stat
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -205,11 +207,22 @@ class Demonstrations:
 def atomic_write(path: Path, write, suffix: str = "") -> None:
     """Write through a temporary file in the same folder, then rename over `path`.
 
-    `write` gets a binary file object. If it raises, the old file is untouched.
+    `write` gets a binary file object. If it raises, the old file is untouched; if the process is
+    killed, `path` is the old or the new complete file, and the next write to `path` removes the
+    killed write's temporary file (one writer per path). Only a new name or an existing regular
+    file is written: never a device, FIFO, folder or symlink.
     """
     path = Path(path)
+    if path.is_symlink() or (path.exists() and not stat.S_ISREG(os.stat(path).st_mode)):
+        raise ValueError(f"{path}: exists and is not a regular file; refusing to write over it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix + ".tmp")
+    prefix = f".{path.name}."
+    for stale in path.parent.glob(f"{glob.escape(prefix)}*.tmp"):  # left by a killed write
+        try:
+            stale.unlink()
+        except OSError:
+            pass
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix + ".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

@@ -78,6 +78,13 @@ class PaintingConfig:
         for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name}: expected ≥ 2, got {getattr(self, name)}")
+        if not (np.isfinite(self.gamp_seconds) and self.gamp_seconds > 0):
+            raise ValueError(f"gamp_seconds: expected a finite number > 0, got {self.gamp_seconds}")
+        for name in ("gamp_iterations",):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected an integer ≥ 1 or None, got {getattr(self, name)}")
+        if self.bc_iterations < 0:
+            raise ValueError(f"bc_iterations: expected ≥ 0, got {self.bc_iterations}")
         if self.n_test_contexts < 0:
             raise ValueError(f"n_test_contexts: expected ≥ 0, got {self.n_test_contexts}")
         if any(not s > 0 for s in self.sigma_scales):

@@ -153,7 +153,7 @@ def fit(demos: Demonstrations, seconds: float | None = None, iterations: int | N
 def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
     # The model's commands are forces on its mass: controls recorded for another mass are rescaled.
     demos = demos.with_mass(cfg.mass)
-    if float(demos.state.std(axis=0).max()) == 0.0:
+    if float(np.ptp(demos.state, axis=0).max()) == 0.0:
         raise ValueError(f"demos: the {demos.n_demos} demonstrations are identical; GAMP matches the demos' "
                          "distribution, so it needs demonstrations that differ")
     if demos.state_dim != 2 * demos.control_dim:
