@@ -324,3 +324,25 @@ def test_policy_system_names_a_non_finite_state():
     context = diagram.CreateDefaultContext()
     with pytest.raises(RuntimeError, match="non-finite state"):
         policy.GetOutputPort("command").Eval(policy.GetMyContextFromRoot(context))
+
+
+# Results as they complete -------------------------------------------------------------------
+def test_letters_keep_finished_units_and_resume(tmp_path, data_dir, capsys):
+    letters = tmp_path / "letters2d"
+    letters.mkdir()
+    (letters / "G.mat").symlink_to(data_dir / "letters2d" / "G.mat")
+    (letters / "Z.mat").write_bytes(b"not a MATLAB file")  # a bad file after a good one
+    out = tmp_path / "r.json"
+    argv = ["letters", "--data-dir", str(letters), "--letters", "G,Z", "--iterations", "20", "--methods", "gamp,bc",
+            "--out", str(out), "--no-progress"]
+    assert main(argv) == 1  # one unit failed: non-zero exit, the other's results kept
+    results = json.loads(out.read_text())
+    assert set(results["letters"]) == {"G"} and "Z" in results["failed"] and results["complete"]
+    assert "not a MATLAB file" in results["failed"]["Z"] and results["config_hash"]
+    g = results["letters"]["G"]
+    assert main(argv + ["--resume"]) == 1
+    assert "G: kept from the earlier run" in capsys.readouterr().out
+    assert json.loads(out.read_text())["letters"]["G"] == g
+    changed = [a if a != "20" else "21" for a in argv]
+    assert main(changed + ["--resume"]) == 2  # another config: refused, the file untouched
+    assert json.loads(out.read_text())["letters"]["G"] == g

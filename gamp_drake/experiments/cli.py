@@ -16,9 +16,9 @@ def _letters(args) -> int:
     if checkpoints is None and args.out:
         from pathlib import Path
         checkpoints = Path(args.out).parent / "checkpoints"
-    run_letters(config, out=args.out, plots=args.plots, checkpoints=checkpoints,
-                progress=not args.no_progress)
-    return 0
+    results = run_letters(config, out=args.out, plots=args.plots, checkpoints=checkpoints,
+                          progress=not args.no_progress, resume=args.resume)
+    return 1 if results["failed"] else 0
 
 
 def _panda_demo(args) -> int:
@@ -213,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the letters an earlier run of the same settings finished in --out")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_letters)
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,3 +40,27 @@ def write_json(path, data) -> None:
     failure leaves any previous file intact."""
     text = json.dumps(finite_for_json(data), indent=2, default=json_default, allow_nan=False).encode()
     atomic_write(Path(path), lambda f: f.write(text))
+
+
+def config_hash(config) -> str:
+    """A short fingerprint of a run's config, written into its files so that results of
+    different configs are never mixed (and --resume refuses a different config)."""
+    data = asdict(config) if is_dataclass(config) else config
+    text = json.dumps(finite_for_json(data), sort_keys=True, default=json_default)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def resume_results(out, config, resume: bool) -> dict | None:
+    """The finished units of an earlier run of the same config at `out` (--resume), or None.
+    Raises if `out` holds another config's results, or is not one of our results files."""
+    out = Path(out)
+    if not resume or not out.is_file():
+        return None
+    try:
+        previous = json.loads(out.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--resume: {out} is not a readable results file ({exc})") from None
+    if previous.get("config_hash") != config_hash(config):
+        raise ValueError(f"--resume: {out} was written by another config (hash {previous.get('config_hash')}, "
+                         f"this run's {config_hash(config)}); give another --out or the same settings")
+    return previous

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data import default_data_dir, load_lasa, load_letters
+from ..data import default_data_dir, load_lasa, load_letter_file
+from ..data.loaders import letters_dir
 from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
@@ -19,7 +20,7 @@ from ..primitives.plots import draw_demos_and_samples, frame_on_demos
 from ..primitives.fit import build_time_feedback_trainer
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
 from ..policies import TimeFeedbackPolicy
-from .common import write_json
+from .common import config_hash, resume_results, write_json
 from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
                         fit_behaviour_cloning, save_checkpoint)
 
@@ -83,10 +84,28 @@ class LettersConfig:
 
 def load_dataset(config: LettersConfig) -> dict:
     """{name: Demonstrations} for the config's letters (PbDlib files) or LASA shapes."""
+    return {name: load() for name, load in dataset_sources(config).items()}
+
+
+def dataset_sources(config: LettersConfig) -> dict:
+    """{name: loader} for the config's letters: each letter is read when its turn comes, so a
+    bad file fails its own unit only."""
     data_dir = config.data_dir or default_data_dir()
     if data_dir is not None:
-        return load_letters(data_dir, config.letters)
-    return load_lasa(config.letters or DEFAULT_LASA_SHAPES)
+        folder = letters_dir(data_dir)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"letters folder not found: {folder}")
+        available = {p.stem: p for p in sorted(folder.glob("*.mat"))}
+        if not available:
+            raise FileNotFoundError(f"no letter files (*.mat) in {folder}")
+        names = list(available) if config.letters is None else list(config.letters)
+        missing = [n for n in names if n not in available]
+        if missing or not names:
+            raise FileNotFoundError(f"letters {missing or 'none'} not in {folder} "
+                                    f"(available: {','.join(available) or 'none'})")
+        return {n: (lambda path=available[n]: load_letter_file(path)) for n in names}
+    names = list(config.letters or DEFAULT_LASA_SHAPES)
+    return {n: (lambda n=n: load_lasa([n])[n]) for n in names}
 
 
 def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
@@ -197,51 +216,82 @@ def plot_letter(path, demos, samples: dict, title: str) -> None:
 
 
 def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str | Path | None = None,
-                checkpoints: str | Path | None = None, progress: bool = True, log=print) -> dict:
-    """Train and evaluate GAMP on each letter; returns (and writes) the results dictionary."""
+                checkpoints: str | Path | None = None, progress: bool = True, log=print,
+                resume: bool = False) -> dict:
+    """Train and evaluate every method on each letter; returns the results dictionary.
+
+    Output paths are checked before any work. With `out`, the results file is rewritten
+    (atomically) after every letter, with the letters finished so far, the ones that failed
+    (their error message; the run goes on) and `complete`; its `config_hash` marks the config
+    it came from, and resume=True skips the letters an earlier run of the same config finished.
+    """
+    from ..primitives.serialization import check_output_file
     torch.set_num_threads(1)  # small batched ops: threads cost more than they bring
-    dataset = load_dataset(config)
+    for path in [out] + [Path(d) / "x" for d in (plots, checkpoints) if d is not None]:
+        if path is not None:
+            check_output_file(path)
+    sources = dataset_sources(config)
     # train_seconds: Algorithm 1's clock (the budget); setup_seconds: the rest of the fit
     # (initialization, q_data, the kernels' warm-up).
-    results = {"config": asdict(config), "letters": {}, "train_seconds": {}, "setup_seconds": {},
-               "iterations": {}}
-    results["fit_seconds"] = {}
-    for name, demos in dataset.items():
-        generators, fit_seconds = {}, {}
-        for method in config.methods:
-            start = time.perf_counter()
-            if method == "gamp":
-                trainer = build_gamp(demos, config)
-                trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
-                results["iterations"][name] = trainer.iteration
-                results["train_seconds"][name] = float(sum(trainer.history["seconds"]))
-                results.setdefault("gamp_gains", {})[name] = trainer.policy.gains_summary(demos.n_steps)
-                generators[method] = trainer.generator
-                if checkpoints is not None:
-                    save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,
-                                    extra={"letter": name, "iterations": trainer.iteration,
-                                           "initial_state": trainer.generator.initial_state.to_dict()})
-            else:
-                generators[method] = fit_baseline(method, demos, config)
-            fit_seconds[method] = time.perf_counter() - start
-        if "gamp" in fit_seconds:
-            results["setup_seconds"][name] = fit_seconds["gamp"] - results["train_seconds"][name]
-        results["fit_seconds"][name] = fit_seconds
-        # Every method is evaluated on the same environments with the same noise draws.
-        results["letters"][name] = {
-            method: evaluate_sampler(generator_sampler(gen), demos, n_samples=config.n_eval_samples,
-                                     seed=config.seed + 1)
-            for method, gen in generators.items()}
-        if plots is not None:
-            samples = {method: {env: generator_sampler(gen)(p, config.n_eval_samples, config.seed + 1)
-                                for env, p in PAPER_ENVIRONMENTS.items()}
-                       for method, gen in generators.items()}
-            plot_letter(Path(plots) / f"{name}.png", demos, samples, f"{name}: demonstrations vs samples")
-        for method, row in results["letters"][name].items():
-            log(f"{name} {method:8s} ({fit_seconds[method]:.2f} s) | " +
-                " | ".join(f"{e} mse {v['mse']:.4f} bd {v['bd']:.3f}" for e, v in row.items()))
-    results["summary"] = summarize(results["letters"])
-    log(format_table(results["summary"]))
+    results = resume_results(out, config, resume) if out is not None else None
+    if results is None:
+        results = {"config": asdict(config), "config_hash": config_hash(config), "letters": {},
+                   "train_seconds": {}, "setup_seconds": {}, "iterations": {}, "fit_seconds": {}}
+    results["failed"] = {}
+    for name, load in sources.items():
+        if name in results["letters"]:
+            log(f"{name}: kept from the earlier run (--resume)")
+            continue
+        try:
+            _run_letter(name, load(), config, results, plots, checkpoints, progress, log)
+        except Exception as exc:  # one letter's failure does not lose the others'
+            results["failed"][name] = f"{type(exc).__name__}: {exc}"
+            log(f"{name}: failed: {results['failed'][name]}")
+        if results["letters"]:
+            results["summary"] = summarize(results["letters"])
+        results["complete"] = False
+        if out is not None:
+            write_json(out, results)
+    results["complete"] = True
+    if results["letters"]:
+        log(format_table(results["summary"]))
     if out is not None:
         write_json(out, results)
     return results
+
+
+def _run_letter(name, demos, config: LettersConfig, results: dict, plots, checkpoints, progress, log) -> None:
+    generators, fit_seconds = {}, {}
+    for method in config.methods:
+        start = time.perf_counter()
+        if method == "gamp":
+            trainer = build_gamp(demos, config)
+            trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
+            results["iterations"][name] = trainer.iteration
+            results["train_seconds"][name] = float(sum(trainer.history["seconds"]))
+            results.setdefault("gamp_gains", {})[name] = trainer.policy.gains_summary(demos.n_steps)
+            generators[method] = trainer.generator
+            if checkpoints is not None:
+                save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,
+                                extra={"letter": name, "iterations": trainer.iteration,
+                                       "config_hash": config_hash(config),
+                                       "initial_state": trainer.generator.initial_state.to_dict()})
+        else:
+            generators[method] = fit_baseline(method, demos, config)
+        fit_seconds[method] = time.perf_counter() - start
+    if "gamp" in fit_seconds:
+        results["setup_seconds"][name] = fit_seconds["gamp"] - results["train_seconds"][name]
+    results["fit_seconds"][name] = fit_seconds
+    # Every method is evaluated on the same environments with the same noise draws.
+    results["letters"][name] = {
+        method: evaluate_sampler(generator_sampler(gen), demos, n_samples=config.n_eval_samples,
+                                 seed=config.seed + 1)
+        for method, gen in generators.items()}
+    if plots is not None:
+        samples = {method: {env: generator_sampler(gen)(p, config.n_eval_samples, config.seed + 1)
+                            for env, p in PAPER_ENVIRONMENTS.items()}
+                   for method, gen in generators.items()}
+        plot_letter(Path(plots) / f"{name}.png", demos, samples, f"{name}: demonstrations vs samples")
+    for method, row in results["letters"][name].items():
+        log(f"{name} {method:8s} ({fit_seconds[method]:.2f} s) | " +
+            " | ".join(f"{e} mse {v['mse']:.4f} bd {v['bd']:.3f}" for e, v in row.items()))
