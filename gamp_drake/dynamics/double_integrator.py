@@ -30,10 +30,10 @@ class DoubleIntegrator(PositionVelocityDimensions):
     def __init__(self, dim: int, dt: float, mass: float = 1.0):
         if dim < 1:
             raise ValueError(f"dim: expected ≥ 1, got {dim}")
-        if not dt > 0:
-            raise ValueError(f"dt: expected > 0, got {dt}")
-        if not mass > 0:
-            raise ValueError(f"mass: expected > 0, got {mass}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: expected a finite number > 0, got {dt}")
+        if not (np.isfinite(mass) and mass > 0):
+            raise ValueError(f"mass: expected a finite number > 0, got {mass}")
         self.dim, self.dt, self.mass = int(dim), float(dt), float(mass)
         eye = np.eye(self.dim)
         self.A = np.block([[eye, dt * eye], [np.zeros_like(eye), eye]])

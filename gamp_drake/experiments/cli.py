@@ -151,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-steps", type=int, default=200, help="LASA: steps each demo is resampled to")
     p.add_argument("--plane", choices=["panda"], default=None,
                    help="place 2-D positions in the Panda's drawing plane (3-D, half scale, 3 kg controls)")
-    p.add_argument("--mass", type=float, default=1.0, help="controls as forces on this point mass (kg)")
+    p.add_argument("--mass", type=float, default=None,
+                   help="controls as forces on this point mass (kg); none: 1, or 3 with --plane panda")
     p.add_argument("--name", help="the demonstrations' name (default: from the source)")
     p.add_argument("--context", help="a .npy of one context per demo (n_demos, c), e.g. object poses "
                    "[position, row-major rotation] for --policy product")

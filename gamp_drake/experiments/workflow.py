@@ -29,7 +29,7 @@ PANDA_MASS = 3.0
 
 # import ------------------------------------------------------------------------------------
 def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=None, scale=None,
-                          n_steps: int = 200, plane: str | None = None, mass: float = 1.0,
+                          n_steps: int = 200, plane: str | None = None, mass: float | None = None,
                           name: str | None = None, context=None) -> gd.Demonstrations:
     """Demonstrations from one source: a PbDlib `.mat` letter (positions × `scale`, required:
     PbDlib files carry no unit), a LASA shape name (resampled to n_steps; `scale` default 0.01),
@@ -41,6 +41,14 @@ def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=N
     sources = [s for s in (mat, lasa, npy, csv_files) if s]
     if len(sources) != 1:
         raise ValueError("source: give exactly one of --mat, --lasa, --npy, --csv")
+    if scale is not None and not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"--scale: expected a finite number > 0, got {scale}")
+    if dt is not None and not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"--dt: expected a finite number of seconds > 0, got {dt}")
+    if n_steps < 3:
+        raise ValueError(f"--n-steps: expected ≥ 3, got {n_steps}")
+    if mass is not None and not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"--mass: expected a finite number of kg > 0, got {mass}")
     if mat:
         if scale is None:
             raise ValueError("scale: PbDlib .mat positions have no unit; give --scale (the paper's letters: "
@@ -60,11 +68,11 @@ def import_demonstrations(*, mat=None, lasa=None, npy=None, csv_files=None, dt=N
     if plane == "panda":
         tip = reference_tip_position()
         demos = letters_in_plane(demos, tip + np.array([0.0, 0.0, PANDA_PLANE_HEIGHT]), scale=PANDA_PLANE_SCALE,
-                                 mass=PANDA_MASS, name=name or f"{demos.name}_panda")
+                                 mass=PANDA_MASS if mass is None else mass, name=name or f"{demos.name}_panda")
     elif plane is not None:
         raise ValueError(f"plane: expected 'panda' or none, got {plane!r}")
     else:
-        demos = demos.with_mass(mass)
+        demos = demos.with_mass(1.0 if mass is None else mass)
     if context is not None:
         contexts = np.load(context, allow_pickle=False) if Path(context).is_file() else None
         if contexts is None:
@@ -82,8 +90,16 @@ def _load_npy(path) -> np.ndarray:
         raise FileNotFoundError(f"{path}: no such file")
     try:
         arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, EOFError) as exc:
         raise ValueError(f"{path}: not a .npy array ({exc})") from None
+    if not isinstance(arr, np.ndarray):
+        arr.close()
+        raise ValueError(f"{path}: a .npz archive, not a .npy array (for a gamp_drake .npz, use it directly)")
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{path}: expected real numbers, got dtype {arr.dtype}")
+    if not np.isfinite(arr).all():
+        i, t, k = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"{path}: non-finite value at demo {i}, step {t}, coordinate {k}")
     if arr.ndim != 3:
         raise ValueError(f"{path}: expected positions (n_demos, n_steps, d), got shape {arr.shape}")
     return arr
@@ -94,8 +110,13 @@ def _load_csv_files(paths) -> list[np.ndarray]:
     for path in map(Path, paths):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file")
-        with open(path, newline="") as f:
-            rows = [r for r in csv.reader(f) if r]
+        try:
+            with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a BOM is not data
+                rows = [r for r in csv.reader(f) if r]
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise ValueError(f"{path}: not a text .csv file ({exc})") from None
+        if not rows:
+            raise ValueError(f"{path}: empty")
         try:
             float(rows[0][0])
         except (ValueError, IndexError):
@@ -106,6 +127,9 @@ def _load_csv_files(paths) -> list[np.ndarray]:
             raise ValueError(f"{path}: non-numeric value ({exc})") from None
         if arr.ndim != 2 or len(arr) < 3:
             raise ValueError(f"{path}: expected ≥ 3 rows of the same number of coordinates, got {arr.shape}")
+        if not np.isfinite(arr).all():
+            r, c = np.argwhere(~np.isfinite(arr))[0]
+            raise ValueError(f"{path}: non-finite value in data row {r + 1}, column {c + 1}")
         demos.append(arr)
     if len({d.shape for d in demos}) > 1:
         raise ValueError(f"csv: the demos differ in shape {sorted({d.shape for d in demos})}; resample them "
@@ -157,9 +181,15 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
     Meshcat recording, camera on the task), DIR/executions.npz and DIR/simulation.json. With
     meshcat=True the live Meshcat URL is printed before the runs."""
     from pydrake.geometry import Meshcat
+    from gamp_drake.primitives.fit import check_seed
     out = Path(out)
     for name in ("simulation.html", "executions.npz", "simulation.json"):
         check_output_file(out / name)
+    if isinstance(executions, bool) or not isinstance(executions, int) or executions < 1:
+        raise ValueError(f"--executions: expected an integer ≥ 1, got {executions!r}")
+    check_seed(seed, "--seed")
+    if mass is not None and not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"--mass: expected a finite number of kg > 0, got {mass}")
     if robot not in ("pointmass", "panda"):
         raise ValueError(f"robot: expected 'pointmass' or 'panda', got {robot!r}")
     model = gd.load(model_path)
@@ -199,9 +229,11 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
                           name="executions").save(out / "executions.npz")
     real = (distribution_metrics(model.demos.state, np.stack([r.state[:model.n_steps] for r in good]))
             if len(good) >= 2 else None)
+    files = {"html": html.name}
+    if len(good) >= 2:
+        files["executions"] = "executions.npz"
     summary = {"robot": robot, "n_executions": len(records), "n_used": len(good),
-               "stopped": [r.stopped for r in records if r.stopped is not None], "real": real,
-               "files": {"html": html.name, "executions": "executions.npz"}}
+               "stopped": [r.stopped for r in records if r.stopped is not None], "real": real, "files": files}
     write_json(out / "simulation.json", summary)
     log(f"simulate: {robot}, {len(good)} of {len(records)} executions finished" +
         (f", BD to the demos {real['bd']:.3f}" if real else "") + f"; wrote {html}")
@@ -223,6 +255,8 @@ def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, execut
         check_output_file(out / name)
     if (out / "model.gamp").resolve() == Path(model_path).resolve():
         raise ValueError(f"--out: {out} holds the input model; give another folder for the refined one")
+    if mass is not None and not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"--mass: expected a finite number of kg > 0, got {mass}")
     model = gd.load(model_path)
     if robot == "panda":
         execute_fn = panda_executor()

@@ -90,14 +90,19 @@ class FitConfig:
             _check_number(self.seconds, "seconds", low=0.0, open_low=True)
         if self.iterations is not None:
             _check_int(self.iterations, "iterations", 1)
-        _check_int(self.seed, "seed", 0)
+        check_seed(self.seed)
+        if not isinstance(self.progress, bool):
+            raise ValueError(f"progress: expected True or False, got {self.progress!r}")
         for name in ("mass", "kp_init", "kp_max_factor", "kv_max_factor"):
             _check_number(getattr(self, name), name, low=0.0, open_low=True)
         for name in ("force_noise_std", "init_position_noise_std"):
             value = getattr(self, name)
-            if np.ndim(value) == 0:
-                value = (0.0, value)
-            lo, hi = (float(v) for v in value) if len(value) == 2 else (np.nan, np.nan)
+            try:
+                if np.ndim(value) == 0:
+                    value = (0.0, value)
+                lo, hi = (float(v) for v in value) if len(value) == 2 else (np.nan, np.nan)
+            except (TypeError, ValueError):
+                lo = hi = np.nan
             if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
                 raise ValueError(f"{name}: expected a (low, high) range with 0 ≤ low ≤ high, got {getattr(self, name)!r}")
             setattr(self, name, (lo, hi))
@@ -111,9 +116,14 @@ class FitConfig:
         _check_number(self.imitation_learning_rate, "imitation_learning_rate", low=0.0, open_low=True)
         _check_number(self.chunk_position_noise_std, "chunk_position_noise_std", low=0.0)
         _check_number(self.chunk_velocity_noise_std, "chunk_velocity_noise_std", low=0.0)
-        self.hidden = tuple(int(h) for h in self.hidden)
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden: expected layer widths ≥ 1, got {self.hidden}")
+        try:
+            widths = tuple(self.hidden)
+        except TypeError:
+            widths = ()
+        if not widths or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1
+                                 for h in widths):
+            raise ValueError(f"hidden: expected a sequence of integer layer widths ≥ 1, got {self.hidden!r}")
+        self.hidden = tuple(int(h) for h in widths)
         if self.covariance not in ("expm", "cholesky"):
             raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {self.covariance!r}")
 
@@ -171,6 +181,7 @@ def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
         trainer.train(iterations=cfg.iterations, seconds=cfg.seconds, progress=cfg.progress)
         history = _history(trainer, setup)
         q_data = trainer.q_data
+        _check_trained(trainer, cfg)
     else:
         policy_net, imitation = _imitation(demos, cfg)
         trainer = ChunkedAdversarialTrainer(policy_net, dynamics, demos, discriminator_maps(demos),
@@ -181,6 +192,7 @@ def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
         history = _history(trainer, setup)
         history["imitation"] = imitation
         q_data = trainer.q_data
+        _check_trained(trainer, cfg)
     model = GampModel(trainer.policy, dynamics, initial_state, distribution, demos, q_data,
                       cfg.to_dict(), history)
     bounds = model.gain_bounds_report()
@@ -275,6 +287,11 @@ def _imitation(demos, cfg: FitConfig):
                     "final_nll": losses[-1] if losses else None}
 
 
+def _check_trained(trainer, cfg: FitConfig) -> None:
+    if trainer.iteration == 0:
+        raise ValueError(f"seconds: the budget ({cfg.seconds} s) ended before one training iteration; raise it")
+
+
 def _history(trainer, setup_seconds: float) -> dict:
     return {"loss": list(trainer.history["loss"]), "iterations": trainer.iteration,
             "train_seconds": float(sum(trainer.history["seconds"])),
@@ -288,6 +305,17 @@ def _check_number(value, name: str, low: float | None = None, open_low: bool = F
         raise ValueError(f"{name}: expected a finite number{bound}, got {value!r}")
 
 
-def _check_int(value, name: str, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
+def _check_int(value, name: str, low: int, high: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
+            or (high is not None and value > high):
+        bound = f"in [{low}, {high}]" if high is not None else f"≥ {low}"
+        raise ValueError(f"{name}: expected an integer {bound}, got {value!r}")
+
+
+#: Seeds are 32-bit: what every generator here (numpy, torch, Drake's RandomGenerator) takes.
+MAX_SEED = 2 ** 32 - 1
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    _check_int(seed, name, 0, MAX_SEED)
+    return int(seed)

@@ -19,6 +19,8 @@ from .serialization import (dynamics_from_spec, dynamics_spec, module_spec, poli
                             read_artifact, to_numpy, write_artifact)
 
 MODEL_KIND = "model"
+#: The most values one sample() call returns (n · T · (n_ξ + d_u)): 8 GB of float64.
+MAX_SAMPLE_VALUES = 1e9
 
 #: The paper's three test environments (letters' units: metres, newtons, unit mass): nominal
 #: dynamics, a force noise of std 10 N on every step, an initial-position noise of std 3.5 cm.
@@ -117,7 +119,16 @@ class GampModel:
         `refine`, samples go through the learned ensemble's members in turn, with their learned
         force noise (force_noise_std must then be 0).
         """
+        from .fit import _check_number, check_seed
         n = _positive_int(n, "n")
+        if n * self.n_steps * (self.state_dim + self.control_dim) > MAX_SAMPLE_VALUES:
+            raise ValueError(f"n: {n} samples of {self.n_steps} steps exceed {MAX_SAMPLE_VALUES:g} values; sample "
+                             "in batches")
+        seed = check_seed(seed)
+        for name, value in (("force_noise_std", force_noise_std), ("init_position_noise_std", init_position_noise_std)):
+            _check_number(value, name, low=0.0)
+        if not isinstance(deterministic, bool):
+            raise ValueError(f"deterministic: expected True or False, got {deterministic!r}")
         params = DynamicsParameters(float(force_noise_std), float(init_position_noise_std))
         x0 = None if initial_state is None else self._initial_states(initial_state, n)
         generator = torch.Generator().manual_seed(int(seed))
@@ -126,7 +137,10 @@ class GampModel:
         return self._sample_time_independent(n, params, generator, deterministic, x0, context)
 
     def _initial_states(self, initial_state, n: int) -> np.ndarray:
-        x0 = np.asarray(initial_state, float)
+        try:
+            x0 = np.asarray(initial_state, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"initial_state: expected numbers, got {initial_state!r}") from None
         if x0.shape == (self.state_dim,):
             x0 = np.broadcast_to(x0, (n, self.state_dim))
         if x0.shape != (n, self.state_dim) or not np.isfinite(x0).all():
@@ -194,7 +208,10 @@ class GampModel:
             if self.demos.context is None:
                 raise ValueError("context: give the object pose (the demos have no contexts)")
             return self.demos.context[np.arange(n) % self.demos.n_demos]
-        c = np.asarray(context, float)
+        try:
+            c = np.asarray(context, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"context: expected numbers, got {context!r}") from None
         if c.shape == (self.context_dim,):
             c = np.broadcast_to(c, (n, self.context_dim))
         if c.shape != (n, self.context_dim) or not np.isfinite(c).all():
@@ -211,6 +228,11 @@ class GampModel:
         Gaussians per step: it needs about ten samples or more to mean anything."""
         from ..metrics import evaluate_in_environments
         environments = environments or TEST_ENVIRONMENTS
+        if not isinstance(environments, dict) or not all(isinstance(p, DynamicsParameters)
+                                                         for p in environments.values()):
+            raise ValueError("environments: expected {name: DynamicsParameters}")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 2:
+            raise ValueError(f"n_samples: expected an integer ≥ 2 (the BD fits a Gaussian per step), got {n_samples!r}")
         skipped = {}
         if self.is_ensemble:  # its members carry their own learned force noise
             skipped = {k: {"skipped": "a refined model's members carry their own learned force noise"}
@@ -261,7 +283,7 @@ class GampModel:
                                             demos["context"], demos["name"], dict(demos.get("metadata", {}))),
                        q_data=_q_data_from_spec(data["q_data"]), config=data["config"],
                        history=to_numpy(data["history"]))
-        except (KeyError, TypeError, RuntimeError) as exc:
+        except (KeyError, TypeError, RuntimeError, ValueError, AttributeError) as exc:
             raise ValueError(f"{path}: incomplete or inconsistent model file ({type(exc).__name__}: {exc})") from None
 
     def copy(self) -> "GampModel":

@@ -51,16 +51,19 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
         raise ValueError(f"model.kind: refine trains eq.-15 policies (time_feedback), got {model.kind!r}")
     if not callable(execute):
         raise TypeError("execute: expected a function execute(model, n, seed) → Demonstrations")
-    for name, value, low in (("iterations", iterations, 1), ("executions", executions, 2), ("seed", seed, 0)):
+    for name, value, low in (("iterations", iterations, 1), ("executions", executions, 2)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
+    from .fit import check_seed
+    check_seed(seed)
     cfg = _config(model, executions, seed, config, options)
     ensemble = copy.deepcopy(model.dynamics) if model.is_ensemble else None
     keywords = set(inspect.signature(execute).parameters)
 
     def executor(policy, starts, seeds, discriminator):
         extra = {k: v for k, v in (("starts", starts), ("discriminator", discriminator)) if k in keywords}
-        return execute(model.with_policy(policy, dynamics=loop.ensemble), len(seeds), int(seeds[0]), **extra)
+        return checked_executions(execute(model.with_policy(policy, dynamics=loop.ensemble), len(seeds),
+                                          int(seeds[0]), **extra), model, len(seeds))
 
     loop = Algorithm2(model.demos, executor, cfg, policy=copy.deepcopy(model.policy), ensemble=ensemble)
     report = {"config": dataclasses.asdict(cfg), "iterations": []}
@@ -87,7 +90,7 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
         starts = model.demos.state[picks, 0, :model.control_dim]
         extra = {k: v for k, v in (("starts", starts), ("discriminator", loop.discriminator_models()))
                  if k in keywords}
-        records = as_execution_records(execute(refined, executions, final_seed, **extra))
+        records = checked_executions(execute(refined, executions, final_seed, **extra), model, executions)
         good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
         final.update({"n_executions": len(records), "n_used": len(good),
                       "stopped": [r.stopped for r in records if r.stopped is not None],
@@ -119,6 +122,31 @@ def _config(model: GampModel, executions: int, seed: int, config, options) -> Al
     if config is None:
         base.update(n_executions=int(executions), seed=int(seed))
     return Algorithm2Config(**base)
+
+
+def checked_executions(result, model: GampModel, n: int):
+    """What the user's execute returned, as ExecutionRecords of the model's shape; an error
+    that says what execute got wrong otherwise."""
+    if result is None:
+        raise TypeError("execute: returned None; expected Demonstrations or a list of ExecutionRecord")
+    try:
+        records = as_execution_records(result)
+    except TypeError as exc:
+        raise TypeError(f"execute: {exc}") from None
+    if len(records) != n:
+        raise ValueError(f"execute: asked for {n} executions, returned {len(records)}")
+    for i, r in enumerate(records):
+        state, control = np.asarray(r.state), np.asarray(r.control)
+        if state.ndim != 2 or (len(state) and state.shape[1] != model.state_dim):
+            raise ValueError(f"execute: run {i} has states of shape {state.shape}; the model's are (T, {model.state_dim})")
+        if control.ndim != 2 or (len(control) and control.shape[1] != model.control_dim):
+            raise ValueError(f"execute: run {i} has commands of shape {control.shape}; the model's are "
+                             f"(T, {model.control_dim})")
+        if len(state) != len(control):
+            raise ValueError(f"execute: run {i} has {len(state)} states and {len(control)} commands")
+        if r.stopped is None and not np.isclose(r.dt, model.dt, rtol=1e-6):
+            raise ValueError(f"execute: run {i} is logged every {r.dt} s; the model's step is {model.dt} s")
+    return records
 
 
 def _warn_if_identical(loop) -> None:

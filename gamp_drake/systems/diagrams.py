@@ -28,6 +28,11 @@ class NoiseReplay(LeafSystem):
         output.SetFromVector(self.samples[k])
 
 
+#: The shortest command and noise periods add_policy accepts, and the longest policy table.
+MIN_PERIOD = 1e-6
+MAX_TABLE_STEPS = 1e7
+
+
 def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, start_time: float = 0.0,
                period: float | None = None, noise_period: float | None = None, context=None,
                duration: float | None = None, noise=None, name: str = "policy") -> PolicySystem:
@@ -50,11 +55,28 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
     instead of the RandomSource (to replay a torch rollout's noise).
     Seed a run with `diagram.SetRandomContext(context, RandomGenerator(seed))`.
     """
+    if not isinstance(builder, DiagramBuilder):
+        raise TypeError(f"builder: expected a pydrake DiagramBuilder, got {type(builder).__name__}")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"name: expected a non-empty string, got {name!r}")
+    taken = {system.get_name() for system in builder.GetSystems()}
+    for system_name in (name, f"{name}_noise", f"{name}_context"):
+        if system_name in taken:
+            raise ValueError(f"name: the builder already has a system named {system_name!r}; give add_policy "
+                             "another name")
     policy, dt, model_duration = _policy_timing(model)
     duration = model_duration if duration is None else float(duration)
-    noise_period = dt if noise_period is None else float(noise_period)
-    if not (np.isfinite(noise_period) and noise_period > 0):
-        raise ValueError(f"noise_period: expected > 0 seconds, got {noise_period}")
+    noise_period = dt if noise_period is None else noise_period
+    for label, value in (("period", period), ("noise_period", noise_period), ("start_time", start_time)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
+                                  or not np.isfinite(value)):
+            raise ValueError(f"{label}: expected a finite number of seconds, got {value!r}")
+    for label, value in (("period", period), ("noise_period", noise_period)):
+        if value is not None and value < MIN_PERIOD:
+            raise ValueError(f"{label}: expected ≥ {MIN_PERIOD:g} s, got {value!r}")
+    if duration is not None and period is not None and duration / period > MAX_TABLE_STEPS:
+        raise ValueError(f"period: {period} s tabulates {duration / period:.3g} steps of the policy; expected "
+                         f"≤ {MAX_TABLE_STEPS:g} (a longer period)")
     hold = period is not None
     system = builder.AddNamedSystem(name, PolicySystem(policy, period=period if hold else dt, duration=duration,
                                                        hold=hold, start_time=start_time))

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..data import Demonstrations, as_execution_records
+from ..data.demonstrations import MAX_MAGNITUDE
 from ..discriminators import TimeGaussian
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
@@ -71,9 +72,18 @@ class Algorithm2Config:
             raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
         if self.n_members < 1 or self.n_executions < 2:
             raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
-        for name in ("policy_seconds", "dynamics_seconds"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("policy_seconds", "dynamics_seconds", "mass"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+        for name in ("policy_iterations", "dynamics_iterations"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+                raise ValueError(f"{name}: expected an integer ≥ 1 or None, got {value!r}")
+        for name in ("perturbation_std", "force_noise_std", "mass_spread"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a finite number ≥ 0, got {value!r}")
 
 
 class Algorithm2:
@@ -160,6 +170,10 @@ class Algorithm2:
         seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)
         records = as_execution_records(self.executor(
             self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds, self.discriminator_models()))
+        for r in records:  # a run that blew up is a stopped run, not data
+            if r.stopped is None and len(r.state) and not (np.all(np.isfinite(r.state))
+                                                           and np.abs(r.state).max() <= MAX_MAGNITUDE):
+                r.stopped = "diverged: non-finite or huge states"
         good = [r for r in records if r.stopped is None and len(r.state) >= self.demos.n_steps]
         figures = {"iteration": self.iteration, "gains": gains,
                    "stopped": [r.stopped for r in records if r.stopped is not None],

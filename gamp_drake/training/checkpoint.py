@@ -36,6 +36,6 @@ def load_checkpoint(path):
     data = read_artifact(path, CHECKPOINT_KIND)
     try:
         policy = policy_from_spec(data["policy"])
-    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+    except (KeyError, TypeError, RuntimeError, ValueError, AttributeError) as exc:
         raise ValueError(f"{path}: the checkpoint's policy does not load ({exc})") from None
     return policy, data["config"], data["extra"]
