@@ -3,7 +3,6 @@ given tip position (the hidden variable), external pushes, and a process pool.""
 
 from __future__ import annotations
 
-import multiprocessing
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -16,6 +15,7 @@ from pydrake.solvers import Solve
 from pydrake.systems.framework import LeafSystem
 
 from ..data import ExecutionRecord
+from ..parallel import LocalExecutor, TaskFailure
 from .hardware import build_hardware_diagram, run_hardware
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
@@ -121,25 +121,20 @@ def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=
     return record, q0
 
 
-def _execute_star(args):
-    import torch
-    torch.set_num_threads(1)
-    try:
-        record, _ = execute(*args)
-    except BaseException as exc:  # Drake assertions raise SystemExit: report, never lose the task
-        return ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0,
-                               stopped=f"execution failed: {type(exc).__name__}: {exc}")
+def _execute_job(job):
+    record, _ = execute(*job)
     return record
 
 
 def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2,
-                 discriminator=None):
-    """Executions from each initial tip position, in a fork process pool (one per core)."""
+                 discriminator=None, time_limit: float | None = None):
+    """Executions from each initial tip position, in a local process pool (one per core); an
+    execution that fails or exceeds `time_limit` seconds comes back stopped, with the reason."""
     jobs = [(policy, p, int(s), setup, None, discriminator) for p, s in zip(initial_positions, seeds)]
-    if processes <= 1:
-        return [_execute_star(j) for j in jobs]
-    with multiprocessing.get_context("fork").Pool(processes) as pool:
-        return pool.map(_execute_star, jobs, chunksize=max(1, len(jobs) // processes))
+    results = LocalExecutor(processes, time_limit=time_limit, desc="executions").map(_execute_job, jobs)
+    return [r if not isinstance(r, TaskFailure) else
+            ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {r.message}")
+            for r in results]
 
 
 def panda_executor(setup: ExecutionSetup | None = None, processes: int = 2):

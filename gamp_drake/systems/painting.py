@@ -5,7 +5,6 @@ joint accelerations (ZOH at its period) through the inverse-dynamics controller.
 from __future__ import annotations
 
 import functools
-import multiprocessing
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +17,7 @@ from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from ..data.painting import CONTAINER_XY, DT, TABLE_HEIGHT
 from ..gaussian import bhattacharyya
+from ..parallel import LocalExecutor, TaskFailure
 from ..taskspaces import IdentityMap, KinematicChain, PoseMap
 from .controllers import JointAccelerationController
 from .diagrams import add_policy
@@ -173,26 +173,18 @@ def execute_painting(policy, context, seeds, duration: float, initial_positions=
     return out
 
 
-_JOBS: list = []  # the pool's jobs, inherited by the forked workers (policies are not pickled)
-
-
-def _execute_job(index: int):
-    import torch
-    torch.set_num_threads(1)
-    return execute_painting(*_JOBS[index])
+def _execute_job(job):
+    return execute_painting(*job)
 
 
 def execute_painting_many(policies, contexts, seeds, duration: float, initial_positions=None,
-                          processes: int = 2) -> list[list[PaintingExecution]]:
+                          processes: int = 2, time_limit: float | None = None) -> list[list[PaintingExecution]]:
     """execute_painting at each context, with its policy (or list of policies) and its seeds,
-    the contexts spread over a fork process pool (one per core)."""
-    global _JOBS
-    _JOBS = [(p, np.asarray(c, float), list(s), duration, initial_positions)
-             for p, c, s in zip(policies, contexts, seeds)]
-    try:
-        if processes <= 1 or len(_JOBS) == 1:
-            return [_execute_job(i) for i in range(len(_JOBS))]
-        with multiprocessing.get_context("fork").Pool(processes) as pool:
-            return pool.map(_execute_job, range(len(_JOBS)), chunksize=1)
-    finally:
-        _JOBS = []
+    the contexts spread over a local process pool (one per core); a context whose executions
+    fail or exceed `time_limit` seconds comes back as failed executions, with the reason."""
+    jobs = [(p, np.asarray(c, float), list(s), duration, initial_positions)
+            for p, c, s in zip(policies, contexts, seeds)]
+    results = LocalExecutor(processes, time_limit=time_limit, desc="painting").map(_execute_job, jobs)
+    return [r if not isinstance(r, TaskFailure) else
+            [PaintingExecution(np.zeros((0, 14)), np.zeros((0, 7)), f"execution failed: {r.message}") for _ in job[2]]
+            for r, job in zip(results, jobs)]
