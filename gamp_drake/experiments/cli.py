@@ -35,8 +35,9 @@ def _moving_object(args) -> int:
                                 adversarial_seconds=args.adversarial_seconds,
                                 imitation_iterations=args.imitation_iterations,
                                 adversarial_iterations=args.adversarial_iterations)
-    run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress)
-    return 0
+    results = run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress,
+                                resume=args.resume)
+    return 1 if results["failed"] else 0
 
 
 def _high_dim(args) -> int:
@@ -237,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adversarial-seconds", type=float, default=15.0)
     p.add_argument("--imitation-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--adversarial-iterations", type=int, default=None, help="optional cap (with the seconds)")
+    p.add_argument("--resume", action="store_true", help="keep the rows an earlier run of the same settings "
+                   "finished in --out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_moving_object)

@@ -26,7 +26,7 @@ from ..metrics import diverged
 from ..policies import MLPGaussianPolicy
 from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_cloning,
                         rollout_time_independent)
-from .common import write_json
+from .common import config_hash, write_json
 
 
 @dataclass
@@ -115,6 +115,12 @@ def final_state_figures(policy, dynamics, demos, config: HighDimConfig, generato
 
 
 def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = True, log=print) -> dict:
+    """Output paths are checked first; with `out`, the results are rewritten atomically after
+    every dimension (`complete` false until the last), with the config's hash."""
+    from ..primitives.serialization import check_output_file
+    for path in [out] + ([Path(plots) / "x"] if plots is not None else []):
+        if path is not None:
+            check_output_file(path)
     torch.set_num_threads(1)
     data_dir = config.data_dir or default_data_dir()
     if data_dir is None:
@@ -123,7 +129,7 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
     letters = load_letters(data_dir)
     rng = np.random.default_rng(config.seed)
     times = [0.0] + list(config.eval_times_s)
-    results = {"config": asdict(config), "dims": {}}
+    results = {"config": asdict(config), "config_hash": config_hash(config), "dims": {}, "complete": False}
     for dim in config.dims:
         per_run = []
         for c in range(config.n_concatenations):
@@ -160,6 +166,9 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
             "diverged": int(sum(r["figures"][-1]["diverged"] for r in per_run)),
             "diverged_per_time": [int(sum(r["figures"][i]["diverged"] for r in per_run)) for i in range(len(times))],
             "runs": per_run}
+        if out is not None:
+            write_json(out, results)
+    results["complete"] = True
     if plots is not None:
         plot_high_dim(Path(plots) / "high_dim.png", results)
     if out is not None:

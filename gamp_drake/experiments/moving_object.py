@@ -34,7 +34,7 @@ from ..policies import MLPGaussianPolicy, ProductOfPolicies
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_cloning,
                         rollout_time_independent)
-from .common import write_json
+from .common import config_hash, resume_results, write_json
 
 ROWS = ("task_space", "mlp")
 VARIANTS = ("gamp_noise", "gamp", "imitation")
@@ -120,53 +120,80 @@ def evaluate(policy, dynamics, demos) -> dict:
 
 
 def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress: bool = True,
-                      log=print) -> dict:
+                      log=print, resume: bool = False) -> dict:
+    """Each row (policy class) is trained and evaluated in turn; with `out`, the results are
+    rewritten atomically after every row (failures recorded per row, `config_hash`, `complete`),
+    and resume=True keeps the rows an earlier run of the same config finished."""
+    from ..primitives.serialization import check_output_file
     torch.set_num_threads(1)
+    for path in [out] + ([Path(plots) / "x"] if plots is not None else []):
+        if path is not None:
+            check_output_file(path)
     train, test = load_dataset(config)
     dynamics = DoubleIntegrator(2, train.dt)
-    results = {"config": asdict(config), "rows": {}, "train_seconds": {}, "iterations": {}}
-    rollouts = {}
+    results = resume_results(out, config, resume) if out is not None else None
+    if results is None:
+        results = {"config": asdict(config), "config_hash": config_hash(config), "rows": {}, "train_seconds": {},
+                   "iterations": {}}
+    results["failed"] = {}
     for row in config.rows:
-        policy = build_policy(row, config, train)
-        start = time.perf_counter()
-        fit_behaviour_cloning(policy, train, iterations=config.imitation_iterations or 10 ** 9,
-                              learning_rate=config.imitation_learning_rate,
-                              seconds=config.imitation_seconds, batch_size=config.imitation_batch,
-                              seed=config.seed)
-        imitation_seconds = time.perf_counter() - start
-        policies = {"imitation": policy}
-        results["train_seconds"][row] = {"imitation": imitation_seconds}
-        results["iterations"][row] = {}
-        for variant, noisy in (("gamp", False), ("gamp_noise", True)):
-            chunks = replace(config.chunks, seed=config.seed,
-                                  position_noise_std=config.position_noise_std if noisy else 0.0,
-                                  velocity_noise_std=config.velocity_noise_std if noisy else 0.0)
-            trainer = ChunkedAdversarialTrainer(copy.deepcopy(policy), dynamics, train,
-                                                discriminator_maps(), chunks)
-            start = time.perf_counter()
-            trainer.train(iterations=config.adversarial_iterations, seconds=config.adversarial_seconds,
-                          progress=progress)
-            results["train_seconds"][row][variant] = imitation_seconds + time.perf_counter() - start
-            results["iterations"][row][variant] = trainer.iteration
-            policies[variant] = trainer.policy
-        results["rows"][row] = {}
-        for variant in VARIANTS:
-            tr, te = evaluate(policies[variant], dynamics, train), evaluate(policies[variant], dynamics, test)
-            rollouts[row, variant] = (tr.pop("positions"), te.pop("positions"))
-            results["rows"][row][variant] = {"train_mae": tr["mae"], "test_mae": te["mae"],
-                                             "diverged": tr["diverged"] + te["diverged"],
-                                             "diverged_train": tr["diverged"], "diverged_test": te["diverged"]}
-            log(f"{row:10s} {variant:10s} train MAE {tr['mae']['mean']:.4g} ± {tr['mae']['std']:.3g} | "
-                f"test MAE {te['mae']['mean']:.4g} ± {te['mae']['std']:.3g} | diverged "
-                f"{tr['diverged']} + {te['diverged']} of {train.n_demos} + {test.n_demos}")
-        if plots is not None:
-            from .moving_object_plots import plot_flow_fields
-            plot_flow_fields(Path(plots) / f"flow_{row}.png", policies, dynamics, train, test,
-                             {v: rollouts[row, v] for v in VARIANTS}, title=row)
-    log(format_table(results["rows"]))
+        if row in results["rows"]:
+            log(f"{row}: kept from the earlier run (--resume)")
+            continue
+        try:
+            _run_row(row, config, train, test, dynamics, results, plots, progress, log)
+        except Exception as exc:  # one row's failure does not lose the other's
+            results["failed"][row] = f"{type(exc).__name__}: {exc}"
+            log(f"{row}: failed: {results['failed'][row]}")
+        results["complete"] = False
+        if out is not None:
+            write_json(out, results)
+    results["complete"] = True
+    if results["rows"]:
+        log(format_table(results["rows"]))
     if out is not None:
         write_json(out, results)
     return results
+
+
+def _run_row(row, config, train, test, dynamics, results, plots, progress, log) -> None:
+    rollouts = {}
+    policy = build_policy(row, config, train)
+    start = time.perf_counter()
+    fit_behaviour_cloning(policy, train, iterations=config.imitation_iterations or 10 ** 9,
+                          learning_rate=config.imitation_learning_rate,
+                          seconds=config.imitation_seconds, batch_size=config.imitation_batch,
+                          seed=config.seed)
+    imitation_seconds = time.perf_counter() - start
+    policies = {"imitation": policy}
+    results["train_seconds"][row] = {"imitation": imitation_seconds}
+    results["iterations"][row] = {}
+    for variant, noisy in (("gamp", False), ("gamp_noise", True)):
+        chunks = replace(config.chunks, seed=config.seed,
+                              position_noise_std=config.position_noise_std if noisy else 0.0,
+                              velocity_noise_std=config.velocity_noise_std if noisy else 0.0)
+        trainer = ChunkedAdversarialTrainer(copy.deepcopy(policy), dynamics, train,
+                                            discriminator_maps(), chunks)
+        start = time.perf_counter()
+        trainer.train(iterations=config.adversarial_iterations, seconds=config.adversarial_seconds,
+                      progress=progress)
+        results["train_seconds"][row][variant] = imitation_seconds + time.perf_counter() - start
+        results["iterations"][row][variant] = trainer.iteration
+        policies[variant] = trainer.policy
+    results["rows"][row] = {}
+    for variant in VARIANTS:
+        tr, te = evaluate(policies[variant], dynamics, train), evaluate(policies[variant], dynamics, test)
+        rollouts[row, variant] = (tr.pop("positions"), te.pop("positions"))
+        results["rows"][row][variant] = {"train_mae": tr["mae"], "test_mae": te["mae"],
+                                         "diverged": tr["diverged"] + te["diverged"],
+                                         "diverged_train": tr["diverged"], "diverged_test": te["diverged"]}
+        log(f"{row:10s} {variant:10s} train MAE {tr['mae']['mean']:.4g} ± {tr['mae']['std']:.3g} | "
+            f"test MAE {te['mae']['mean']:.4g} ± {te['mae']['std']:.3g} | diverged "
+            f"{tr['diverged']} + {te['diverged']} of {train.n_demos} + {test.n_demos}")
+    if plots is not None:
+        from .moving_object_plots import plot_flow_fields
+        plot_flow_fields(Path(plots) / f"flow_{row}.png", policies, dynamics, train, test,
+                         {v: rollouts[row, v] for v in VARIANTS}, title=row)
 
 
 def format_table(rows: dict) -> str:

@@ -156,9 +156,10 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
 
 def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) -> dict:
     from ..baselines.promp import ContextualProMP
+    from ..primitives.serialization import check_output_file
     from ..training import save_checkpoint
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_file(out / "painting.json")  # before any work
     demos = build_painting_dataset(config.n_demos, seed=config.seed)
     duration = demos.n_steps * demos.dt
     demo_final = {"poses": final_box_poses(demos.state, demos.context), "n_steps": demos.n_steps}

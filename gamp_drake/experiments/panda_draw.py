@@ -167,9 +167,10 @@ def _gain_profiles(policy, n_steps: int) -> dict:
 
 
 def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print) -> dict:
+    from ..primitives.serialization import check_output_file
     torch.set_num_threads(1)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_file(out / "results.json")  # before any work
     demos, setup, surface = load_task(config)
     meshcat = None
     if config.record_html:

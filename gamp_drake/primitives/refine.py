@@ -51,6 +51,13 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
         raise ValueError(f"model.kind: refine trains eq.-15 policies (time_feedback), got {model.kind!r}")
     if not callable(execute):
         raise TypeError("execute: expected a function execute(model, n, seed) → Demonstrations")
+    try:
+        inspect.signature(execute).bind(model, 2, 0)
+    except TypeError:
+        raise TypeError(f"execute: expected a function execute(model, n, seed) → Demonstrations; "
+                        f"{getattr(execute, '__name__', execute)!r} has the signature {inspect.signature(execute)}") from None
+    except ValueError:  # builtins without a signature: called as they are
+        pass
     for name, value, low in (("iterations", iterations, 1), ("executions", executions, 2)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
