@@ -346,3 +346,16 @@ def test_letters_keep_finished_units_and_resume(tmp_path, data_dir, capsys):
     changed = [a if a != "20" else "21" for a in argv]
     assert main(changed + ["--resume"]) == 2  # another config: refused, the file untouched
     assert json.loads(out.read_text())["letters"]["G"] == g
+
+
+def test_a_step_that_makes_a_parameter_non_finite_is_undone():
+    from gamp_drake.primitives.fit import build_time_feedback_trainer
+    trainer = build_time_feedback_trainer(gd.load_lasa(["GShape"])["GShape"], gd.FitConfig(iterations=3))
+    trainer.train(iterations=2, progress=False)
+    good = [p.detach().clone() for p in trainer.parameters]
+    for group in trainer.optimizer.param_groups:
+        group["lr"] = float("inf")  # the next step sends every parameter to ±inf
+    loss = sum((p ** 2).sum() for p in trainer.parameters)
+    assert math.isnan(trainer.descend(loss, trainer.parameters, 10.0))
+    assert all(torch.equal(p, g) for p, g in zip(trainer.parameters, good))
+    assert trainer.history["rejected_steps"][-1][1] == "the step made a parameter non-finite"
