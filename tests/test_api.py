@@ -285,11 +285,14 @@ def _double_integrator(builder, dim, dt, mass=1.0):
     return builder.AddSystem(LinearSystem(A, B, np.eye(2 * dim), np.zeros((2 * dim, dim)), time_period=dt))
 
 
-def _run_user_diagram(model, x0, start_time=0.0, deterministic=True, seed=0, mass=1.0):
+def _run_user_diagram(model, x0, start_time=0.0, deterministic=True, seed=0, mass=1.0, policy_start=None):
+    """The user's diagram run from context time start_time; the policy's phase counted from
+    policy_start (default: start_time)."""
     from pydrake.common import RandomGenerator
     builder = DiagramBuilder()
     plant = _double_integrator(builder, model.control_dim, model.dt, mass)
-    policy = add_policy(builder, model, deterministic=deterministic, start_time=start_time)
+    policy = add_policy(builder, model, deterministic=deterministic,
+                        start_time=start_time if policy_start is None else policy_start)
     builder.Connect(plant.get_output_port(), policy.GetInputPort("state"))
     builder.Connect(policy.GetOutputPort("command"), plant.get_input_port())
     log = builder.AddSystem(VectorLogSink(model.state_dim, model.dt))
@@ -317,26 +320,8 @@ def test_add_policy_on_a_user_linear_system_equals_the_model(model):
         np.testing.assert_allclose(drake, reference[0], atol=1e-9)
     # Without start_time the policy started at t = 1 s plays the end of its phase: far off.
     late = _run_user_diagram(model, x0, start_time=1.0)
-    from gamp_drake.systems import add_policy as _  # noqa: F401 (same helper, shifted phase below)
-    shifted = _run_shifted_phase(model, x0)
+    shifted = _run_user_diagram(model, x0, start_time=1.0, policy_start=0.0)
     assert np.sqrt(((shifted[:, :2] - late[:, :2]) ** 2).sum(-1).mean()) > 1e-2
-
-
-def _run_shifted_phase(model, x0):
-    """A diagram starting at t = 1 s with the policy's phase counted from 0."""
-    builder = DiagramBuilder()
-    plant = _double_integrator(builder, model.control_dim, model.dt)
-    policy = add_policy(builder, model, deterministic=True, start_time=0.0)
-    builder.Connect(plant.get_output_port(), policy.GetInputPort("state"))
-    builder.Connect(policy.GetOutputPort("command"), plant.get_input_port())
-    log = builder.AddSystem(VectorLogSink(model.state_dim, model.dt))
-    builder.Connect(plant.get_output_port(), log.get_input_port())
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    simulator.get_mutable_context().SetTime(1.0)
-    plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()).SetDiscreteState(x0)
-    simulator.AdvanceTo(1.0 + (model.n_steps - 1) * model.dt + 0.5 * model.dt)
-    return log.FindLog(simulator.get_context()).data().T[:model.n_steps]
 
 
 def test_add_policy_noise_is_the_models_noise(model):

@@ -64,3 +64,29 @@ def resume_results(out, config, resume: bool) -> dict | None:
         raise ValueError(f"--resume: {out} was written by another config (hash {previous.get('config_hash')}, "
                          f"this run's {config_hash(config)}); give another --out or the same settings")
     return previous
+
+
+def run_units(units: dict, results: dict, done_key: str, out=None, log=print, after_each=None) -> dict:
+    """Run each unit {name: function()} of an experiment that results[done_key] does not hold yet
+    (from an earlier run, --resume): a failure is recorded in results["failed"] with its message
+    and the run goes on; after each unit, after_each(results) and, with `out`, the results are
+    rewritten atomically with `complete` false until the last."""
+    results["failed"] = {}
+    for name, run in units.items():
+        if name in results[done_key]:
+            log(f"{name}: kept from the earlier run (--resume)")
+            continue
+        try:
+            run()
+        except Exception as exc:  # one unit's failure does not lose the others'
+            results["failed"][name] = f"{type(exc).__name__}: {exc}"
+            log(f"{name}: failed: {results['failed'][name]}")
+        if after_each is not None:
+            after_each(results)
+        results["complete"] = False
+        if out is not None:
+            write_json(out, results)
+    results["complete"] = True
+    if out is not None:
+        write_json(out, results)
+    return results

@@ -20,7 +20,7 @@ from ..primitives.plots import draw_demos_and_samples, frame_on_demos
 from ..primitives.fit import build_time_feedback_trainer
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
 from ..policies import TimeFeedbackPolicy
-from .common import config_hash, resume_results, write_json
+from .common import config_hash, resume_results, run_units
 from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
                         fit_behaviour_cloning, save_checkpoint)
 
@@ -237,26 +237,16 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     if results is None:
         results = {"config": asdict(config), "config_hash": config_hash(config), "letters": {},
                    "train_seconds": {}, "setup_seconds": {}, "iterations": {}, "fit_seconds": {}}
-    results["failed"] = {}
-    for name, load in sources.items():
-        if name in results["letters"]:
-            log(f"{name}: kept from the earlier run (--resume)")
-            continue
-        try:
-            _run_letter(name, load(), config, results, plots, checkpoints, progress, log)
-        except Exception as exc:  # one letter's failure does not lose the others'
-            results["failed"][name] = f"{type(exc).__name__}: {exc}"
-            log(f"{name}: failed: {results['failed'][name]}")
+    units = {name: (lambda name=name, load=load: _run_letter(name, load(), config, results, plots, checkpoints,
+                                                              progress, log))
+             for name, load in sources.items()}
+
+    def summary(results):
         if results["letters"]:
             results["summary"] = summarize(results["letters"])
-        results["complete"] = False
-        if out is not None:
-            write_json(out, results)
-    results["complete"] = True
+    run_units(units, results, "letters", out, log, after_each=summary)
     if results["letters"]:
         log(format_table(results["summary"]))
-    if out is not None:
-        write_json(out, results)
     return results
 
 

@@ -34,7 +34,7 @@ from ..policies import MLPGaussianPolicy, ProductOfPolicies
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_cloning,
                         rollout_time_independent)
-from .common import config_hash, resume_results, write_json
+from .common import config_hash, resume_results, run_units
 
 ROWS = ("task_space", "mlp")
 VARIANTS = ("gamp_noise", "gamp", "imitation")
@@ -135,24 +135,11 @@ def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress
     if results is None:
         results = {"config": asdict(config), "config_hash": config_hash(config), "rows": {}, "train_seconds": {},
                    "iterations": {}}
-    results["failed"] = {}
-    for row in config.rows:
-        if row in results["rows"]:
-            log(f"{row}: kept from the earlier run (--resume)")
-            continue
-        try:
-            _run_row(row, config, train, test, dynamics, results, plots, progress, log)
-        except Exception as exc:  # one row's failure does not lose the other's
-            results["failed"][row] = f"{type(exc).__name__}: {exc}"
-            log(f"{row}: failed: {results['failed'][row]}")
-        results["complete"] = False
-        if out is not None:
-            write_json(out, results)
-    results["complete"] = True
+    units = {row: (lambda row=row: _run_row(row, config, train, test, dynamics, results, plots, progress, log))
+             for row in config.rows}
+    run_units(units, results, "rows", out, log)
     if results["rows"]:
         log(format_table(results["rows"]))
-    if out is not None:
-        write_json(out, results)
     return results
 
 
