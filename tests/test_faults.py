@@ -359,3 +359,19 @@ def test_a_step_that_makes_a_parameter_non_finite_is_undone():
     assert math.isnan(trainer.descend(loss, trainer.parameters, 10.0))
     assert all(torch.equal(p, g) for p, g in zip(trainer.parameters, good))
     assert trainer.history["rejected_steps"][-1][1] == "the step made a parameter non-finite"
+
+
+def test_high_dim_resume_keeps_units_and_replays_their_draws(tmp_path, data_dir):
+    out = tmp_path / "hd.json"
+    base = ["high-dim", "--data-dir", str(data_dir), "--out", str(out), "--concatenations", "1",
+            "--imitation-seconds", "5", "--imitation-iterations", "3", "--eval-times", "5",
+            "--iterations-per-eval", "3", "--no-progress"]
+    assert main(base + ["--dims", "2,4"]) == 0
+    full = json.loads(out.read_text())
+    # A run of the same settings that stops after d = 2 (its file kept), then resumed.
+    partial = dict(full, dims={"2": full["dims"]["2"]}, complete=False)
+    out.write_text(json.dumps(partial))
+    assert main(base + ["--dims", "2,4", "--resume"]) == 0
+    resumed = json.loads(out.read_text())
+    assert resumed["complete"] and resumed["dims"]["2"] == full["dims"]["2"]
+    assert resumed["dims"]["4"]["runs"][0]["letters"] == full["dims"]["4"]["runs"][0]["letters"]

@@ -177,9 +177,11 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     import gamp_drake.experiments.painting as painting
     from gamp_drake.experiments.cli import main
     seen = {}
-    monkeypatch.setattr(painting, "run_painting", lambda config, out, progress: seen.update(config=config, out=out))
+    monkeypatch.setattr(painting, "run_painting", lambda config, out, progress, resume: seen.update(
+        config=config, out=out, resume=resume) or {"failed": {}})
     assert main(["painting", "--out", str(tmp_path), "--seed", "3", "--test-contexts", "5", "--executions", "4",
-                 "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress"]) == 0
+                 "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress", "--resume"]) == 0
+    assert seen["resume"] is True
     cfg = seen["config"]
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
             cfg.evaluate_imitation) == (3, 5, 4, 12.0, False, False)

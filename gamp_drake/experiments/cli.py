@@ -48,8 +48,9 @@ def _high_dim(args) -> int:
                            imitation_iterations=args.imitation_iterations,
                            iterations_per_eval=args.iterations_per_eval,
                            eval_times_s=tuple(float(t) for t in args.eval_times.split(",")))
-    run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress)
-    return 0
+    results = run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress,
+                           resume=args.resume)
+    return 1 if results["failed"] else 0
 
 
 def _panda_draw(args) -> int:
@@ -63,8 +64,8 @@ def _panda_draw(args) -> int:
                              record_html=not args.no_html, model_inputs=args.model_inputs,
                              learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
-    run_panda_draw(config, args.out, progress=not args.no_progress)
-    return 0
+    results = run_panda_draw(config, args.out, progress=not args.no_progress, resume=args.resume)
+    return 1 if results["failed"] else 0
 
 
 def _range(text: str) -> tuple[float, float]:
@@ -128,8 +129,8 @@ def _painting(args) -> int:
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
                             bc_iterations=args.bc_iterations, processes=args.processes,
                             record_html=not args.no_html, evaluate_imitation=not args.no_imitation)
-    run_painting(config, args.out, progress=not args.no_progress)
-    return 0
+    results = run_painting(config, args.out, progress=not args.no_progress, resume=args.resume)
+    return 1 if results["failed"] else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -256,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imitation-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--iterations-per-eval", type=int, default=None,
                    help="optional cap on the adversarial iterations between evaluations")
+    p.add_argument("--resume", action="store_true", help="keep the dimensions an earlier run of the same "
+                   "settings finished in --out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_high_dim)
@@ -284,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--push-control", action="store_true",
                    help="push: also compare the first update with and without the pushes (same first policy "
                    "and seeds, step caps); results.json 'push_control', push_control_gains.png")
+    p.add_argument("--resume", action="store_true", help="keep the units (ensemble loop, single models, push "
+                   "control) an earlier run of the same settings finished in --out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_panda_draw)
@@ -300,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-imitation", action="store_true", help="skip executing the BC initialization")
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
+    p.add_argument("--resume", action="store_true", help="keep the units (training, each method's evaluation) "
+                   "an earlier run of the same settings finished in --out")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_painting)
     for command in sub.choices.values():  # every option's default in --help

@@ -26,7 +26,7 @@ from ..metrics import diverged
 from ..policies import MLPGaussianPolicy
 from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_cloning,
                         rollout_time_independent)
-from .common import config_hash, write_json
+from .common import config_hash, resume_results, run_units
 
 
 @dataclass
@@ -114,9 +114,12 @@ def final_state_figures(policy, dynamics, demos, config: HighDimConfig, generato
             "diverged": int(diverged(x, demos.positions).sum())}
 
 
-def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = True, log=print) -> dict:
-    """Output paths are checked first; with `out`, the results are rewritten atomically after
-    every dimension (`complete` false until the last), with the config's hash."""
+def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = True, log=print,
+                 resume: bool = False) -> dict:
+    """Output paths are checked first; each dimension is a unit: with `out`, the results are
+    rewritten atomically after every one (failures recorded, `config_hash`, `complete`), and
+    resume=True keeps the dimensions an earlier run of the same config finished (their letter
+    draws are replayed, so the later dimensions get the same demonstrations)."""
     from ..primitives.serialization import check_output_file
     for path in [out] + ([Path(plots) / "x"] if plots is not None else []):
         if path is not None:
@@ -128,52 +131,56 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
                                 "(pass --data-dir or set GAMP_DATA_DIR)")
     letters = load_letters(data_dir)
     rng = np.random.default_rng(config.seed)
-    times = [0.0] + list(config.eval_times_s)
-    results = {"config": asdict(config), "config_hash": config_hash(config), "dims": {}, "complete": False}
-    for dim in config.dims:
-        per_run = []
-        for c in range(config.n_concatenations):
-            demos = concatenate_letters(letters, dim, rng)
-            dynamics = DoubleIntegrator(dim, demos.dt)
-            seed = config.seed + 1000 * dim + c
-            torch.manual_seed(seed)
-            covariance = config.covariance if config.covariance != "auto" else ("expm" if dim <= 16 else "cholesky")
-            policy = MLPGaussianPolicy(2 * dim, dim, hidden=config.hidden, covariance=covariance,
-                                       init_log_std=config.init_log_std).normalize_to_demonstrations(demos)
-            fit_behaviour_cloning(policy, demos, iterations=config.imitation_iterations or 10 ** 9,
-                                  learning_rate=config.imitation_learning_rate,
-                                  seconds=config.imitation_seconds, batch_size=config.imitation_batch, seed=seed)
-            trainer = ChunkedAdversarialTrainer(policy, dynamics, demos, config=ChunkedConfig(
-                **{**asdict(config.chunks), "seed": seed}))
-            generator = torch.Generator().manual_seed(seed + 1)
-            figures = [final_state_figures(policy, dynamics, demos, config, generator)]
-            trained, train_start = 0.0, time.perf_counter()
-            for t in config.eval_times_s:
-                trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
-                trained += trainer.history["seconds"][-1]  # training time, the warm-up excluded
-                figures.append(final_state_figures(policy, dynamics, demos, config, generator))
-            per_run.append({"letters": demos.metadata["letters"], "figures": figures,
-                            "iterations": trainer.iteration,
-                            "wall_seconds": time.perf_counter() - train_start})
-            last = figures[-1]
-            log(f"d={dim:2d} run {c}: {'+'.join(demos.metadata['letters'])} | after imitation: log dist "
-                f"{figures[0]['log_final_dist']:.2f} log std {figures[0]['log_final_std']:.2f} | after "
-                f"{trained:.0f} s ({trainer.iteration} it): log dist {last['log_final_dist']:.2f} "
-                f"log std {last['log_final_std']:.2f} diverged {last['diverged']}")
-        mean = lambda key: [float(np.mean([r["figures"][i][key] for r in per_run])) for i in range(len(times))]
-        results["dims"][str(dim)] = {
-            "times_s": times, "log_final_dist": mean("log_final_dist"), "log_final_std": mean("log_final_std"),
-            "diverged": int(sum(r["figures"][-1]["diverged"] for r in per_run)),
-            "diverged_per_time": [int(sum(r["figures"][i]["diverged"] for r in per_run)) for i in range(len(times))],
-            "runs": per_run}
-        if out is not None:
-            write_json(out, results)
-    results["complete"] = True
-    if plots is not None:
+    results = resume_results(out, config, resume) if out is not None else None
+    if results is None:
+        results = {"config": asdict(config), "config_hash": config_hash(config), "dims": {}}
+    # The letter draws of every dimension, in order (cheap): a resumed run skips the training.
+    draws = {str(dim): [concatenate_letters(letters, dim, rng) for _ in range(config.n_concatenations)]
+             for dim in config.dims}
+    units = {str(dim): (lambda dim=dim: _run_dim(dim, draws[str(dim)], config, results, progress, log))
+             for dim in config.dims}
+    run_units(units, results, "dims", out, log)
+    if plots is not None and results["dims"]:
         plot_high_dim(Path(plots) / "high_dim.png", results)
-    if out is not None:
-        write_json(out, results)
     return results
+
+
+def _run_dim(dim: int, draws, config: HighDimConfig, results: dict, progress, log) -> None:
+    times = [0.0] + list(config.eval_times_s)
+    per_run = []
+    for c, demos in enumerate(draws):
+        dynamics = DoubleIntegrator(dim, demos.dt)
+        seed = config.seed + 1000 * dim + c
+        torch.manual_seed(seed)
+        covariance = config.covariance if config.covariance != "auto" else ("expm" if dim <= 16 else "cholesky")
+        policy = MLPGaussianPolicy(2 * dim, dim, hidden=config.hidden, covariance=covariance,
+                                   init_log_std=config.init_log_std).normalize_to_demonstrations(demos)
+        fit_behaviour_cloning(policy, demos, iterations=config.imitation_iterations or 10 ** 9,
+                              learning_rate=config.imitation_learning_rate,
+                              seconds=config.imitation_seconds, batch_size=config.imitation_batch, seed=seed)
+        trainer = ChunkedAdversarialTrainer(policy, dynamics, demos, config=ChunkedConfig(
+            **{**asdict(config.chunks), "seed": seed}))
+        generator = torch.Generator().manual_seed(seed + 1)
+        figures = [final_state_figures(policy, dynamics, demos, config, generator)]
+        trained, train_start = 0.0, time.perf_counter()
+        for t in config.eval_times_s:
+            trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
+            trained += trainer.history["seconds"][-1]  # training time, the warm-up excluded
+            figures.append(final_state_figures(policy, dynamics, demos, config, generator))
+        per_run.append({"letters": demos.metadata["letters"], "figures": figures,
+                        "iterations": trainer.iteration,
+                        "wall_seconds": time.perf_counter() - train_start})
+        last = figures[-1]
+        log(f"d={dim:2d} run {c}: {'+'.join(demos.metadata['letters'])} | after imitation: log dist "
+            f"{figures[0]['log_final_dist']:.2f} log std {figures[0]['log_final_std']:.2f} | after "
+            f"{trained:.0f} s ({trainer.iteration} it): log dist {last['log_final_dist']:.2f} "
+            f"log std {last['log_final_std']:.2f} diverged {last['diverged']}")
+    mean = lambda key: [float(np.mean([r["figures"][i][key] for r in per_run])) for i in range(len(times))]
+    results["dims"][str(dim)] = {
+        "times_s": times, "log_final_dist": mean("log_final_dist"), "log_final_std": mean("log_final_std"),
+        "diverged": int(sum(r["figures"][-1]["diverged"] for r in per_run)),
+        "diverged_per_time": [int(sum(r["figures"][i]["diverged"] for r in per_run)) for i in range(len(times))],
+        "runs": per_run}
 
 
 def plot_high_dim(path, results: dict) -> None:

@@ -26,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data import atomic_write
 from ..data.painting import box_context, build_painting_dataset
 from ..training import TimeProductConfig, build_time_product_trainer
 from ..baselines import promp_tracker  # noqa: F401 (re-exported)
 from ..systems.painting import (TOOL_DOWN, final_box_poses, final_pose_bd,  # noqa: F401 (re-exported)
                                 painting_task_maps)
-from .common import write_json
+from .common import config_hash, resume_results, run_units
 
 SIGMA_LABELS = {1.0: "sigma_1", math.sqrt(2.0): "sigma_1.41", 2.0: "sigma_2"}
 
@@ -154,52 +155,87 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
     return rows, failures, first
 
 
-def run_painting(config: PaintingConfig, out, progress: bool = True, log=print) -> dict:
+def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, resume: bool = False) -> dict:
+    """Training (its checkpoints) and each method's evaluation are units: painting.json is
+    rewritten atomically after every one (failures recorded, `config_hash`, `complete`), and
+    resume=True keeps the units an earlier run of the same config finished (the trained
+    policies come back from their checkpoints)."""
     from ..baselines.promp import ContextualProMP
     from ..primitives.serialization import check_output_file
-    from ..training import save_checkpoint
+    from ..training import load_checkpoint, save_checkpoint
     out = Path(out)
     check_output_file(out / "painting.json")  # before any work
     demos = build_painting_dataset(config.n_demos, seed=config.seed)
     duration = demos.n_steps * demos.dt
     demo_final = {"poses": final_box_poses(demos.state, demos.context), "n_steps": demos.n_steps}
     contexts = {"train": demos.context, **draw_test_contexts(demos, config)}
+    results = resume_results(out / "painting.json", config, resume)
+    if results is None:
+        results = {"config": asdict(config), "config_hash": config_hash(config), "units": {}}
+    trained = {}
 
-    policy, imitation, training = train_gamp(demos, config, progress, log)
-    save_checkpoint(out / "painting_gamp.pt", policy, config, extra={"train_seconds": training["train_seconds"]})
-    joint = ContextualProMP.fit(demos, n_basis=config.promp_basis, context_reg=config.promp_context_reg)
-    rng = np.random.default_rng([config.seed, 11])
+    def train_unit():
+        policy, imitation, training = train_gamp(demos, config, progress, log)
+        extra = {"train_seconds": training["train_seconds"], "config_hash": config_hash(config)}
+        save_checkpoint(out / "painting_gamp.pt", policy, config, extra=extra)
+        save_checkpoint(out / "painting_imitation.pt", imitation, config, extra=extra)
+        losses = np.array(training["gamp_loss"])
+        atomic_write(out / "painting_losses.npz", lambda f: np.savez(f, gamp_loss=losses), suffix=".npz")
+        trained.update(gamp=policy, imitation=imitation)
+        results["units"]["train"] = {k: v for k, v in training.items() if k != "gamp_loss"}
+
+    def trained_policy(name):
+        if name not in trained:  # a resumed run: the policy of the earlier run's training unit
+            trained[name] = load_checkpoint(out / f"painting_{name}.pt")[0]
+        return trained[name]
 
     def seeds(column, ctx):
         base = 1000 * (list(contexts).index(column) + 1)
         return [[base + 10 * i + k for k in range(config.n_executions)] for i in range(len(ctx))]
 
-    gamp_jobs = lambda column, ctx: ([policy] * len(ctx), seeds(column, ctx))
-    imitation_jobs = lambda column, ctx: ([imitation] * len(ctx), seeds(column, ctx))
-    promp_jobs = lambda column, ctx: ([promp_tracker(joint.condition(c), demos.n_steps, demos.dt, config.promp_gains,
-                                                     rng, config.n_executions) for c in ctx], seeds(column, ctx))
+    joint = {}
+    promp_rng = np.random.default_rng([config.seed, 11])  # one stream over the columns, in order
 
-    results, failures, finals = {}, {}, {}
-    methods = [("promp", promp_jobs), ("gamp", gamp_jobs)]
-    if config.evaluate_imitation:
-        methods.append(("imitation", imitation_jobs))
-    for method, jobs in methods:
+    def promp_jobs(column, ctx):
+        if "promp" not in joint:
+            joint["promp"] = ContextualProMP.fit(demos, n_basis=config.promp_basis, context_reg=config.promp_context_reg)
+        return ([promp_tracker(joint["promp"].condition(c), demos.n_steps, demos.dt, config.promp_gains, promp_rng,
+                               config.n_executions) for c in ctx], seeds(column, ctx))
+
+    def method_unit(method):
+        jobs = promp_jobs if method == "promp" else (
+            lambda column, ctx: ([trained_policy(method)] * len(ctx), seeds(column, ctx)))
         start = time.perf_counter()
-        results[method], failures[method], finals[method] = evaluate(method, jobs, contexts, demo_final, config,
-                                                                     duration)
+        rows, failures, finals = evaluate(method, jobs, contexts, demo_final, config, duration)
         log(f"painting: {method} executions in {time.perf_counter() - start:.0f} s")
-    summary = {"rows": {m: {c: {"mean": v["mean"], "std": v["std"]} for c, v in r.items()} for m, r in results.items()},
-               "train_seconds": training["train_seconds"],
-               "per_context": {m: {c: v["per_context"] for c, v in r.items()} for m, r in results.items()},
-               "failures": failures, "training": {k: v for k, v in training.items() if k != "gamp_loss"},
-               "config": asdict(config)}
-    write_json(out / "painting.json", summary)
-    np.savez(out / "painting_losses.npz", gamp_loss=np.array(training["gamp_loss"]))
-    log(format_table(summary))
-    plot_final_poses(out / "painting_final_poses.png", finals, demo_final)
-    if config.record_html:
-        record_html(out, policy, contexts, duration, config)
-    return summary
+        results["units"][method] = {"rows": rows, "failures": failures,
+                                    "finals": {c: [f.tolist(), n] for c, (f, n) in finals.items()}}
+
+    methods = ["promp", "gamp"] + (["imitation"] if config.evaluate_imitation else [])
+    units = {"train": train_unit, **{m: (lambda m=m: method_unit(m)) for m in methods}}
+    run_units(units, results, "units", out / "painting.json", log, after_each=_summarize)
+    _summarize(results)
+    if results.get("rows") and "train_seconds" in results:
+        log(format_table(results))
+        finals = {m: {c: (np.asarray(f, float).reshape(-1, 6), n) for c, (f, n) in results["units"][m]["finals"].items()}
+                  for m in methods if m in results["units"]}
+        plot_final_poses(out / "painting_final_poses.png", finals, demo_final)
+    if config.record_html and "train" in results["units"]:
+        record_html(out, trained_policy("gamp"), contexts, duration, config)
+    return results
+
+
+def _summarize(results: dict) -> None:
+    """The figures of the finished units, under the keys painting has always written."""
+    units = results["units"]
+    evaluated = {m: u for m, u in units.items() if m != "train"}
+    results["rows"] = {m: {c: {"mean": v["mean"], "std": v["std"]} for c, v in u["rows"].items()}
+                       for m, u in evaluated.items()}
+    results["per_context"] = {m: {c: v["per_context"] for c, v in u["rows"].items()} for m, u in evaluated.items()}
+    results["failures"] = {m: u["failures"] for m, u in evaluated.items()}
+    if "train" in units:
+        results["training"] = units["train"]
+        results["train_seconds"] = units["train"]["train_seconds"]
 
 
 def format_table(summary: dict) -> str:

@@ -31,7 +31,7 @@ from ..primitives import GampModel, refine
 from ..systems.executions import ExecutionSetup, execute, panda_executor
 from ..systems.hardware import reference_tip_position
 from ..training import Algorithm2Config, save_checkpoint
-from .common import write_json
+from .common import config_hash, resume_results, run_units
 
 ENVIRONMENTS = ("free", "push", "obstacle", "paper")
 HEIGHT_ABOVE_TABLE = 0.05
@@ -166,7 +166,11 @@ def _gain_profiles(policy, n_steps: int) -> dict:
     return {"kp": kp.numpy().copy(), "kv": kv.numpy().copy(), "std": std.numpy().copy()}
 
 
-def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print) -> dict:
+def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print, resume: bool = False) -> dict:
+    """The ensemble loop, the single-model comparison (one unit per initialization) and the push
+    control, each a unit: results.json is rewritten atomically after every one (failures
+    recorded, `config_hash`, `complete`), and resume=True keeps the units an earlier run of the
+    same config finished."""
     from ..primitives.serialization import check_output_file
     torch.set_num_threads(1)
     out = Path(out)
@@ -193,44 +197,67 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
                     frame=np.vstack([demos.positions.mean(0), rec.state[:, :3]]))
 
     log(f"panda-draw {demos.name} in {config.environment}: ensemble of {config.ensemble}")
-    loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface), config.iterations,
-                               config.processes, progress, log, record if config.record_html else None)
-    # The last policy and the ensemble after the last update (PerturbedPointMassEnsemble.from_dict
-    # with the extra's "ensemble" and "ensemble_state" rebuilds it), with the config.
-    save_checkpoint(out / f"{config.environment}_checkpoint.pt", loop.policy, config,
-                    extra={"ensemble": loop.ensemble.to_dict(),
-                           "ensemble_state": {k: v.detach().clone() for k, v in loop.ensemble.state_dict().items()},
-                           "iterations": config.iterations})
-    results = {"config": asdict(config), "iterations": loop.history, "single_model": {"runs": []}}
-    singles = []
-    for k in range(config.single_model_inits):
+    results = resume_results(out / "results.json", config, resume)
+    if results is None:
+        results = {"config": asdict(config), "config_hash": config_hash(config), "units": {}}
+
+    def ensemble_unit():
+        loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface),
+                                   config.iterations, config.processes, progress, log,
+                                   record if config.record_html else None)
+        # The last policy and the ensemble after the last update (PerturbedPointMassEnsemble.from_dict
+        # with the extra's "ensemble" and "ensemble_state" rebuilds it), with the config.
+        save_checkpoint(out / f"{config.environment}_checkpoint.pt", loop.policy, config,
+                        extra={"ensemble": loop.ensemble.to_dict(),
+                               "ensemble_state": {k: v.detach().clone() for k, v in loop.ensemble.state_dict().items()},
+                               "iterations": config.iterations, "config_hash": config_hash(config)})
+        plot_loop(out / f"{config.environment}_loop.png", demos, loop, snapshots)
+        if len(snapshots) > 1:
+            # The first policy was trained against the initial noise, the next one against the
+            # first update's (member means per axis).
+            first_update = loop.history[0].get("force_noise_std")
+            noise = (None if first_update is None else
+                     [np.full(loop.ensemble.dim, loop.config.force_noise_std), np.mean(first_update, 0)])
+            plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"],
+                       demos.dt, model_noise=noise)
+        results["units"]["ensemble"] = {"iterations": loop.history}
+
+    def single_unit(k):
         log(f"single model, initialization {k}")
         single, _ = run_loop(demos, setup, config.algorithm(1, config.seed + 1 + k, surface),
-                             config.single_model_iterations,
-                             config.processes, progress, log)
-        results["single_model"]["runs"].append({"seed": config.seed + 1 + k, "iterations": single.history})
-        singles.append(single)
-    first = lambda h: None if h[0]["real"] is None else h[0]["real"]["bd"]
-    single_first = [first(s.history) for s in singles if first(s.history) is not None]
-    results["single_model"]["first_execution_bd_median"] = float(np.median(single_first)) if single_first else None
-    results["ensemble_first_execution_bd"] = first(loop.history)
-    if config.push_control:
+                             config.single_model_iterations, config.processes, progress, log)
+        results["units"][f"single_{k}"] = {"seed": config.seed + 1 + k, "iterations": single.history}
+
+    def push_control_unit():
         log("push control: the first update with and without the pushes (same policy and seeds)")
-        results["push_control"], control_gains = run_push_control(config, demos, setup, surface, log)
-        noise = [results["push_control"][b]["force_noise_std_per_axis"] for b in ("without_pushes", "with_pushes")]
+        figures, control_gains = run_push_control(config, demos, setup, surface, log)
+        noise = [figures[b]["force_noise_std_per_axis"] for b in ("without_pushes", "with_pushes")]
         plot_gains(out / "push_control_gains.png", *control_gains, demos.dt, labels=("without pushes", "with pushes"),
                    title="the next policy", model_noise=None if None in noise else noise)
-    plot_loop(out / f"{config.environment}_loop.png", demos, loop, snapshots)
-    if len(snapshots) > 1:
-        # The first policy was trained against the initial noise, the next one against the
-        # first update's (member means per axis).
-        first_update = loop.history[0].get("force_noise_std")
-        noise = (None if first_update is None else
-                 [np.full(loop.ensemble.dim, loop.config.force_noise_std), np.mean(first_update, 0)])
-        plot_gains(out / f"{config.environment}_gains.png", snapshots[0]["gains"], snapshots[1]["gains"], demos.dt,
-                   model_noise=noise)
-    write_json(out / "results.json", results)
+        results["units"]["push_control"] = figures
+
+    units = {"ensemble": ensemble_unit,
+             **{f"single_{k}": (lambda k=k: single_unit(k)) for k in range(config.single_model_inits)}}
+    if config.push_control:
+        units["push_control"] = push_control_unit
+    run_units(units, results, "units", out / "results.json", log, after_each=_summarize)
+    _summarize(results)
     return results
+
+
+def _summarize(results: dict) -> None:
+    """The figures of the finished units, under the keys panda-draw has always written."""
+    units = results["units"]
+    first = lambda h: None if h[0]["real"] is None else h[0]["real"]["bd"]
+    if "ensemble" in units:
+        results["iterations"] = units["ensemble"]["iterations"]
+        results["ensemble_first_execution_bd"] = first(units["ensemble"]["iterations"])
+    runs = [units[k] for k in sorted(units) if k.startswith("single_")]
+    single_first = [first(r["iterations"]) for r in runs if first(r["iterations"]) is not None]
+    results["single_model"] = {"runs": runs,
+                               "first_execution_bd_median": float(np.median(single_first)) if single_first else None}
+    if "push_control" in units:
+        results["push_control"] = units["push_control"]
 
 
 def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):

@@ -127,9 +127,10 @@ def _execute_job(job):
 
 
 def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2,
-                 discriminator=None, time_limit: float | None = None):
+                 discriminator=None, time_limit: float | None = 300.0):
     """Executions from each initial tip position, in a local process pool (one per core); an
-    execution that fails or exceeds `time_limit` seconds comes back stopped, with the reason."""
+    execution that fails or exceeds `time_limit` wall-clock seconds (a 2 s execution takes
+    about 1 s here) comes back stopped, with the reason."""
     jobs = [(policy, p, int(s), setup, None, discriminator) for p, s in zip(initial_positions, seeds)]
     results = LocalExecutor(processes, time_limit=time_limit, desc="executions").map(_execute_job, jobs)
     return [r if not isinstance(r, TaskFailure) else

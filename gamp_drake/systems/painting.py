@@ -178,10 +178,11 @@ def _execute_job(job):
 
 
 def execute_painting_many(policies, contexts, seeds, duration: float, initial_positions=None,
-                          processes: int = 2, time_limit: float | None = None) -> list[list[PaintingExecution]]:
+                          processes: int = 2, time_limit: float | None = 900.0) -> list[list[PaintingExecution]]:
     """execute_painting at each context, with its policy (or list of policies) and its seeds,
     the contexts spread over a local process pool (one per core); a context whose executions
-    fail or exceed `time_limit` seconds comes back as failed executions, with the reason."""
+    fail or exceed `time_limit` wall-clock seconds (ten executions take about 20 s here) comes
+    back as failed executions, with the reason."""
     jobs = [(p, np.asarray(c, float), list(s), duration, initial_positions)
             for p, c, s in zip(policies, contexts, seeds)]
     results = LocalExecutor(processes, time_limit=time_limit, desc="painting").map(_execute_job, jobs)
