@@ -241,7 +241,9 @@ def test_bad_budgets_fail_at_construction(make):
     ["high-dim", "--eval-times", "nan"], ["moving-object", "--adversarial-seconds", "nan"],
     ["train", "--demos", "missing.npz", "--iterations", "3", "--out", "o"],
     ["train", "--demos", "missing.npz", "--out", "o"], ["simulate", "--model", "missing.gamp", "--out", "o"],
-    ["import", "--lasa", "NoSuchShape", "--out", "x.npz"],
+    ["import", "--lasa", "NoSuchShape", "--out", "x.npz"], ["high-dim", "--dims", "abc"],
+    ["high-dim", "--eval-times", "10,x"], ["panda-demo", "--letter", "ZZ", "--out", "o"],
+    ["letters", "--letters", "GShape", "--iterations", "3", "--methods", "gamp,xyz"],
 ])
 def test_cli_bad_input_exits_2_fast(tmp_path, monkeypatch, argv, capsys):
     monkeypatch.chdir(tmp_path)

@@ -43,11 +43,11 @@ def _moving_object(args) -> int:
 def _high_dim(args) -> int:
     from .high_dim import HighDimConfig, run_high_dim
     config = HighDimConfig(data_dir=args.data_dir, seed=args.seed,
-                           dims=tuple(int(d) for d in args.dims.split(",")),
+                           dims=tuple(_numbers(args.dims, int, "--dims")),
                            n_concatenations=args.concatenations, imitation_seconds=args.imitation_seconds,
                            imitation_iterations=args.imitation_iterations,
                            iterations_per_eval=args.iterations_per_eval,
-                           eval_times_s=tuple(float(t) for t in args.eval_times.split(",")))
+                           eval_times_s=tuple(_numbers(args.eval_times, float, "--eval-times")))
     results = run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress,
                            resume=args.resume)
     return 1 if results["failed"] else 0
@@ -66,6 +66,14 @@ def _panda_draw(args) -> int:
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     results = run_panda_draw(config, args.out, progress=not args.no_progress, resume=args.resume)
     return 1 if results["failed"] else 0
+
+
+def _numbers(text: str, kind, option: str) -> list:
+    """A comma-separated list of numbers; the error names the option."""
+    try:
+        return [kind(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{option}: expected comma-separated {kind.__name__} values, got {text!r}") from None
 
 
 def _range(text: str) -> tuple[float, float]:

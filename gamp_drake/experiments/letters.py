@@ -67,6 +67,14 @@ class LettersConfig:
     algorithm: Algorithm1Config = field(
         default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3))
 
+    def fit_config(self) -> FitConfig:
+        """What gamp_drake.fit would be given for these settings (validates them)."""
+        return FitConfig(seconds=self.seconds, iterations=self.iterations, seed=self.seed,
+                         force_noise_std=self.force_noise_range,
+                         init_position_noise_std=self.init_position_noise_range,
+                         noise_uniform_in=self.noise_uniform_in, n_basis=self.n_basis, kp_init=self.kp_init,
+                         noise_std_init=self.noise_std_init, full_noise=self.full_noise, algorithm=self.algorithm)
+
     def __post_init__(self):
         if isinstance(self.algorithm, dict):
             self.algorithm = Algorithm1Config(**self.algorithm)
@@ -77,6 +85,7 @@ class LettersConfig:
         if self.n_eval_samples < 2:
             raise ValueError(f"n_eval_samples: expected ≥ 2, got {self.n_eval_samples}")
         self.methods = tuple(self.methods)
+        self.fit_config()  # the policy's and p(θ_f)'s fields, validated before any work
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise ValueError(f"methods: unknown {unknown or 'none given'}; expected a subset of {METHODS}")
@@ -112,13 +121,7 @@ def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
     """The trainer `gamp_drake.fit` uses (eq.-15 policy from the demos, double integrator, p(ξ1),
     p(θ_f)) with the letters' settings; BC initialization optional."""
     torch.manual_seed(config.seed)
-    fit_config = FitConfig(seconds=config.seconds, iterations=config.iterations, seed=config.seed,
-                           force_noise_std=config.force_noise_range,
-                           init_position_noise_std=config.init_position_noise_range,
-                           noise_uniform_in=config.noise_uniform_in, n_basis=config.n_basis,
-                           kp_init=config.kp_init, noise_std_init=config.noise_std_init,
-                           full_noise=config.full_noise, algorithm=config.algorithm)
-    trainer = build_time_feedback_trainer(demos, fit_config)
+    trainer = build_time_feedback_trainer(demos, config.fit_config())
     if config.bc_init:
         fit_behaviour_cloning(trainer.policy, demos)
     return trainer

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import atomic_write, default_data_dir, load_lasa, load_letters
+from ..data import atomic_write, default_data_dir, lasa_names, load_lasa, load_letters
 from ..systems.hardware import (build_hardware_diagram, executions_to_demonstrations,
                                 reference_tip_position, run_hardware, scripted_letter_policy)
 from ..systems.visualization import diagram_picture, draw_trace, export_html
@@ -33,7 +33,12 @@ def run_panda_demo(config: PandaDemoConfig, out, log=print) -> dict:
     if data_dir is not None and len(config.letter) == 1:
         demos = load_letters(data_dir, config.letter)[config.letter]
     else:
-        demos = load_lasa([config.letter])[config.letter]
+        try:
+            demos = load_lasa([config.letter])[config.letter]
+        except FileNotFoundError:
+            where = f"a PbDlib letter (one character) in {data_dir} nor " if data_dir is not None else ""
+            raise FileNotFoundError(f"letter: {config.letter!r} is neither {where}a LASA shape "
+                                    f"(LASA: {', '.join(lasa_names())})") from None
     path = demos.positions.mean(0) * config.scale
     path = path - path[0]  # start where the pen rests
     tip = reference_tip_position()

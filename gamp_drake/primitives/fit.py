@@ -163,9 +163,7 @@ def fit(demos: Demonstrations, seconds: float | None = None, iterations: int | N
 def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
     # The model's commands are forces on its mass: controls recorded for another mass are rescaled.
     demos = demos.with_mass(cfg.mass)
-    if float(np.ptp(demos.state, axis=0).max()) == 0.0:
-        raise ValueError(f"demos: the {demos.n_demos} demonstrations are identical; GAMP matches the demos' "
-                         "distribution, so it needs demonstrations that differ")
+    check_trainable(demos)
     if demos.state_dim != 2 * demos.control_dim:
         raise ValueError(f"demos: expected ξ = [x, ẋ] with a command per coordinate (state_dim = 2 · "
                          f"control_dim), got {demos.state_dim} and {demos.control_dim}")
@@ -223,9 +221,17 @@ def _torch_threads(n: int):
         torch.set_num_threads(previous)
 
 
+def check_trainable(demos) -> None:
+    """GAMP matches the demos' distribution: identical demonstrations give it none to match."""
+    if float(np.ptp(demos.state, axis=0).max()) == 0.0:
+        raise ValueError(f"demos: the {demos.n_demos} demonstrations are identical; GAMP matches the demos' "
+                         "distribution, so it needs demonstrations that differ")
+
+
 def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None,
                                 distribution=None) -> RobustTrainer:
     """Algorithm 1 for an eq.-15 policy initialized from the demos (what `fit` trains)."""
+    check_trainable(demos)
     dynamics = dynamics or DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
     kp_max, kv_max = cfg.gain_bounds(demos.dt)
     kp_init = cfg.kp_init * cfg.mass
