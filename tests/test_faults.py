@@ -377,3 +377,14 @@ def test_high_dim_resume_keeps_units_and_replays_their_draws(tmp_path, data_dir)
     resumed = json.loads(out.read_text())
     assert resumed["complete"] and resumed["dims"]["2"] == full["dims"]["2"]
     assert resumed["dims"]["4"]["runs"][0]["letters"] == full["dims"]["4"]["runs"][0]["letters"]
+
+
+@pytest.mark.parametrize("field, value", [("learning_rate", float("inf")), ("learning_rate", float("nan")),
+                                          ("q_reg", 0.0), ("q_data_shrinkage", 1.5), ("grad_clip", float("nan"))])
+def test_trainer_settings_are_validated(field, value):
+    with pytest.raises(ValueError, match=f"^{field}"):
+        gd.Algorithm1Config(**{field: value})
+    from gamp_drake.training import ChunkedConfig
+    if field in ("learning_rate", "q_reg", "grad_clip"):
+        with pytest.raises(ValueError, match=f"^{field}"):
+            ChunkedConfig(**{field: value})

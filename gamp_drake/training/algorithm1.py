@@ -46,8 +46,13 @@ class Algorithm1Config:
             raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS}, got {self.time_reduction!r}")
         if self.features not in FEATURES:
             raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate: expected > 0, got {self.learning_rate}")
+        for name in ("learning_rate", "q_reg"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.q_data_shrinkage <= 1.0:
+            raise ValueError(f"q_data_shrinkage: expected 0 ≤ q_data_shrinkage ≤ 1, got {self.q_data_shrinkage}")
+        if not (np.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            raise ValueError(f"grad_clip: expected a finite number ≥ 0 (0: off), got {self.grad_clip}")
 
 
 class RobustTrainer(TrainingLoop):

@@ -46,13 +46,14 @@ class ChunkedConfig:
                 raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
         if self.chunk_length < 2:
             raise ValueError(f"chunk_length: expected ≥ 2, got {self.chunk_length}")
-        for name in ("position_noise_std", "velocity_noise_std", "force_noise_std"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}: expected ≥ 0, got {getattr(self, name)}")
+        for name in ("position_noise_std", "velocity_noise_std", "force_noise_std", "grad_clip"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name}: expected a finite number ≥ 0, got {getattr(self, name)}")
         if not 0.0 <= self.memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {self.memory}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate: expected > 0, got {self.learning_rate}")
+        for name in ("learning_rate", "q_reg"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {getattr(self, name)}")
         if self.n_chunks * self.chunk_length < self.n_components:
             raise ValueError("n_chunks · chunk_length: fewer sample points than n_components")
 
