@@ -3,6 +3,8 @@ writes f8.gamp, which the Drake and refine blocks read)."""
 
 import re
 
+import numpy as np
+
 import pytest
 
 from pathlib import Path
@@ -31,5 +33,10 @@ def test_readme_blocks_run_as_written(tmp_path, monkeypatch, capsys):
     model = namespace["model"]
     assert model.is_ensemble  # the refine block ran
     report = namespace["report"]
-    assert report["final"]["real"]["bd"] < report["iterations"][0]["real"]["bd"]
+    first = report["iterations"][0]
+    # What refine learns about the heavier system (the wall-clock budgets make the policy's own
+    # figures vary run to run; test_api checks them with iteration caps).
+    assert first["model_vs_real_bd_after"] < first["model_vs_real_bd_before"]
+    assert np.mean(model.dynamics.apparent_mass.detach().numpy()) > 1.5  # the real mass is 2 kg, the model's 1
+    assert np.isfinite(report["final"]["real"]["bd"]) and report["final"]["n_used"] == 10
     assert (tmp_path / "f8.gamp").is_file()
