@@ -388,3 +388,24 @@ def test_trainer_settings_are_validated(field, value):
     if field in ("learning_rate", "q_reg", "grad_clip"):
         with pytest.raises(ValueError, match=f"^{field}"):
             ChunkedConfig(**{field: value})
+
+
+def test_a_unit_that_fails_half_way_is_rerun_on_resume(tmp_path):
+    from gamp_drake.experiments.common import run_units
+    results = {"units": {}}
+
+    def half_way():
+        results["units"]["a"] = {"partial": True}
+        raise RuntimeError("plotting failed")
+    run_units({"a": half_way, "b": lambda: results["units"].update(b={"ok": 1})}, results, "units",
+              tmp_path / "r.json", log=lambda *_: None)
+    assert "a" not in results["units"] and "a" in results["failed"] and results["units"]["b"] == {"ok": 1}
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert "a" not in saved["units"] and "a" in saved["failed"]
+
+
+def test_letters_summary_reads_null_figures_back():
+    from gamp_drake.experiments.letters import summarize
+    rows = {"G": {"gamp": {"theta1": {"mse": None, "bd": None}}}, "S": {"gamp": {"theta1": {"mse": 0.1, "bd": 0.5}}}}
+    summary = summarize(rows)["gamp"]["theta1"]
+    assert math.isnan(summary["bd_mean"])  # an all-diverged letter stays visible, it does not crash a resume

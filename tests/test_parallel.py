@@ -51,3 +51,10 @@ def test_closures_are_inherited_not_pickled():
 def test_bad_settings(kwargs):
     with pytest.raises(ValueError):
         LocalExecutor(**kwargs)
+
+
+def test_a_single_item_keeps_its_time_limit():
+    start = time.monotonic()
+    (result,) = LocalExecutor(2, time_limit=0.5).map(square_or_fail, ["hang"])
+    assert isinstance(result, TaskFailure) and "time limit" in result.message
+    assert time.monotonic() - start < 5

@@ -22,6 +22,11 @@ def json_default(value):
     raise TypeError(f"not JSON serializable: {type(value)}")
 
 
+def number(value) -> float:
+    """A figure read back from JSON (null stands for NaN or infinity) as a float."""
+    return float("nan") if value is None else float(value)
+
+
 def finite_for_json(value):
     """JSON has no NaN or infinity: such numbers become null (nested)."""
     if isinstance(value, (float, np.floating)):
@@ -79,6 +84,7 @@ def run_units(units: dict, results: dict, done_key: str, out=None, log=print, af
         try:
             run()
         except Exception as exc:  # one unit's failure does not lose the others'
+            results[done_key].pop(name, None)  # a half-written unit is not a finished one
             results["failed"][name] = f"{type(exc).__name__}: {exc}"
             log(f"{name}: failed: {results['failed'][name]}")
         if after_each is not None:

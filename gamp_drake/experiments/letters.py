@@ -172,8 +172,8 @@ def summarize(per_letter: dict) -> dict:
         envs = {}
         rows = [letter[method] for letter in per_letter.values() if method in letter]
         for env in rows[0]:
-            mse = np.array([r[env]["mse"] for r in rows])
-            bd = np.array([r[env]["bd"] for r in rows])
+            mse = np.array([r[env]["mse"] for r in rows], dtype=float)  # null (from JSON) → NaN
+            bd = np.array([r[env]["bd"] for r in rows], dtype=float)
             envs[env] = {"mse_mean": float(mse.mean()), "mse_std": float(mse.std()),
                          "bd_mean": float(bd.mean()), "bd_std": float(bd.std())}
         summary[method] = envs

@@ -34,7 +34,7 @@ from ..policies import MLPGaussianPolicy, ProductOfPolicies
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_cloning,
                         rollout_time_independent)
-from .common import config_hash, resume_results, run_units
+from .common import config_hash, number, resume_results, run_units
 
 ROWS = ("task_space", "mlp")
 VARIANTS = ("gamp_noise", "gamp", "imitation")
@@ -187,6 +187,7 @@ def format_table(rows: dict) -> str:
     lines = ["| policy | method | train MAE | test MAE | diverged |", "|---|---|---|---|---|"]
     for row, variants in rows.items():
         for variant, r in variants.items():
-            lines.append(f"| {row} | {variant} | {r['train_mae']['mean']:.3g} ± {r['train_mae']['std']:.2g} | "
-                         f"{r['test_mae']['mean']:.3g} ± {r['test_mae']['std']:.2g} | {r['diverged']} |")
+            tr, te = r["train_mae"], r["test_mae"]
+            lines.append(f"| {row} | {variant} | {number(tr['mean']):.3g} ± {number(tr['std']):.2g} | "
+                         f"{number(te['mean']):.3g} ± {number(te['std']):.2g} | {r['diverged']} |")
     return "\n".join(lines)

@@ -32,7 +32,7 @@ from ..training import TimeProductConfig, build_time_product_trainer
 from ..baselines import promp_tracker  # noqa: F401 (re-exported)
 from ..systems.painting import (TOOL_DOWN, final_box_poses, final_pose_bd,  # noqa: F401 (re-exported)
                                 painting_task_maps)
-from .common import config_hash, resume_results, run_units
+from .common import config_hash, number, resume_results, run_units
 
 SIGMA_LABELS = {1.0: "sigma_1", math.sqrt(2.0): "sigma_1.41", 2.0: "sigma_2"}
 
@@ -186,7 +186,12 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, 
 
     def trained_policy(name):
         if name not in trained:  # a resumed run: the policy of the earlier run's training unit
-            trained[name] = load_checkpoint(out / f"painting_{name}.pt")[0]
+            if "train" not in results["units"]:
+                raise RuntimeError("the training unit did not finish; nothing to evaluate")
+            policy, _, extra = load_checkpoint(out / f"painting_{name}.pt")
+            if extra.get("config_hash") != config_hash(config):
+                raise ValueError(f"painting_{name}.pt: written by another config (hash {extra.get('config_hash')})")
+            trained[name] = policy
         return trained[name]
 
     def seeds(column, ctx):
@@ -243,7 +248,7 @@ def format_table(summary: dict) -> str:
     head = "| method | " + " | ".join(columns) + " |"
     lines = [head, "|" + "---|" * (len(columns) + 1)]
     for method, row in summary["rows"].items():
-        lines.append(f"| {method} | " + " | ".join(f"{row[c]['mean']:.2f} ± {row[c]['std']:.2f}" for c in columns) + " |")
+        lines.append(f"| {method} | " + " | ".join(f"{number(row[c]['mean']):.2f} ± {number(row[c]['std']):.2f}" for c in columns) + " |")
     fails = ", ".join(f"{m} {sum(f['failed'] for f in fs.values())}/{sum(f['executions'] for f in fs.values())}"
                       for m, fs in summary["failures"].items())
     return "\n".join(lines) + f"\nfailed executions: {fails}; GAMP training {summary['train_seconds']:.1f} s"

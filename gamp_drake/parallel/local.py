@@ -47,7 +47,8 @@ class LocalExecutor:
     """map(fn, items) over `workers` forked processes (fn and items are inherited, not pickled;
     results come back pickled). time_limit: seconds one item may take before its worker is killed
     and the item reported as failed; a worker that dies is replaced. workers ≤ 1 runs in this
-    process (no time limit)."""
+    process (no time limit). An item whose worker dies while it runs is reported, not retried
+    (it may be what killed the worker)."""
 
     def __init__(self, workers: int = 2, time_limit: float | None = None, progress: bool = False,
                  desc: str = "tasks"):
@@ -61,7 +62,7 @@ class LocalExecutor:
         items = list(items)
         bar = tqdm(total=len(items), desc=self.desc, disable=None if self.progress else True, leave=False)
         try:
-            if self.workers <= 1 or len(items) <= 1:
+            if self.workers <= 1:
                 return [self._inline(fn, item, i, bar) for i, item in enumerate(items)]
             return self._pool(fn, items, bar)
         finally:
@@ -100,7 +101,14 @@ class LocalExecutor:
                 while idle and pending:
                     connection, process = idle.pop()
                     index = pending.pop()
-                    connection.send(index)
+                    try:
+                        connection.send(index)
+                    except OSError:  # the worker died while idle: the item never ran
+                        connection.close()
+                        process.join(1.0)
+                        pending.append(index)
+                        idle.append(start_worker())
+                        continue
                     busy[connection] = (process, index, time.monotonic())
                 timeout = None
                 if self.time_limit is not None:
@@ -114,6 +122,7 @@ class LocalExecutor:
                         results[got] = value if ok else TaskFailure(got, value)
                         idle.append((connection, process))
                     except (EOFError, OSError):  # the worker died mid-task
+                        connection.close()
                         process.join(1.0)
                         results[index] = TaskFailure(index, f"worker died (exit code {process.exitcode})")
                         idle.append(start_worker())

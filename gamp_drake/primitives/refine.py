@@ -13,6 +13,7 @@ from tqdm.auto import tqdm
 from ..data import as_execution_records
 from ..metrics import distribution_metrics
 from ..training import Algorithm2, Algorithm2Config
+from ..training.algorithm2 import mark_diverged
 from .model import GampModel
 
 #: The initial learned perturbation and force noise of the ensemble's members, as shares of
@@ -38,7 +39,8 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
     last iteration (final_update) the policy is trained once more on the updated ensemble, and
     (evaluate_final) executed for the report's `final` figures. The refined model samples
     through the ensemble. callback(loop, i): after iteration i, with the Algorithm2 loop.
-    options: Algorithm2Config fields (policy_seconds, dynamics_seconds, policy_iterations,
+    config: a whole Algorithm2Config (its n_executions and seed then replace `executions` and
+    `seed`). options: Algorithm2Config fields (policy_seconds, dynamics_seconds, policy_iterations,
     dynamics_iterations, n_members, ...). report: {"iterations": [per-iteration figures of
     Algorithm2.iterate: real (the executions' MSE and BD to the demos), model_vs_real_bd_before
     and _after (the ensemble's samples against the executions), gains, apparent_mass and
@@ -64,8 +66,12 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
     from .fit import check_seed
     check_seed(seed)
     cfg = _config(model, executions, seed, config, options)
+    executions = cfg.n_executions  # a given config's, where it was given
     ensemble = copy.deepcopy(model.dynamics) if model.is_ensemble else None
-    keywords = set(inspect.signature(execute).parameters)
+    try:
+        keywords = set(inspect.signature(execute).parameters)
+    except ValueError:  # no signature to read: pass the three arguments only
+        keywords = set()
 
     def executor(policy, starts, seeds, discriminator):
         extra = {k: v for k, v in (("starts", starts), ("discriminator", discriminator)) if k in keywords}
@@ -97,7 +103,8 @@ def refine(model: GampModel, execute, iterations: int = 1, executions: int = 10,
         starts = model.demos.state[picks, 0, :model.control_dim]
         extra = {k: v for k, v in (("starts", starts), ("discriminator", loop.discriminator_models()))
                  if k in keywords}
-        records = checked_executions(execute(refined, executions, final_seed, **extra), model, executions)
+        records = mark_diverged(checked_executions(execute(refined, executions, final_seed, **extra), model,
+                                                   executions))
         good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
         final.update({"n_executions": len(records), "n_used": len(good),
                       "stopped": [r.stopped for r in records if r.stopped is not None],

@@ -163,17 +163,18 @@ class Algorithm2:
     def iterate(self, progress: bool = False) -> dict:
         cfg = self.config
         start = time.perf_counter()
-        # (a) policy update over the ensemble.
-        gains = self.update_policy(progress)
+        # (a) policy update over the ensemble (a diverging one keeps its last good policy).
+        try:
+            gains = self.update_policy(progress)
+            policy_update = None
+        except FloatingPointError as exc:
+            gains, policy_update = self.policy.gains_summary(self.demos.n_steps), f"stopped early: {exc}"
         # (b) executions from random demo initial states (random arm configurations inside).
         picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
         seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)
         records = as_execution_records(self.executor(
             self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds, self.discriminator_models()))
-        for r in records:  # a run that blew up is a stopped run, not data
-            if r.stopped is None and len(r.state) and not (np.all(np.isfinite(r.state))
-                                                           and np.abs(r.state).max() <= MAX_MAGNITUDE):
-                r.stopped = "diverged: non-finite or huge states"
+        mark_diverged(records)
         good = [r for r in records if r.stopped is None and len(r.state) >= self.demos.n_steps]
         figures = {"iteration": self.iteration, "gains": gains,
                    "stopped": [r.stopped for r in records if r.stopped is not None],
@@ -182,6 +183,8 @@ class Algorithm2:
                    "log_dq_mean": float(np.mean([r.log_dq for r in records if r.log_dq is not None]))
                    if any(r.log_dq is not None for r in records) else None,
                    "policy_iterations": self.policy_trainer.iteration}
+        if policy_update is not None:
+            figures["policy_update"] = policy_update
         if len(good) < 2:
             figures.update({"real": None, "model_vs_real_bd_before": None, "model_vs_real_bd_after": None,
                             "seconds": time.perf_counter() - start})
@@ -231,6 +234,15 @@ class Algorithm2:
 
     def config_dict(self) -> dict:
         return asdict(self.config)
+
+
+def mark_diverged(records):
+    """A run that blew up is a stopped run, not data: its `stopped` says so. Returns records."""
+    for r in records:
+        if r.stopped is None and len(r.state) and not (np.all(np.isfinite(r.state))
+                                                       and np.abs(r.state).max() <= MAX_MAGNITUDE):
+            r.stopped = "diverged: non-finite or huge states"
+    return records
 
 
 class _BestModel:
