@@ -4,7 +4,7 @@ policy_iteration_ms / policy_iteration_ms_torch_loop: one Algorithm-1 iteration 
 ensemble (L = 5 members, M = 16 samples each, T = 200, 6-D tip state) with the compiled ensemble
 rollout and with the per-step torch graph. With --full: full_iteration_s, one iteration of the
 loop with the defaults (10 s policy update, 10 executions of 2 s in a 2-process pool, 10 s
-dynamics update) — the issue's target is ≤ 60 s. Needs the letters data ($GAMP_DATA_DIR or
+dynamics update), budgeted at ≤ 60 s. Needs the letters data ($GAMP_DATA_DIR or
 ../shared/data).
 """
 

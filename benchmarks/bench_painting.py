@@ -5,8 +5,8 @@ bc_seconds: the CLI's behaviour cloning (300 steps of the three-expert product o
 the product, the block-diagonal discriminator, backward); rollout_ms / backward_ms: its parts;
 execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
 plant; the diagram reused across executions, as the evaluation does) and promp_execution_s the
-same for a ProMP tracker; train_seconds_estimate: bc_seconds + the 90 s adversarial budget, what
-the CLI spends (the issue's target: ≤ 120 s). Torch keeps its default threads, as in the CLI.
+same for a ProMP tracker; train_seconds_estimate_90s_budget: bc_seconds + the 90 s adversarial
+budget, what the CLI spends (budgeted at ≤ 120 s). Torch keeps its default threads, as in the CLI.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from gamp_drake.systems import (Q_LOWER, Q_REFERENCE, Q_UPPER, TORQUE_LIMIT, VEL
                                 add_panda, add_scene_model)
 from gamp_drake.taskspaces import KinematicChain
 
-# The modified-DH table (Craig): per joint i, (a_{i−1}, d_i, α_{i−1}); flange d = 0.107.
+# The Panda datasheet's modified-DH table (Craig): per joint i, (a_{i−1}, d_i, α_{i−1}); flange d = 0.107.
 MDH = [(0, 0.333, 0), (0, 0, -np.pi / 2), (0, 0.316, np.pi / 2), (0.0825, 0, np.pi / 2),
        (-0.0825, 0.384, -np.pi / 2), (0, 0, np.pi / 2), (0.088, 0, np.pi / 2)]
 # Published masses and centres of mass (franka_description / Gaz et al.), links 1–7.

@@ -212,9 +212,7 @@ def atomic_write(path: Path, write, suffix: str = "") -> None:
     killed write's temporary file (one writer per path). Only a new name or an existing regular
     file is written: never a device, FIFO, folder or symlink.
     """
-    path = Path(path)
-    if path.is_symlink() or (path.exists() and not stat.S_ISREG(os.stat(path).st_mode)):
-        raise ValueError(f"{path}: exists and is not a regular file; refusing to write over it")
+    path = refuse_non_regular(Path(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     prefix = f".{path.name}."
     for stale in path.parent.glob(f"{glob.escape(prefix)}*.tmp"):  # left by a killed write
@@ -236,6 +234,14 @@ def atomic_write(path: Path, write, suffix: str = "") -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def refuse_non_regular(path: Path) -> Path:
+    """`path` unless it exists as something other than a regular file (a device, FIFO, folder or
+    symlink), which no writer here replaces."""
+    if path.is_symlink() or (path.exists() and not stat.S_ISREG(os.stat(path).st_mode)):
+        raise ValueError(f"{path}: exists and is not a regular file; refusing to write over it")
+    return path
 
 
 def validate(demos: Demonstrations) -> None:

@@ -82,6 +82,11 @@ def load_letters(source, letters=None, **kwargs) -> dict[str, Demonstrations]:
 
     letters: names to load (e.g. "G,S" or ["G", "S"]); None loads every .mat file found.
     """
+    return {name: load_letter_file(path, **kwargs) for name, path in letter_files(source, letters).items()}
+
+
+def letter_files(source, letters=None) -> dict[str, Path]:
+    """{name: path} of the letters load_letters would read (the files are not opened)."""
     if isinstance(source, (list, tuple)):
         files = [Path(f) for f in source]
     else:
@@ -100,7 +105,7 @@ def load_letters(source, letters=None, **kwargs) -> dict[str, Demonstrations]:
             files = [available[n] for n in names]
     if not files:
         raise FileNotFoundError(f"no letter files (*.mat) in {source}")
-    return {f.stem: load_letter_file(f, **kwargs) for f in files}
+    return {f.stem: f for f in files}
 
 
 def lasa_names() -> list[str]:

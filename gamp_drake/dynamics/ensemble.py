@@ -52,7 +52,7 @@ class PerturbedPointMassEnsemble(PositionVelocityDimensions, nn.Module):
                 raise ValueError(f"surface: expected (height, stiffness > 0, damping ≥ 0) in 3-D, got {surface}")
             surface = tuple(float(v) for v in surface)
         self.surface = surface
-        # inputs="state": g_j(ξ), the model; "state_command": g_j(ξ, u), which can also
+        # inputs="state": g_j(ξ), the paper's model; "state_command": g_j(ξ, u), which can also
         # express a mismatched, anisotropic response to the command (a real arm's task-space
         # inertia is not 3 kg along every axis).
         if inputs not in ("state", "state_command"):

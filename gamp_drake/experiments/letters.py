@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..data import default_data_dir, load_lasa, load_letter_file
-from ..data.loaders import letters_dir
+from ..data.loaders import letter_files
 from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
@@ -101,20 +101,8 @@ def dataset_sources(config: LettersConfig) -> dict:
     bad file fails its own unit only."""
     data_dir = config.data_dir or default_data_dir()
     if data_dir is not None:
-        folder = letters_dir(data_dir)
-        if not folder.is_dir():
-            raise FileNotFoundError(f"letters folder not found: {folder}")
-        available = {p.stem: p for p in sorted(folder.glob("*.mat"))}
-        if not available:
-            raise FileNotFoundError(f"no letter files (*.mat) in {folder}")
-        names = list(available) if config.letters is None else list(config.letters)
-        missing = [n for n in names if n not in available]
-        if missing or not names:
-            raise FileNotFoundError(f"letters {missing or 'none'} not in {folder} "
-                                    f"(available: {','.join(available) or 'none'})")
-        return {n: (lambda path=available[n]: load_letter_file(path)) for n in names}
-    names = list(config.letters or DEFAULT_LASA_SHAPES)
-    return {n: (lambda n=n: load_lasa([n])[n]) for n in names}
+        return {n: (lambda path=path: load_letter_file(path)) for n, path in letter_files(data_dir, config.letters).items()}
+    return {n: (lambda n=n: load_lasa([n])[n]) for n in (config.letters or DEFAULT_LASA_SHAPES)}
 
 
 def build_gamp(demos, config: LettersConfig) -> RobustTrainer:

@@ -39,7 +39,7 @@ SIGMA_LABELS = {1.0: "sigma_1", math.sqrt(2.0): "sigma_1.41", 2.0: "sigma_2"}
 
 @dataclass
 class PaintingConfig:
-    """Settings of the painting experiment (defaults: the issue's protocol)."""
+    """Settings of the painting experiment (defaults: the measured protocol of docs/experiments.md)."""
 
     n_demos: int = 7
     seed: int = 0

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 import gamp_drake as gd
-from gamp_drake.data import LASA_SCALE, LETTERS_DT, LETTERS_SCALE, letters_in_plane, load_lasa, load_letter_file
+from gamp_drake.data import (LASA_SCALE, LETTERS_DT, LETTERS_SCALE, executions_to_demonstrations, letters_in_plane,
+                             load_lasa, load_letter_file)
 from gamp_drake.metrics import distribution_metrics
 from gamp_drake.primitives.plots import plot_loss, plot_samples
 from gamp_drake.primitives.serialization import check_output_file
@@ -219,19 +220,17 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
             if len(record.state):
                 draw_trace(viewer, f"executions/{i}", record.state[:, :3], rgba=(0.9, 0.5, 0.2, 0.7), width=1.5)
         draw_trace(viewer, "pen", first.state[:, :3])
-    frame = np.concatenate([model.demos.positions.reshape(-1, model.control_dim)[:, :3]] +
-                           [r.state[:, :min(3, model.control_dim)] for r in records if len(r.state)])
-    html = export_html(viewer, out / "simulation.html", frame=_pad3(frame) if robot == "pointmass" else frame)
+        # The point-mass scene frames its camera itself (record_point_mass); here: the pen's task.
+        viewer_frame = np.concatenate([model.demos.positions.reshape(-1, 3)] +
+                                      [r.state[:, :3] for r in records if len(r.state)])
+    html = export_html(viewer, out / "simulation.html", frame=viewer_frame if robot == "panda" else None)
     good = [r for r in records if r.stopped is None and len(r.state) >= model.n_steps]
+    files, real = {"html": html.name}, None
     if len(good) >= 2:
-        gd.Demonstrations(np.stack([r.state[:model.n_steps] for r in good]),
-                          np.stack([r.control[:model.n_steps] for r in good]), model.dt,
-                          name="executions").save(out / "executions.npz")
-    real = (distribution_metrics(model.demos.state, np.stack([r.state[:model.n_steps] for r in good]))
-            if len(good) >= 2 else None)
-    files = {"html": html.name}
-    if len(good) >= 2:
+        finished = executions_to_demonstrations(good, name="executions")
+        finished.save(out / "executions.npz")
         files["executions"] = "executions.npz"
+        real = distribution_metrics(model.demos.state, finished.state)
     summary = {"robot": robot, "n_executions": len(records), "n_used": len(good),
                "stopped": [r.stopped for r in records if r.stopped is not None], "real": real, "files": files}
     write_json(out / "simulation.json", summary)
@@ -239,9 +238,6 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
         (f", BD to the demos {real['bd']:.3f}" if real else "") + f"; wrote {html}")
     return summary
 
-
-def _pad3(points):
-    return np.pad(points, [(0, 0), (0, max(0, 3 - points.shape[1]))])
 
 
 # refine ------------------------------------------------------------------------------------

@@ -127,6 +127,11 @@ class FitConfig:
         if self.covariance not in ("expm", "cholesky"):
             raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {self.covariance!r}")
 
+    def parameter_distribution(self) -> UniformParameterDistribution:
+        """p(θ_f) of these ranges."""
+        return UniformParameterDistribution(self.noise_uniform_in, force_noise_std=self.force_noise_std,
+                                            init_position_noise_std=self.init_position_noise_std)
+
     def gain_bounds(self, dt: float) -> tuple[float, float]:
         return self.kp_max_factor * self.mass / dt ** 2, self.kv_max_factor * self.mass / dt
 
@@ -171,10 +176,9 @@ def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
     start = time.perf_counter()
     dynamics = DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
     initial_state = GaussianInitialState.fit(demos)
-    distribution = UniformParameterDistribution(cfg.noise_uniform_in, force_noise_std=cfg.force_noise_std,
-                                                init_position_noise_std=cfg.init_position_noise_std)
+    distribution = cfg.parameter_distribution()
     if cfg.policy == "time_feedback":
-        trainer = build_time_feedback_trainer(demos, cfg, dynamics, initial_state, distribution)
+        trainer = build_time_feedback_trainer(demos, cfg, dynamics, initial_state)
         setup = time.perf_counter() - start
         trainer.train(iterations=cfg.iterations, seconds=cfg.seconds, progress=cfg.progress)
         history = _history(trainer, setup)
@@ -228,8 +232,7 @@ def check_trainable(demos) -> None:
                          "distribution, so it needs demonstrations that differ")
 
 
-def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None,
-                                distribution=None) -> RobustTrainer:
+def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None) -> RobustTrainer:
     """Algorithm 1 for an eq.-15 policy initialized from the demos (what `fit` trains)."""
     check_trainable(demos)
     dynamics = dynamics or DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
@@ -239,11 +242,8 @@ def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_st
                                                     kv_init=2.0 * np.sqrt(kp_init * cfg.mass),
                                                     std_init=cfg.noise_std_init, full_noise=cfg.full_noise,
                                                     kp_max=kp_max, kv_max=kv_max)
-    distribution = distribution or UniformParameterDistribution(
-        cfg.noise_uniform_in, force_noise_std=cfg.force_noise_std,
-        init_position_noise_std=cfg.init_position_noise_std)
-    return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos), distribution,
-                         demos, replace(cfg.algorithm, seed=cfg.seed))
+    return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos),
+                         cfg.parameter_distribution(), demos, replace(cfg.algorithm, seed=cfg.seed))
 
 
 def discriminator_maps(demos):

@@ -8,13 +8,13 @@ import dataclasses
 import hashlib
 import io
 import os
-import stat
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..data import atomic_write
+from ..data.demonstrations import refuse_non_regular
 
 FILE_FORMAT = "gamp_drake"
 FILE_VERSION = 2
@@ -60,9 +60,7 @@ def to_numpy(value):
 def check_output_file(path) -> Path:
     """`path` as a file we may (over)write: a new name, or an existing regular file (never a
     device, a FIFO, a folder or a symlink to one); its folder is created. Raise before any work."""
-    path = Path(path)
-    if path.is_symlink() or (path.exists() and not stat.S_ISREG(os.stat(path).st_mode)):
-        raise ValueError(f"{path}: exists and is not a regular file; refusing to write over it")
+    path = refuse_non_regular(Path(path))
     if path.parent.exists() and not path.parent.is_dir():
         raise ValueError(f"{path.parent}: is not a folder")
     try:

@@ -11,7 +11,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LinearSystem, VectorLogSink
 
-from ..data import Demonstrations, ExecutionRecord
+from ..data import ExecutionRecord
 from ..dynamics import DoubleIntegrator
 from .diagrams import add_policy
 from .visualization import draw_trace, frame_camera
@@ -75,16 +75,6 @@ def point_mass_executor(mass: float | None = None):
         starts = model.sample(n, seed, deterministic=False)[0][:, 0]
         return [runner.run(int(seed) + i, x0) for i, x0 in enumerate(starts)]
     return execute_on_point_mass
-
-
-def records_to_demonstrations(records, dt: float, name: str = "executions") -> Demonstrations | None:
-    """The finished executions (all of the same length) as Demonstrations; None if < 2."""
-    good = [r for r in records if r.stopped is None and len(r.state)]
-    if len(good) < 2:
-        return None
-    n = min(len(r.state) for r in good)
-    return Demonstrations(np.stack([r.state[:n] for r in good]), np.stack([r.control[:n] for r in good]), dt,
-                          name=name)
 
 
 def record_point_mass(meshcat: Meshcat, demos, executions, dt: float, radius: float = 0.01) -> None:

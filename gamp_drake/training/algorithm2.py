@@ -22,7 +22,7 @@ from .generator import EnsembleTrajectoryGenerator
 
 @dataclass
 class Algorithm2Config:
-    """Settings of Algorithm 2 (defaults: the issue's schedule on a 3 kg point-mass model)."""
+    """Settings of Algorithm 2 (defaults: panda-draw's schedule on a 3 kg point-mass model)."""
 
     n_members: int = 5               # L learned models (1: the single-model comparison)
     n_executions: int = 10           # M executions per iteration
@@ -35,7 +35,7 @@ class Algorithm2Config:
     perturbation_std: float = 5.0    # initial perturbation forces (N, std over the demos)
     force_noise_std: float = 1.0     # initial learned force noise (N, every axis; learned per axis)
     surface: tuple | None = None     # (height, stiffness, damping): a known table in the model
-    perturbation_inputs: str = "state"  # "state" (the issue's model) or "state_command"
+    perturbation_inputs: str = "state"  # "state" (the paper's model g(ξ)) or "state_command"
     learn_mass: bool = False         # learn each member's apparent mass per axis too
     mass_spread: float = 0.0         # prior std of the members' log mass ratios (learn_mass)
     # Which axes learn their mass (None: those the demonstrations move along). An axis the task
