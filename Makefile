@@ -10,7 +10,7 @@ install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q -e ".[dev,cluster]"
 	touch $(STAMP)
 
 # The library's main job on bundled data (a LASA shape, no download): import → train → one
@@ -32,6 +32,7 @@ bench: install
 	$(BIN)/python benchmarks/bench_algorithm2.py --full
 	$(BIN)/python benchmarks/bench_painting.py
 	$(BIN)/python benchmarks/bench_cold_start.py
+	$(BIN)/python benchmarks/bench_parallel.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

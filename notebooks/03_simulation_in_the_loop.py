@@ -52,7 +52,7 @@ setup = ExecutionSetup(environment="push", push={"n_pushes": 2, "magnitude": 10.
 
 
 def executor(policy, starts, seeds, discriminator):
-    return execute_many(policy, starts, seeds, setup, processes=2, discriminator=discriminator)
+    return execute_many(policy, starts, seeds, setup, executor=2, discriminator=discriminator)
 
 
 # %% [markdown]

@@ -307,10 +307,13 @@ def test_a_failing_execution_is_reported_not_hung():
     from gamp_drake.systems.hardware import scripted_letter_policy
     policy, _ = scripted_letter_policy(np.zeros((200, 2)), 0.01, reference_tip_position(), 0.0)
     start = time.perf_counter()
-    records = execute_many(policy, [reference_tip_position()] * 2, [0, 1], ExecutionSetup(duration=-1.0),
-                           processes=2)
+    unreachable = reference_tip_position() + np.array([5.0, 0.0, 0.0])  # no arm configuration reaches it
+    records = execute_many(policy, [unreachable, reference_tip_position()], [0, 1], ExecutionSetup(), executor=2)
     assert len(records) == 2 and time.perf_counter() - start < 60
-    assert all(r.stopped for r in records)
+    assert "no arm configuration" in records[0].stopped and len(records[0].state) == 0
+    assert records[1].stopped is None and len(records[1].state) == 200
+    with pytest.raises(ValueError, match="duration"):
+        ExecutionSetup(duration=-1.0)
 
 
 def test_policy_system_names_a_non_finite_state():

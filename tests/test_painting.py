@@ -155,7 +155,7 @@ def test_final_pose_metric_and_test_contexts(demos):
 
 def test_painting_experiment_end_to_end(tmp_path):
     cfg = PaintingConfig(n_demos=3, n_test_contexts=1, n_executions=2, sigma_scales=(2.0,), n_basis=8,
-                         bc_iterations=5, gamp_iterations=1, n_samples=3, processes=2,
+                         bc_iterations=5, gamp_iterations=1, n_samples=3,
                          evaluate_imitation=False)
     summary = run_painting(cfg, tmp_path, progress=False, log=lambda *_: None)
     data = json.loads((tmp_path / "painting.json").read_text())
@@ -177,11 +177,12 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     import gamp_drake.experiments.painting as painting
     from gamp_drake.experiments.cli import main
     seen = {}
-    monkeypatch.setattr(painting, "run_painting", lambda config, out, progress, resume: seen.update(
-        config=config, out=out, resume=resume) or {"failed": {}})
+    monkeypatch.setattr(painting, "run_painting", lambda config, out, progress, resume, executor: seen.update(
+        config=config, out=out, resume=resume, executor=executor) or {"failed": {}})
     assert main(["painting", "--out", str(tmp_path), "--seed", "3", "--test-contexts", "5", "--executions", "4",
-                 "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress", "--resume"]) == 0
-    assert seen["resume"] is True
+                 "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress", "--resume",
+                 "--workers", "3"]) == 0
+    assert seen["resume"] is True and seen["executor"].workers == 3
     cfg = seen["config"]
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
             cfg.evaluate_imitation) == (3, 5, 4, 12.0, False, False)

@@ -6,6 +6,16 @@ import argparse
 import sys
 
 
+def _executor(args, local_workers: int = 2):
+    """The executor of --executor/--workers/--ray-address (a context manager)."""
+    from ..parallel import make_executor
+    workers = args.workers
+    if workers is None and args.executor == "local":
+        workers = local_workers
+    return make_executor(args.executor, workers=workers, address=args.ray_address,
+                         progress=not getattr(args, "no_progress", False))
+
+
 def _letters(args) -> int:
     from .letters import LettersConfig, run_letters
     config = LettersConfig(data_dir=args.data_dir,
@@ -16,15 +26,18 @@ def _letters(args) -> int:
     if checkpoints is None and args.out:
         from pathlib import Path
         checkpoints = Path(args.out).parent / "checkpoints"
-    results = run_letters(config, out=args.out, plots=args.plots, checkpoints=checkpoints,
-                          progress=not args.no_progress, resume=args.resume)
+    with _executor(args, local_workers=1) as executor:
+        results = run_letters(config, out=args.out, plots=args.plots, checkpoints=checkpoints,
+                              progress=not args.no_progress, resume=args.resume, executor=executor)
     return 1 if results["failed"] else 0
 
 
 def _panda_demo(args) -> int:
     from .panda_demo import PandaDemoConfig, run_panda_demo
-    run_panda_demo(PandaDemoConfig(letter=args.letter, data_dir=args.data_dir, contact=args.contact,
-                                   seed=args.seed), args.out)
+    config = PandaDemoConfig(letter=args.letter, data_dir=args.data_dir, contact=args.contact, seed=args.seed,
+                             executions=args.executions)
+    with _executor(args) as executor:
+        run_panda_demo(config, args.out, executor=executor)
     return 0
 
 
@@ -35,8 +48,9 @@ def _moving_object(args) -> int:
                                 adversarial_seconds=args.adversarial_seconds,
                                 imitation_iterations=args.imitation_iterations,
                                 adversarial_iterations=args.adversarial_iterations)
-    results = run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress,
-                                resume=args.resume)
+    with _executor(args, local_workers=1) as executor:
+        results = run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress,
+                                    resume=args.resume, executor=executor)
     return 1 if results["failed"] else 0
 
 
@@ -48,8 +62,9 @@ def _high_dim(args) -> int:
                            imitation_iterations=args.imitation_iterations,
                            iterations_per_eval=args.iterations_per_eval,
                            eval_times_s=tuple(_numbers(args.eval_times, float, "--eval-times")))
-    results = run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress,
-                           resume=args.resume)
+    with _executor(args, local_workers=1) as executor:
+        results = run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress,
+                               resume=args.resume, executor=executor)
     return 1 if results["failed"] else 0
 
 
@@ -64,8 +79,20 @@ def _panda_draw(args) -> int:
                              record_html=not args.no_html, model_inputs=args.model_inputs,
                              learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
-    results = run_panda_draw(config, args.out, progress=not args.no_progress, resume=args.resume)
+    with _executor(args) as executor:
+        results = run_panda_draw(config, args.out, progress=not args.no_progress, resume=args.resume,
+                                 executor=executor)
     return 1 if results["failed"] else 0
+
+
+def _sweep(args) -> int:
+    from .sweep import parse_settings, sweep
+    settings = parse_settings(args.set, args.grid)
+    with _executor(args, local_workers=2) as executor:
+        results = sweep(args.experiment, args.out, seeds=_numbers(args.seeds, int, "--seeds"),
+                        items=args.letters.split(",") if args.letters else None, iterations=args.iterations,
+                        data_dir=args.data_dir, settings=settings, executor=executor)
+    return 0 if results["complete"] else 1
 
 
 def _numbers(text: str, kind, option: str) -> list:
@@ -115,8 +142,10 @@ def _train(args) -> int:
 
 def _simulate(args) -> int:
     from .workflow import simulate
-    summary = simulate(args.model, args.out, robot=args.robot, executions=args.executions, seed=args.seed,
-                       deterministic=args.deterministic, mass=args.mass, meshcat=args.meshcat)
+    with _executor(args) as executor:
+        summary = simulate(args.model, args.out, robot=args.robot, executions=args.executions, seed=args.seed,
+                           deterministic=args.deterministic, mass=args.mass, meshcat=args.meshcat,
+                           executor=executor)
     if args.meshcat:
         input("simulate: press Enter to close the Meshcat server ") if sys.stdin.isatty() else None
     return 0 if summary["n_used"] else 1
@@ -126,8 +155,9 @@ def _refine(args) -> int:
     from .workflow import refine
     options = {"policy_seconds": args.policy_seconds, "dynamics_seconds": args.dynamics_seconds,
                "policy_iterations": args.policy_iterations, "dynamics_iterations": args.dynamics_iterations}
-    refine(args.model, args.out, robot=args.robot, iterations=args.iterations, executions=args.executions,
-           seed=args.seed, mass=args.mass, progress=not args.no_progress, **options)
+    with _executor(args) as executor:
+        refine(args.model, args.out, robot=args.robot, iterations=args.iterations, executions=args.executions,
+               seed=args.seed, mass=args.mass, progress=not args.no_progress, executor=executor, **options)
     return 0
 
 
@@ -135,10 +165,41 @@ def _painting(args) -> int:
     from .painting import PaintingConfig, run_painting
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
-                            bc_iterations=args.bc_iterations, processes=args.processes,
+                            bc_iterations=args.bc_iterations,
                             record_html=not args.no_html, evaluate_imitation=not args.no_imitation)
-    results = run_painting(config, args.out, progress=not args.no_progress, resume=args.resume)
+    with _executor(args) as executor:
+        results = run_painting(config, args.out, progress=not args.no_progress, resume=args.resume,
+                               executor=executor)
     return 1 if results["failed"] else 0
+
+
+_SEQUENTIAL = "(local default: 1 worker, one after the other, as the budgets were measured)"
+EXECUTOR_WORK = {"letters": f"the letters' trainings {_SEQUENTIAL}",
+                 "moving-object": f"the rows' trainings {_SEQUENTIAL}",
+                 "high-dim": f"the dimensions' trainings {_SEQUENTIAL}",
+                 "sweep": "the units (local default: 2 workers, one per core)"}
+
+
+def add_executor_options(parser, what: str) -> None:
+    group = parser.add_argument_group("executor", f"where {what} run")
+    group.add_argument("--executor", choices=["local", "ray"], default="local",
+                       help="local: a process pool on this machine; ray: actors on a Ray cluster "
+                       "(pip install 'gamp_drake[cluster]')")
+    group.add_argument("--workers", type=_workers, default=None,
+                       help="processes (local) or actors (ray; default: the cluster's CPUs)")
+    group.add_argument("--ray-address", default=None,
+                       help="an existing Ray cluster ('auto', 'host:6379', 'ray://host:10001'); default: start "
+                       "a local Ray")
+
+
+def _workers(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -234,6 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--letter", default="GShape", help="LASA shape, or a letter with --data-dir")
     p.add_argument("--data-dir", help="folder of PbDlib letter .mat files")
     p.add_argument("--contact", default="point", choices=["point", "hydroelastic"])
+    p.add_argument("--executions", type=int, default=2, help="executions (the first one recorded)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_panda_demo)
 
@@ -311,12 +373,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamp-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--bc-iterations", type=int, default=300)
     p.add_argument("--no-imitation", action="store_true", help="skip executing the BC initialization")
-    p.add_argument("--processes", type=int, default=2)
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--resume", action="store_true", help="keep the units (training, each method's evaluation) "
                    "an earlier run of the same settings finished in --out")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_painting)
+    p = sub.add_parser("sweep", help="an experiment over a grid of letters × seeds × settings on an executor: one "
+                       "table (mean ± std over seeds) as JSON and CSV, saved as units finish, resumable")
+    p.add_argument("--experiment", required=True,
+                   choices=["letters", "moving-object", "high-dim", "panda-draw", "painting"])
+    p.add_argument("--data-dir", help="folder of PbDlib letter .mat files (default $GAMP_DATA_DIR)")
+    p.add_argument("--letters", help="letters: comma-separated names (default: all found); panda-draw: the letters "
+                   "to draw (default G)")
+    p.add_argument("--seeds", default="0", help="comma-separated seeds")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="every iteration cap of the experiment (reproducible units; the seconds still apply)")
+    p.add_argument("--set", action="append", metavar="NAME=V1,V2",
+                   help="a setting of the experiment's config and its values (a grid axis; one value: fixed); "
+                   "dotted names reach nested configs (algorithm.q_data_shrinkage=0,0.3); repeatable")
+    p.add_argument("--grid", help="a TOML file: [grid] NAME = [values] axes, [fixed] NAME = value settings")
+    p.add_argument("--out", required=True, help="results JSON (its .csv twin beside it); rerun to resume")
+    p.set_defaults(func=_sweep)
+
+    for name in ("simulate", "refine", "letters", "panda-demo", "moving-object", "high-dim", "panda-draw",
+                 "painting", "sweep"):
+        add_executor_options(sub.choices[name], EXECUTOR_WORK[name] if name in EXECUTOR_WORK else
+                             "the Drake executions (local default: 2 workers, one per core)")
     for command in sub.choices.values():  # every option's default in --help
         for action in command._actions:
             if action.help is None and action.default is not argparse.SUPPRESS:

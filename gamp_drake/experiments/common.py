@@ -9,42 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import atomic_write
-
-
-def json_default(value):
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value)}")
-
-
-def number(value) -> float:
-    """A figure read back from JSON (null stands for NaN or infinity) as a float."""
-    return float("nan") if value is None else float(value)
-
-
-def finite_for_json(value):
-    """JSON has no NaN or infinity: such numbers become null (nested)."""
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    if isinstance(value, np.ndarray):
-        return finite_for_json(value.tolist())
-    if isinstance(value, dict):
-        return {k: finite_for_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [finite_for_json(v) for v in value]
-    return value
-
-
-def write_json(path, data) -> None:
-    """Serialize first (valid JSON: non-finite numbers as null), then write atomically: a
-    failure leaves any previous file intact."""
-    text = json.dumps(finite_for_json(data), indent=2, default=json_default, allow_nan=False).encode()
-    atomic_write(Path(path), lambda f: f.write(text))
+from ..data.jsonio import finite_for_json, json_default, number, write_json  # noqa: F401 (re-exported)
 
 
 def config_hash(config) -> str:
@@ -71,28 +36,81 @@ def resume_results(out, config, resume: bool) -> dict | None:
     return previous
 
 
-def run_units(units: dict, results: dict, done_key: str, out=None, log=print, after_each=None) -> dict:
+def merge_unit(results: dict, update: dict) -> None:
+    """A unit's part of the results, {key: {name: value}}, into the results."""
+    if not isinstance(update, dict):
+        raise TypeError(f"a unit returned {type(update).__name__}, expected its results {{key: {{name: value}}}}")
+    for key, part in update.items():
+        results.setdefault(key, {}).update(part)
+
+
+def run_units(units: dict, results: dict, done_key: str, out=None, log=print, after_each=None,
+              executor=None) -> dict:
     """Run each unit {name: function()} of an experiment that results[done_key] does not hold yet
-    (from an earlier run, --resume): a failure is recorded in results["failed"] with its message
-    and the run goes on; after each unit, after_each(results) and, with `out`, the results are
-    rewritten atomically with `complete` false until the last."""
+    (from an earlier run, --resume). A unit returns its part of the results ({key: {name:
+    value}}, merged here) or None when it wrote into `results` itself (only in this process). A
+    failure is recorded in results["failed"] with its message and the run goes on; after each
+    unit, after_each(results) and, with `out`, the results are rewritten atomically with
+    `complete` false until the last. executor: run the units on it (gamp_drake.parallel; they
+    must then return their part), each merged and saved as it finishes."""
     results["failed"] = {}
-    for name, run in units.items():
+    todo = []
+    for name in units:
         if name in results[done_key]:
             log(f"{name}: kept from the earlier run (--resume)")
-            continue
-        try:
-            run()
-        except Exception as exc:  # one unit's failure does not lose the others'
+        else:
+            todo.append(name)
+
+    def finished(name, update=None, error=None):
+        if error is None:
+            try:
+                if update is not None:
+                    merge_unit(results, update)
+                if name not in results[done_key]:
+                    raise RuntimeError(f"the unit did not write results[{done_key!r}][{name!r}]")
+            except (TypeError, RuntimeError) as exc:
+                error = f"{type(exc).__name__}: {exc}"
+        if error is not None:
             results[done_key].pop(name, None)  # a half-written unit is not a finished one
-            results["failed"][name] = f"{type(exc).__name__}: {exc}"
-            log(f"{name}: failed: {results['failed'][name]}")
+            results["failed"][name] = error
+            log(f"{name}: failed: {error}")
         if after_each is not None:
             after_each(results)
         results["complete"] = False
         if out is not None:
             write_json(out, results)
+
+    if executor is not None and executor.parallel and todo:
+        from ..parallel import TaskFailure
+
+        def on_result(index, value):
+            name = todo[index]
+            if isinstance(value, TaskFailure):
+                finished(name, error=value.message.strip().splitlines()[0] if value.message else "failed")
+            elif value is None:
+                finished(name, error="TypeError: a unit run on an executor must return its results")
+            else:
+                finished(name, value)
+        executor.map(_UnitRunner(units), todo, desc="units", on_result=on_result)
+    else:
+        for name in todo:
+            try:
+                update = units[name]()
+            except Exception as exc:  # one unit's failure does not lose the others'
+                finished(name, error=f"{type(exc).__name__}: {exc}")
+            else:
+                finished(name, update)
     results["complete"] = True
     if out is not None:
         write_json(out, results)
     return results
+
+
+class _UnitRunner:
+    """The units by name, called in a worker."""
+
+    def __init__(self, units: dict):
+        self.units = units
+
+    def __call__(self, name):
+        return self.units[name]()

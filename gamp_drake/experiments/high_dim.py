@@ -115,7 +115,7 @@ def final_state_figures(policy, dynamics, demos, config: HighDimConfig, generato
 
 
 def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = True, log=print,
-                 resume: bool = False) -> dict:
+                 resume: bool = False, executor=None) -> dict:
     """Output paths are checked first; each dimension is a unit: with `out`, the results are
     rewritten atomically after every one (failures recorded, `config_hash`, `complete`), and
     resume=True keeps the dimensions an earlier run of the same config finished (their letter
@@ -137,15 +137,18 @@ def run_high_dim(config: HighDimConfig, out=None, plots=None, progress: bool = T
     # The letter draws of every dimension, in order (cheap): a resumed run skips the training.
     draws = {str(dim): [concatenate_letters(letters, dim, rng) for _ in range(config.n_concatenations)]
              for dim in config.dims}
-    units = {str(dim): (lambda dim=dim: _run_dim(dim, draws[str(dim)], config, results, progress, log))
+    if executor is not None and executor.parallel:
+        progress = False  # the workers' bars would interleave
+    units = {str(dim): (lambda dim=dim: _run_dim(dim, draws[str(dim)], config, progress, log))
              for dim in config.dims}
-    run_units(units, results, "dims", out, log)
+    run_units(units, results, "dims", out, log, executor=executor)
     if plots is not None and results["dims"]:
         plot_high_dim(Path(plots) / "high_dim.png", results)
     return results
 
 
-def _run_dim(dim: int, draws, config: HighDimConfig, results: dict, progress, log) -> None:
+def _run_dim(dim: int, draws, config: HighDimConfig, progress, log) -> dict:
+    """Train and evaluate the runs of one dimension; returns its part of the results."""
     times = [0.0] + list(config.eval_times_s)
     per_run = []
     for c, demos in enumerate(draws):
@@ -176,11 +179,11 @@ def _run_dim(dim: int, draws, config: HighDimConfig, results: dict, progress, lo
             f"{trained:.0f} s ({trainer.iteration} it): log dist {last['log_final_dist']:.2f} "
             f"log std {last['log_final_std']:.2f} diverged {last['diverged']}")
     mean = lambda key: [float(np.mean([r["figures"][i][key] for r in per_run])) for i in range(len(times))]
-    results["dims"][str(dim)] = {
+    return {"dims": {str(dim): {
         "times_s": times, "log_final_dist": mean("log_final_dist"), "log_final_std": mean("log_final_std"),
         "diverged": int(sum(r["figures"][-1]["diverged"] for r in per_run)),
         "diverged_per_time": [int(sum(r["figures"][i]["diverged"] for r in per_run)) for i in range(len(times))],
-        "runs": per_run}
+        "runs": per_run}}}
 
 
 def plot_high_dim(path, results: dict) -> None:

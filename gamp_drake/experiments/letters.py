@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data import default_data_dir, load_lasa, load_letter_file
+from ..data import default_data_dir, lasa_names, load_lasa, load_letter_file
 from ..data.loaders import letter_files
 from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
@@ -102,7 +102,12 @@ def dataset_sources(config: LettersConfig) -> dict:
     data_dir = config.data_dir or default_data_dir()
     if data_dir is not None:
         return {n: (lambda path=path: load_letter_file(path)) for n, path in letter_files(data_dir, config.letters).items()}
-    return {n: (lambda n=n: load_lasa([n])[n]) for n in (config.letters or DEFAULT_LASA_SHAPES)}
+    names = list(config.letters or DEFAULT_LASA_SHAPES)
+    missing = [n for n in names if n not in lasa_names()]
+    if missing:
+        raise FileNotFoundError(f"letters: {missing} are not LASA shapes (no data_dir given; LASA: "
+                                f"{', '.join(lasa_names())})")
+    return {n: (lambda n=n: load_lasa([n])[n]) for n in names}
 
 
 def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
@@ -208,8 +213,10 @@ def plot_letter(path, demos, samples: dict, title: str) -> None:
 
 def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str | Path | None = None,
                 checkpoints: str | Path | None = None, progress: bool = True, log=print,
-                resume: bool = False) -> dict:
+                resume: bool = False, executor=None) -> dict:
     """Train and evaluate every method on each letter; returns the results dictionary.
+    executor: train the letters on it, in parallel (gamp_drake.parallel); default one after
+    the other in this process (the wall-clock budgets were measured so).
 
     Output paths are checked before any work. With `out`, the results file is rewritten
     (atomically) after every letter, with the letters finished so far, the ones that failed
@@ -228,29 +235,31 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     if results is None:
         results = {"config": asdict(config), "config_hash": config_hash(config), "letters": {},
                    "train_seconds": {}, "setup_seconds": {}, "iterations": {}, "fit_seconds": {}}
-    units = {name: (lambda name=name, load=load: _run_letter(name, load(), config, results, plots, checkpoints,
-                                                              progress, log))
+    if executor is not None and executor.parallel:
+        progress = False  # the workers' bars would interleave
+    units = {name: (lambda name=name, load=load: _run_letter(name, load(), config, plots, checkpoints, progress, log))
              for name, load in sources.items()}
 
     def summary(results):
         if results["letters"]:
             results["summary"] = summarize(results["letters"])
-    run_units(units, results, "letters", out, log, after_each=summary)
+    run_units(units, results, "letters", out, log, after_each=summary, executor=executor)
     if results["letters"]:
         log(format_table(results["summary"]))
     return results
 
 
-def _run_letter(name, demos, config: LettersConfig, results: dict, plots, checkpoints, progress, log) -> None:
-    generators, fit_seconds = {}, {}
+def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress, log) -> dict:
+    """Train and evaluate every method on one letter; returns its part of the results."""
+    generators, fit_seconds, part = {}, {}, {}
     for method in config.methods:
         start = time.perf_counter()
         if method == "gamp":
             trainer = build_gamp(demos, config)
             trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
-            results["iterations"][name] = trainer.iteration
-            results["train_seconds"][name] = float(sum(trainer.history["seconds"]))
-            results.setdefault("gamp_gains", {})[name] = trainer.policy.gains_summary(demos.n_steps)
+            part["iterations"] = trainer.iteration
+            part["train_seconds"] = float(sum(trainer.history["seconds"]))
+            part["gamp_gains"] = trainer.policy.gains_summary(demos.n_steps)
             generators[method] = trainer.generator
             if checkpoints is not None:
                 save_checkpoint(Path(checkpoints) / f"{name}.pt", trainer.policy, config,
@@ -261,10 +270,10 @@ def _run_letter(name, demos, config: LettersConfig, results: dict, plots, checkp
             generators[method] = fit_baseline(method, demos, config)
         fit_seconds[method] = time.perf_counter() - start
     if "gamp" in fit_seconds:
-        results["setup_seconds"][name] = fit_seconds["gamp"] - results["train_seconds"][name]
-    results["fit_seconds"][name] = fit_seconds
+        part["setup_seconds"] = fit_seconds["gamp"] - part["train_seconds"]
+    part["fit_seconds"] = fit_seconds
     # Every method is evaluated on the same environments with the same noise draws.
-    results["letters"][name] = {
+    part["letters"] = {
         method: evaluate_sampler(generator_sampler(gen), demos, n_samples=config.n_eval_samples,
                                  seed=config.seed + 1)
         for method, gen in generators.items()}
@@ -273,6 +282,7 @@ def _run_letter(name, demos, config: LettersConfig, results: dict, plots, checkp
                             for env, p in PAPER_ENVIRONMENTS.items()}
                    for method, gen in generators.items()}
         plot_letter(Path(plots) / f"{name}.png", demos, samples, f"{name}: demonstrations vs samples")
-    for method, row in results["letters"][name].items():
+    for method, row in part["letters"].items():
         log(f"{name} {method:8s} ({fit_seconds[method]:.2f} s) | " +
             " | ".join(f"{e} mse {v['mse']:.4f} bd {v['bd']:.3f}" for e, v in row.items()))
+    return {key: {name: value} for key, value in part.items()}

@@ -120,10 +120,11 @@ def evaluate(policy, dynamics, demos) -> dict:
 
 
 def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress: bool = True,
-                      log=print, resume: bool = False) -> dict:
-    """Each row (policy class) is trained and evaluated in turn; with `out`, the results are
-    rewritten atomically after every row (failures recorded per row, `config_hash`, `complete`),
-    and resume=True keeps the rows an earlier run of the same config finished."""
+                      log=print, resume: bool = False, executor=None) -> dict:
+    """Each row (policy class) is trained and evaluated in turn (or on `executor`, in parallel);
+    with `out`, the results are rewritten atomically after every row (failures recorded per row,
+    `config_hash`, `complete`), and resume=True keeps the rows an earlier run of the same config
+    finished."""
     from ..primitives.serialization import check_output_file
     torch.set_num_threads(1)
     for path in [out] + ([Path(plots) / "x"] if plots is not None else []):
@@ -135,16 +136,19 @@ def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress
     if results is None:
         results = {"config": asdict(config), "config_hash": config_hash(config), "rows": {}, "train_seconds": {},
                    "iterations": {}}
-    units = {row: (lambda row=row: _run_row(row, config, train, test, dynamics, results, plots, progress, log))
+    if executor is not None and executor.parallel:
+        progress = False  # the workers' bars would interleave
+    units = {row: (lambda row=row: _run_row(row, config, train, test, dynamics, plots, progress, log))
              for row in config.rows}
-    run_units(units, results, "rows", out, log)
+    run_units(units, results, "rows", out, log, executor=executor)
     if results["rows"]:
         log(format_table(results["rows"]))
     return results
 
 
-def _run_row(row, config, train, test, dynamics, results, plots, progress, log) -> None:
-    rollouts = {}
+def _run_row(row, config, train, test, dynamics, plots, progress, log) -> dict:
+    """Train and evaluate one policy class; returns its part of the results."""
+    rollouts, results = {}, {"train_seconds": {}, "iterations": {}, "rows": {}}
     policy = build_policy(row, config, train)
     start = time.perf_counter()
     fit_behaviour_cloning(policy, train, iterations=config.imitation_iterations or 10 ** 9,
@@ -181,6 +185,7 @@ def _run_row(row, config, train, test, dynamics, results, plots, progress, log) 
         from .moving_object_plots import plot_flow_fields
         plot_flow_fields(Path(plots) / f"flow_{row}.png", policies, dynamics, train, test,
                          {v: rollouts[row, v] for v in VARIANTS}, title=row)
+    return results
 
 
 def format_table(rows: dict) -> str:

@@ -68,7 +68,6 @@ class PaintingConfig:
     promp_gains: tuple = (100.0, 20.0)  # joint PD (1/s², 1/s) around each sampled trajectory
     # Metric: covariance floor of the final-pose Gaussians ((m², rad²): 2 mm, 0.01 rad).
     bd_reg: tuple = (4e-6, 1e-4)
-    processes: int = 2
     record_html: bool = True
     evaluate_imitation: bool = True   # also execute the BC initialization (the "imitation" row)
 
@@ -124,7 +123,7 @@ def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
 
 
 def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: PaintingConfig,
-             duration: float) -> tuple[dict, dict, dict]:
+             duration: float, executor=None) -> tuple[dict, dict, dict]:
     """Run the executions of every context column; (rows {column: {mean, std, per_context}},
     failure counts {column: {executions, failed, reasons}}, the first context's final poses
     and number of stopped runs per column, for the plot)."""
@@ -132,7 +131,7 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
     rows, failures, first = {}, {}, {}
     for column, ctx in contexts.items():
         policies, seeds = make_jobs(column, ctx)
-        runs = execute_painting_many(policies, ctx, seeds, duration, processes=config.processes)
+        runs = execute_painting_many(policies, ctx, seeds, duration, executor=executor)
         bds, n_fail, reasons = [], 0, []
         for c, executions in zip(ctx, runs):
             n_fail += sum(e.failure is not None for e in executions)
@@ -155,11 +154,13 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
     return rows, failures, first
 
 
-def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, resume: bool = False) -> dict:
+def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, resume: bool = False,
+                 executor=None) -> dict:
     """Training (its checkpoints) and each method's evaluation are units: painting.json is
     rewritten atomically after every one (failures recorded, `config_hash`, `complete`), and
     resume=True keeps the units an earlier run of the same config finished (the trained
-    policies come back from their checkpoints)."""
+    policies come back from their checkpoints). executor: where the executions run
+    (gamp_drake.parallel; default a local pool of 2 processes)."""
     from ..baselines.promp import ContextualProMP
     from ..primitives.serialization import check_output_file
     from ..training import load_checkpoint, save_checkpoint
@@ -211,7 +212,7 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, 
         jobs = promp_jobs if method == "promp" else (
             lambda column, ctx: ([trained_policy(method)] * len(ctx), seeds(column, ctx)))
         start = time.perf_counter()
-        rows, failures, finals = evaluate(method, jobs, contexts, demo_final, config, duration)
+        rows, failures, finals = evaluate(method, jobs, contexts, demo_final, config, duration, executor)
         log(f"painting: {method} executions in {time.perf_counter() - start:.0f} s")
         results["units"][method] = {"rows": rows, "failures": failures,
                                     "finals": {c: [f.tolist(), n] for c, (f, n) in finals.items()}}

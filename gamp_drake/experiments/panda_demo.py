@@ -10,7 +10,7 @@ import numpy as np
 
 from ..data import atomic_write, default_data_dir, lasa_names, load_lasa, load_letters
 from ..systems.hardware import (build_hardware_diagram, executions_to_demonstrations,
-                                reference_tip_position, run_hardware, scripted_letter_policy)
+                                reference_tip_position, run_hardware, run_hardware_many, scripted_letter_policy)
 from ..systems.visualization import diagram_picture, draw_trace, export_html
 
 
@@ -25,7 +25,9 @@ class PandaDemoConfig:
     executions: int = 2
 
 
-def run_panda_demo(config: PandaDemoConfig, out, log=print) -> dict:
+def run_panda_demo(config: PandaDemoConfig, out, log=print, executor=None) -> dict:
+    """The first execution is recorded in Meshcat here; the others run on `executor`
+    (gamp_drake.parallel; default a local pool of 2 processes)."""
     from pydrake.geometry import Meshcat
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -45,8 +47,9 @@ def run_panda_demo(config: PandaDemoConfig, out, log=print) -> dict:
     policy, target = scripted_letter_policy(path, demos.dt, tip, tip[2])
     meshcat = Meshcat()
     hw = build_hardware_diagram(policy, demos.time_span, contact=config.contact, meshcat=meshcat)
-    records = [run_hardware(hw, config.duration, seed=config.seed + i, record=(i == 0))
-               for i in range(config.executions)]
+    records = [run_hardware(hw, config.duration, seed=config.seed, record=True)]
+    records += run_hardware_many(policy, config.seed + np.arange(1, config.executions), config.duration,
+                                 policy_duration=demos.time_span, contact=config.contact, executor=executor)
     draw_trace(meshcat, "reference", target, rgba=(0.6, 0.6, 0.6, 1.0))
     draw_trace(meshcat, "pen", records[0].state[:, :3])
     html = export_html(meshcat, out / "panda_demo.html", frame=np.vstack([target, records[0].state[:, :3]]))

@@ -57,7 +57,6 @@ class PandaDrawConfig:
     single_model_inits: int = 3
     single_model_iterations: int = 1
     scale: float = 0.5
-    processes: int = 2
     record_html: bool = True
     push_force: float = 10.0        # push: each of the two pushes' magnitude (N) and duration (s)
     push_duration: float = 0.2
@@ -130,7 +129,7 @@ def initial_model(demos, algorithm_config: Algorithm2Config) -> GampModel:
     return GampModel.untrained(demos, policy, algorithm_config.mass)
 
 
-def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, progress: bool, log,
+def run_loop(demos, setup, algorithm_config, iterations: int, executor, progress: bool, log,
              record=None, final_update: bool = False):
     """gamp_drake.refine on the Panda with panda-draw's per-iteration figures; returns the
     Algorithm2 loop and, per iteration, its policy's gain profiles and the updated ensemble's
@@ -149,7 +148,7 @@ def run_loop(demos, setup, algorithm_config, iterations: int, processes: int, pr
             f"{_fmt(figures, 'model_vs_real_bd_before')} → {_fmt(figures, 'model_vs_real_bd_after')} | "
             f"kp {figures['gains']['kp_mean']:.0f} kv {figures['gains']['kv_mean']:.0f} | log D_q "
             f"{figures['log_dq_mean']:.3g} | stopped {len(figures['stopped'])} | {figures['seconds']:.1f} s")
-    refine(initial_model(demos, algorithm_config), panda_executor(setup, processes), iterations=iterations,
+    refine(initial_model(demos, algorithm_config), panda_executor(setup, executor), iterations=iterations,
            executions=algorithm_config.n_executions, seed=algorithm_config.seed, config=algorithm_config,
            progress=progress, callback=after_iteration, final_update=final_update, evaluate_final=False)
     return state["loop"], snapshots
@@ -166,7 +165,8 @@ def _gain_profiles(policy, n_steps: int) -> dict:
     return {"kp": kp.numpy().copy(), "kv": kv.numpy().copy(), "std": std.numpy().copy()}
 
 
-def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print, resume: bool = False) -> dict:
+def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=print, resume: bool = False,
+                   executor=None) -> dict:
     """The ensemble loop, the single-model comparison (one unit per initialization) and the push
     control, each a unit: results.json is rewritten atomically after every one (failures
     recorded, `config_hash`, `complete`), and resume=True keeps the units an earlier run of the
@@ -203,7 +203,7 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
 
     def ensemble_unit():
         loop, snapshots = run_loop(demos, setup, config.algorithm(config.ensemble, config.seed, surface),
-                                   config.iterations, config.processes, progress, log,
+                                   config.iterations, executor, progress, log,
                                    record if config.record_html else None)
         # The last policy and the ensemble after the last update (PerturbedPointMassEnsemble.from_dict
         # with the extra's "ensemble" and "ensemble_state" rebuilds it), with the config.
@@ -225,12 +225,12 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
     def single_unit(k):
         log(f"single model, initialization {k}")
         single, _ = run_loop(demos, setup, config.algorithm(1, config.seed + 1 + k, surface),
-                             config.single_model_iterations, config.processes, progress, log)
+                             config.single_model_iterations, executor, progress, log)
         results["units"][f"single_{k}"] = {"seed": config.seed + 1 + k, "iterations": single.history}
 
     def push_control_unit():
         log("push control: the first update with and without the pushes (same policy and seeds)")
-        figures, control_gains = run_push_control(config, demos, setup, surface, log)
+        figures, control_gains = run_push_control(config, demos, setup, surface, log, executor)
         noise = [figures[b]["force_noise_std_per_axis"] for b in ("without_pushes", "with_pushes")]
         plot_gains(out / "push_control_gains.png", *control_gains, demos.dt, labels=("without pushes", "with pushes"),
                    title="the next policy", model_noise=None if None in noise else noise)
@@ -260,7 +260,7 @@ def _summarize(results: dict) -> None:
         results["push_control"] = units["push_control"]
 
 
-def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
+def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print, executor=None):
     """The pushes' effect on the next policy, with common random numbers.
 
     The paper's claim (in `push`, the update infers a higher stochasticity and the next policy
@@ -277,7 +277,7 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print):
     branches, profiles = {}, {}
     for name, branch_setup in (("without_pushes", replace(setup, environment="free")), ("with_pushes", setup)):
         # Step caps make both branches start from the same first policy (a deterministic run).
-        loop, snapshots = run_loop(demos, branch_setup, acfg, 1, config.processes, False, lambda *_: None,
+        loop, snapshots = run_loop(demos, branch_setup, acfg, 1, executor, False, lambda *_: None,
                                    final_update=True)
         first = loop.history[0]
         first_gains = snapshots[0]["gains"]

@@ -176,9 +176,10 @@ def model_summary(model) -> dict:
 # simulate ----------------------------------------------------------------------------------
 def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, seed: int = 0,
              deterministic: bool = False, mass: float | None = None, meshcat: bool = False,
-             log=print) -> dict:
+             log=print, executor=None) -> dict:
     """Run a model in a Drake diagram: a point mass (its LinearSystem under the policy's
-    add_policy) or the hardware-equivalent Panda; writes DIR/simulation.html (a self-contained
+    add_policy) or the hardware-equivalent Panda (the runs after the recorded one on `executor`,
+    default a local pool of 2 processes); writes DIR/simulation.html (a self-contained
     Meshcat recording, camera on the task), DIR/executions.npz and DIR/simulation.json. With
     meshcat=True the live Meshcat URL is printed before the runs."""
     from pydrake.geometry import Meshcat
@@ -213,7 +214,7 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
                              f"{model.control_dim}-D (import with --plane panda)")
         setup = ExecutionSetup()
         first, _ = execute(model.policy, model.demos.state[0, 0, :3], seed, setup, meshcat=viewer)
-        records = [first] + (panda_executor(setup)(model, executions - 1, seed + 1) if executions > 1 else [])
+        records = [first] + (panda_executor(setup, executor)(model, executions - 1, seed + 1) if executions > 1 else [])
         for i, demo in enumerate(model.demos.positions):
             draw_trace(viewer, f"demos/{i}", demo, rgba=(0.55, 0.55, 0.55, 1.0), width=2.0)
         for i, record in enumerate(records[1:]):
@@ -242,9 +243,9 @@ def simulate(model_path, out, *, robot: str = "pointmass", executions: int = 5, 
 
 # refine ------------------------------------------------------------------------------------
 def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, executions: int = 10, seed: int = 0,
-           mass: float | None = None, progress: bool = True, log=print, **options) -> dict:
-    """gd.refine against the Panda (hardware-equivalent diagram) or a Drake point mass of
-    `mass` kg; writes DIR/model.gamp (the refined model), DIR/refine.json (the report) and
+           mass: float | None = None, progress: bool = True, log=print, executor=None, **options) -> dict:
+    """gd.refine against the Panda (hardware-equivalent diagram; its executions on `executor`,
+    default a local pool of 2 processes) or a Drake point mass of `mass` kg; writes DIR/model.gamp (the refined model), DIR/refine.json (the report) and
     DIR/refine.png (the demos under the first and the refined policy's executions)."""
     out = Path(out)
     for name in ("model.gamp", "refine.json", "refine.png"):
@@ -255,7 +256,7 @@ def refine(model_path, out, *, robot: str = "panda", iterations: int = 1, execut
         raise ValueError(f"--mass: expected a finite number of kg > 0, got {mass}")
     model = gd.load(model_path)
     if robot == "panda":
-        execute_fn = panda_executor()
+        execute_fn = panda_executor(executor=executor)
     elif robot == "pointmass":
         execute_fn = point_mass_executor(mass)
     else:

@@ -1,6 +1,9 @@
-"""Executors for many independent simulations and trainings: a local process pool that always
-returns (failures and time limits reported per item)."""
+"""Executors for many independent simulations and trainings, one interface: map(fn, items) with
+per-item time limits, failures reported per item, results in input order. `local`: a process
+pool on this machine (the default); `ray`: actors on a Ray cluster (extra `cluster`)."""
 
-from .local import LocalExecutor, TaskFailure
+from .base import BACKENDS, Executor, TaskFailure, as_executor, make_executor
+from .local import LocalExecutor
+from .ray_executor import RayExecutor
 
-__all__ = ["LocalExecutor", "TaskFailure"]
+__all__ = ["BACKENDS", "Executor", "LocalExecutor", "RayExecutor", "TaskFailure", "as_executor", "make_executor"]

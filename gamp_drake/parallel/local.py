@@ -7,20 +7,11 @@ import multiprocessing
 import os
 import signal
 import time
-import traceback
-from dataclasses import dataclass
 from multiprocessing.connection import wait
 
 from tqdm.auto import tqdm
 
-
-@dataclass(frozen=True)
-class TaskFailure:
-    """An item that did not produce a result: why (the exception, the time limit, a dead
-    worker), and its index in the input."""
-
-    index: int
-    message: str
+from .base import Executor, TaskFailure, check_retries, check_time_limit, check_workers, failure_message
 
 
 def _worker(connection, fn, items) -> None:
@@ -36,55 +27,62 @@ def _worker(connection, fn, items) -> None:
         try:
             result = (index, True, fn(items[index]))
         except BaseException as exc:  # Drake's assertions raise SystemExit: report, never lose the task
-            result = (index, False, f"{type(exc).__name__}: {exc}")
+            result = (index, False, failure_message(exc))
         try:
             connection.send(result)
         except Exception as exc:  # an unpicklable result
             connection.send((index, False, f"result not transferable: {type(exc).__name__}: {exc}"))
 
 
-class LocalExecutor:
+class LocalExecutor(Executor):
     """map(fn, items) over `workers` forked processes (fn and items are inherited, not pickled;
     results come back pickled). time_limit: seconds one item may take before its worker is killed
-    and the item reported as failed; a worker that dies is replaced. workers ≤ 1 runs in this
-    process (no time limit). An item whose worker dies while it runs is reported, not retried
-    (it may be what killed the worker)."""
+    and the item reported as failed; a worker that dies is replaced, and the item it was running
+    is run again up to `retries` times (then reported: it may be what kills the workers).
+    workers = 1 runs in this process (no time limit)."""
 
     def __init__(self, workers: int = 2, time_limit: float | None = None, progress: bool = False,
-                 desc: str = "tasks"):
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"workers: expected an integer ≥ 1, got {workers!r}")
-        if time_limit is not None and not (time_limit > 0 and time_limit < float("inf")):
-            raise ValueError(f"time_limit: expected a finite number of seconds > 0, got {time_limit!r}")
-        self.workers, self.time_limit, self.progress, self.desc = workers, time_limit, progress, desc
+                 desc: str = "tasks", retries: int = 1):
+        self.workers = check_workers(workers)
+        self.time_limit = check_time_limit(time_limit)
+        self.retries = check_retries(retries)
+        self.progress, self.desc = progress, desc
 
-    def map(self, fn, items) -> list:
+    def map(self, fn, items, *, time_limit=..., desc: str | None = None, on_result=None) -> list:
         items = list(items)
-        bar = tqdm(total=len(items), desc=self.desc, disable=None if self.progress else True, leave=False)
+        limit = self.time_limit if time_limit is ... else check_time_limit(time_limit)
+        bar = tqdm(total=len(items), desc=desc or self.desc, disable=None if self.progress else True, leave=False)
+
+        def finish(index, result):
+            results[index] = result
+            bar.update(1)
+            if on_result is not None:
+                on_result(index, result)
+        results: list = [None] * len(items)
         try:
             if self.workers <= 1:
-                return [self._inline(fn, item, i, bar) for i, item in enumerate(items)]
-            return self._pool(fn, items, bar)
+                for i, item in enumerate(items):
+                    finish(i, self._inline(fn, item, i))
+            else:
+                self._pool(fn, items, limit, finish)
+            return results
         finally:
             bar.close()
 
     @staticmethod
-    def _inline(fn, item, index, bar):
+    def _inline(fn, item, index):
         try:
             return fn(item)
         except KeyboardInterrupt:
             raise
         except BaseException as exc:
-            return TaskFailure(index, f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}")
-        finally:
-            bar.update(1)
+            return TaskFailure(index, failure_message(exc))
 
-    def _pool(self, fn, items, bar) -> list:
+    def _pool(self, fn, items, limit, finish) -> None:
         context = multiprocessing.get_context("fork")
-        results: list = [None] * len(items)
         pending = list(range(len(items)))[::-1]
+        attempts = [0] * len(items)
         busy = {}  # connection → (process, index, start time)
-        idle = []
 
         def start_worker():
             parent, child = context.Pipe()
@@ -93,8 +91,7 @@ class LocalExecutor:
             child.close()
             return parent, process
 
-        workers = [start_worker() for _ in range(min(self.workers, len(items)))]
-        idle = list(workers)
+        idle = [start_worker() for _ in range(min(self.workers, len(items)))]
         done = 0
         try:
             while done < len(items):
@@ -111,43 +108,46 @@ class LocalExecutor:
                         continue
                     busy[connection] = (process, index, time.monotonic())
                 timeout = None
-                if self.time_limit is not None:
+                if limit is not None:
                     now = time.monotonic()
-                    timeout = max(0.0, min(start + self.time_limit - now for _, _, start in busy.values()))
-                ready = wait(list(busy), timeout)
-                for connection in ready:
+                    timeout = max(0.0, min(start + limit - now for _, _, start in busy.values()))
+                for connection in wait(list(busy), timeout):
                     process, index, _ = busy.pop(connection)
                     try:
                         got, ok, value = connection.recv()
-                        results[got] = value if ok else TaskFailure(got, value)
-                        idle.append((connection, process))
                     except (EOFError, OSError):  # the worker died mid-task
                         connection.close()
                         process.join(1.0)
-                        results[index] = TaskFailure(index, f"worker died (exit code {process.exitcode})")
                         idle.append(start_worker())
+                        attempts[index] += 1
+                        if attempts[index] <= self.retries:
+                            pending.append(index)
+                            continue
+                        got, ok, value = index, False, (f"worker died (exit code {process.exitcode}) "
+                                                        f"{attempts[index]} time(s) running this item")
+                    else:
+                        idle.append((connection, process))
+                    finish(got, value if ok else TaskFailure(got, value))
                     done += 1
-                    bar.update(1)
-                if self.time_limit is not None:
+                if limit is not None:
                     now = time.monotonic()
-                    for connection in [c for c, (_, _, start) in busy.items() if now - start > self.time_limit]:
+                    for connection in [c for c, (_, _, start) in busy.items() if now - start > limit]:
                         process, index, _ = busy.pop(connection)
                         os.kill(process.pid, signal.SIGKILL)
                         process.join(1.0)
                         connection.close()
-                        results[index] = TaskFailure(index, f"time limit exceeded ({self.time_limit:g} s)")
                         idle.append(start_worker())
+                        finish(index, TaskFailure(index, f"time limit exceeded ({limit:g} s)"))
                         done += 1
-                        bar.update(1)
         finally:
-            for connection, process in idle + [(c, p) for c, (p, _, _) in busy.items()]:
+            everyone = idle + [(c, p) for c, (p, _, _) in busy.items()]
+            for connection, _ in everyone:
                 try:
                     connection.send(None)
                 except (OSError, ValueError):
                     pass
-            for connection, process in idle + [(c, p) for c, (p, _, _) in busy.items()]:
+            for _, process in everyone:
                 process.join(2.0)
                 if process.is_alive():
                     process.kill()
                     process.join(1.0)
-        return results

@@ -129,6 +129,17 @@ class ProductSnapshot:
         self.prior_precision = policy.prior_precision
         self._cached_context, self._maps = None, None
 
+    def __getstate__(self) -> dict:
+        # Shipped to other processes as data: the maps' configs, not torch modules.
+        state = dict(self.__dict__, _cached_context=None, _maps=None)
+        state["task_maps"] = [m.config() for m in self.task_maps]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        from ..taskspaces.maps import task_map_from_config
+        self.__dict__.update(state)
+        self.task_maps = [task_map_from_config(c) for c in state["task_maps"]]
+
     def _affine_maps(self, context):
         key = None if context is None else np.asarray(context, float)
         if self._maps is None or (key is not None and not np.array_equal(key, self._cached_context)):
@@ -273,6 +284,22 @@ class TimeProductSnapshot:
                           for term in policy.terms(policy.phase(np.arange(n) * period))]
         self.policy, self.period, self.n_updates = policy, float(period), n
         self.state_dim, self.control_dim, self.context_dim = policy.state_dim, policy.control_dim, policy.context_dim
+
+    def __getstate__(self) -> dict:
+        # Shipped to other processes as data: the policy's config and arrays, not torch modules.
+        state = dict(self.__dict__)
+        state["terms"] = [tuple(x.numpy() for x in term) for term in self.terms]
+        state["policy"] = (self.policy.config(),
+                           {k: v.detach().numpy() for k, v in self.policy.state_dict().items()})
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        from .registry import policy_from_config
+        self.__dict__.update(state)
+        config, weights = state["policy"]
+        self.policy = policy_from_config(config)
+        self.policy.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+        self.terms = [tuple(torch.from_numpy(x) for x in term) for term in state["terms"]]
 
     def index(self, time: float) -> int:
         return min(max(int(time / self.period + 1e-9), 0), self.n_updates - 1)

@@ -92,11 +92,18 @@ class CartesianForceController(LeafSystem):
                           else R_desired)
         self.k_o, self.d_o = orientation_gains
         self.k_n, self.d_n = posture_gains
-        self.q_ref = Q_REFERENCE if q_ref is None else np.asarray(q_ref, float)
+        self.set_posture_reference(Q_REFERENCE if q_ref is None else q_ref)
         self.torque_limit = np.asarray(torque_limit, float)
         self.robot_state_port = self.DeclareVectorInputPort("robot_state", 2 * nq)
         self.force_port = self.DeclareVectorInputPort("force", 3)
         self.DeclareVectorOutputPort("torque", nq, self._calc)
+
+    def set_posture_reference(self, q_ref) -> None:
+        """The null-space posture target (between runs of a built diagram)."""
+        q_ref = np.asarray(q_ref, float)
+        if q_ref.shape != (self.kin.nq,) or not np.all(np.isfinite(q_ref)):
+            raise ValueError(f"q_ref: expected {self.kin.nq} finite joint positions, got shape {q_ref.shape}")
+        self.q_ref = q_ref.copy()
 
     def _calc(self, context, output: BasicVector):
         x = self.robot_state_port.Eval(context)

@@ -21,17 +21,23 @@ class DiscriminatorSystem(LeafSystem):
                  control_dim: int, period: float, features: str = "state_control",
                  time_reduction: str = "mean"):
         super().__init__()
-        if q_data.batched or q_samples.batched:
-            raise ValueError("q_data/q_samples: expected unbatched models (one per run)")
-        self.models = [(m._mean[:, 0], m._precision[:, 0], m._const[:, 0]) for m in (q_data, q_samples)]
         self.features, self.time_reduction = features, time_reduction
-        self.n_steps = q_data.n_steps
+        self.set_models(q_data, q_samples)
         self.state_port = self.DeclareVectorInputPort("state", state_dim)
         self.command_port = self.DeclareVectorInputPort("command", control_dim)
         # [Σ log q_data, Σ log q_samples, number of steps]
         self._sums = self.DeclareDiscreteState(3)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareVectorOutputPort("log_densities", 3, self._output, {self.xd_ticket()})
+
+    def set_models(self, q_data: TimeGaussian, q_samples: TimeGaussian) -> None:
+        """Monitor with other q_data, q_samples (between runs of a built diagram)."""
+        if q_data.batched or q_samples.batched:
+            raise ValueError("q_data/q_samples: expected unbatched models (one per run)")
+        if hasattr(self, "n_steps") and q_data.n_steps != self.n_steps:
+            raise ValueError(f"q_data: expected {self.n_steps} steps, as the diagram's, got {q_data.n_steps}")
+        self.models = [(m._mean[:, 0], m._precision[:, 0], m._const[:, 0]) for m in (q_data, q_samples)]
+        self.n_steps = q_data.n_steps
 
     def _update(self, context, discrete_state):
         sums = context.get_discrete_state(self._sums).get_value().copy()

@@ -1,9 +1,10 @@
 """Executions on the hardware-equivalent diagram for Algorithm 2: random arm configurations for a
-given tip position (the hidden variable), external pushes, and a process pool."""
+given tip position (the hidden variable), external pushes, and many executions on an executor."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import functools
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -15,8 +16,9 @@ from pydrake.solvers import Solve
 from pydrake.systems.framework import LeafSystem
 
 from ..data import ExecutionRecord
-from ..parallel import LocalExecutor, TaskFailure
+from ..parallel import TaskFailure, as_executor
 from .hardware import build_hardware_diagram, run_hardware
+from .policy_system import FrozenPolicy
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
 PEN_DOWN = RotationMatrix(RollPitchYaw(np.pi, 0.0, 0.0))
@@ -53,19 +55,25 @@ def arm_configuration_for_tip(position, rng: np.random.Generator, spread: float 
 class PushDisturbance(LeafSystem):
     """Short external pushes on a body: `n_pushes` forces of `magnitude` N lasting `duration` s,
     at times uniform in [0.1, horizon − duration] s and in uniformly random horizontal-ish
-    directions, drawn once from `seed` at construction (the output is a function of time)."""
+    directions, drawn from `seed` at construction or by reseed (the output is a function of
+    time)."""
 
     def __init__(self, body_index, horizon: float, seed: int, n_pushes: int = 2,
                  magnitude: float = 10.0, duration: float = 0.2):
         super().__init__()
-        rng = np.random.default_rng(seed)
         self.body_index, self.duration = body_index, float(duration)
-        self.starts = np.sort(rng.uniform(0.1, max(horizon - duration, 0.11), n_pushes))
-        d = rng.standard_normal((n_pushes, 3)) * np.array([1.0, 1.0, 0.3])
-        self.forces = magnitude * d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.horizon, self.n_pushes, self.magnitude = float(horizon), int(n_pushes), float(magnitude)
+        self.reseed(seed)
         self.DeclareAbstractOutputPort("spatial_forces",
                                        lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
                                        self._calc)
+
+    def reseed(self, seed: int) -> None:
+        """Draw the pushes of `seed` (between runs of a built diagram)."""
+        rng = np.random.default_rng(seed)
+        self.starts = np.sort(rng.uniform(0.1, max(self.horizon - self.duration, 0.11), self.n_pushes))
+        d = rng.standard_normal((self.n_pushes, 3)) * np.array([1.0, 1.0, 0.3])
+        self.forces = self.magnitude * d / np.linalg.norm(d, axis=1, keepdims=True)
 
     @staticmethod
     def factory(horizon: float, seed: int, body: str = "panda_hand", **kwargs):
@@ -98,51 +106,118 @@ class ExecutionSetup:
     def __post_init__(self):
         if self.environment not in ("free", "push", "obstacle", "paper"):
             raise ValueError(f"environment: expected free, push, obstacle or paper, got {self.environment!r}")
+        if not (np.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration: expected a finite number of seconds > 0, got {self.duration!r}")
+        if not (np.isfinite(self.configuration_spread) and self.configuration_spread >= 0):
+            raise ValueError(f"configuration_spread: expected a finite number ≥ 0, got {self.configuration_spread!r}")
+
+
+PUSH_SEED_OFFSET = 7919  # the pushes' seed: the execution's seed + this (apart from the noise's)
+
+#: This process's hardware diagrams, one per execution setting: executions in a worker (or in a
+#: loop) rebuild nothing but the simulator; the policy, posture, pushes and monitor are set per run.
+_DIAGRAMS: dict = {}
+
+
+def _setup_key(setup: ExecutionSetup, monitored: bool) -> str:
+    return repr((sorted(asdict(setup).items()), monitored))
+
+
+def _hardware(policy, setup: ExecutionSetup, q0, seed: int, discriminator):
+    key = _setup_key(setup, discriminator is not None)
+    hw = _DIAGRAMS.get(key)
+    if hw is None:
+        hw = _build_execution_diagram(policy, setup, q0, seed, discriminator, meshcat=None)
+        if len(_DIAGRAMS) >= 4:
+            _DIAGRAMS.pop(next(iter(_DIAGRAMS)))
+        _DIAGRAMS[key] = hw
+        return hw
+    hw.policy.set_policy(policy)
+    hw.controller.set_posture_reference(q0)
+    if hw.disturbance is not None:
+        hw.disturbance.reseed(seed + PUSH_SEED_OFFSET)
+    if discriminator is not None:
+        hw.discriminator.set_models(*discriminator)
+    return hw
+
+
+def _build_execution_diagram(policy, setup: ExecutionSetup, q0, seed: int, discriminator, meshcat):
+    box = None
+    if setup.box_pose is not None:
+        x, y, z, yaw = setup.box_pose
+        box = RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])
+    disturbance = (PushDisturbance.factory(setup.duration, seed + PUSH_SEED_OFFSET, **setup.push)
+                   if setup.environment == "push" else None)
+    return build_hardware_diagram(policy, setup.duration, contact=setup.contact, box_pose=box, meshcat=meshcat,
+                                  force_controller={"q_ref": q0}, disturbance=disturbance,
+                                  discriminator=discriminator, policy_period=POLICY_PERIOD)
 
 
 def execute(policy, initial_position, seed: int, setup: ExecutionSetup, meshcat=None,
             discriminator=None):
     """One execution from the tip at `initial_position` (at rest), in a random arm
     configuration; returns (ExecutionRecord, joint configuration). discriminator: (q_data,
-    q_samples) to monitor the run (ExecutionRecord.log_dq)."""
+    q_samples) to monitor the run (ExecutionRecord.log_dq). Without meshcat, the diagram built
+    for the same setup in this process is reused (the results are those of a fresh build)."""
     rng = np.random.default_rng(seed)
-    q0 = arm_configuration_for_tip(initial_position, rng, setup.configuration_spread)
-    box = None
-    if setup.box_pose is not None:
-        x, y, z, yaw = setup.box_pose
-        box = RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])
-    disturbance = (PushDisturbance.factory(setup.duration, seed + 7919, **setup.push)
-                   if setup.environment == "push" else None)
-    hw = build_hardware_diagram(policy, setup.duration, contact=setup.contact, box_pose=box, meshcat=meshcat,
-                                force_controller={"q_ref": q0}, disturbance=disturbance,
-                                discriminator=discriminator)
+    q0 = arm_configuration_for_tip(initial_position, rng, setup.configuration_spread, _ik_plant())
+    if meshcat is None:
+        hw = _hardware(policy, setup, q0, seed, discriminator)
+    else:
+        hw = _build_execution_diagram(policy, setup, q0, seed, discriminator, meshcat)
     record = run_hardware(hw, setup.duration, seed=seed, record=meshcat is not None, initial_positions=q0,
                           max_joint_speed=setup.max_joint_speed)
     return record, q0
 
 
-def _execute_job(job):
-    record, _ = execute(*job)
-    return record
+@functools.lru_cache(maxsize=1)
+def _ik_plant():
+    plant = MultibodyPlant(0.0)
+    panda = add_panda(plant)
+    plant.Finalize()
+    return plant, panda
 
 
-def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, processes: int = 2,
+POLICY_PERIOD = 1e-3  # the policy's feedback period on the hardware diagram (s)
+
+
+@dataclass(frozen=True)
+class ExecutionJob:
+    """What every execution of one call shares, shipped once to each worker: the policy as its
+    numpy table (a FrozenPolicy, not a torch module), the setup and the monitor's models. Called
+    with (initial tip position, seed)."""
+
+    policy: FrozenPolicy
+    setup: ExecutionSetup
+    discriminator: tuple | None = None
+
+    def __call__(self, item):
+        position, seed = item
+        record, _ = execute(self.policy, position, int(seed), self.setup, discriminator=self.discriminator)
+        return record
+
+
+def failed_execution(message: str) -> ExecutionRecord:
+    return ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {message}")
+
+
+def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, executor=None,
                  discriminator=None, time_limit: float | None = 300.0):
-    """Executions from each initial tip position, in a local process pool (one per core); an
-    execution that fails or exceeds `time_limit` wall-clock seconds (a 2 s execution takes
-    about 1 s here) comes back stopped, with the reason."""
-    jobs = [(policy, p, int(s), setup, None, discriminator) for p, s in zip(initial_positions, seeds)]
-    results = LocalExecutor(processes, time_limit=time_limit, desc="executions").map(_execute_job, jobs)
-    return [r if not isinstance(r, TaskFailure) else
-            ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {r.message}")
-            for r in results]
+    """Executions from each initial tip position on an executor (gamp_drake.parallel; an int: a
+    local pool of that many processes; default 2, one per core). The policy travels as its numpy
+    table. An execution that fails or exceeds `time_limit` wall-clock seconds (a 2 s execution
+    takes about 1 s here) comes back stopped, with the reason."""
+    job = ExecutionJob(FrozenPolicy(policy, POLICY_PERIOD, setup.duration), setup, discriminator)
+    items = [(np.asarray(p, float), int(s)) for p, s in zip(initial_positions, seeds)]
+    results = as_executor(executor).map(job, items, time_limit=time_limit, desc="executions")
+    return [failed_execution(r.message) if isinstance(r, TaskFailure) else r for r in results]
 
 
-def panda_executor(setup: ExecutionSetup | None = None, processes: int = 2):
+def panda_executor(setup: ExecutionSetup | None = None, executor=None):
     """`execute(model, n, seed, starts=None, discriminator=None)` for gamp_drake.refine on the
     hardware-equivalent Panda: n executions of the model's policy (a 3-D pen-tip force policy)
     from `starts` (tip positions; default: the starts of demonstrations picked with `seed`),
-    each in a random arm configuration, in a process pool, seeded seed, seed + 1, …; a
+    each in a random arm configuration, on `executor` (see execute_many), seeded seed, seed + 1, …; a
     discriminator (q_data, q_samples) monitors the runs (ExecutionRecord.log_dq). Stopped
     executions come back with `stopped` set."""
     setup = setup or ExecutionSetup()
@@ -156,6 +231,6 @@ def panda_executor(setup: ExecutionSetup | None = None, processes: int = 2):
             starts = model.demos.state[picks, 0, :3]
         # Each execution lasts the movement (the model's n_steps at its dt).
         timed = replace(setup, duration=max(setup.duration, model.n_steps * model.dt))
-        return execute_many(model.policy, starts, int(seed) + np.arange(n), timed, processes=processes,
+        return execute_many(model.policy, starts, int(seed) + np.arange(n), timed, executor=executor,
                             discriminator=discriminator)
     return execute_on_panda

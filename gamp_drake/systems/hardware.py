@@ -21,7 +21,7 @@ from ..policies import LinearGaussianController
 from .controllers import CartesianForceController, TaskSpaceState
 from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
 from .diagrams import add_policy
-from .policy_system import PolicySystem
+from .policy_system import FrozenPolicy, PolicySystem
 
 PEN_TIP_RADIUS = 0.005
 TABLE_OFFSET = 0.1  # table centre in front of the reference tip (m)
@@ -41,6 +41,8 @@ class HardwareDiagram:
     record_period: float
     table_height: float
     discriminator: object | None = None
+    controller: object | None = None     # the CartesianForceController (its posture reference)
+    disturbance: object | None = None    # the disturbance system, if any
 
 
 def reference_tip_position() -> np.ndarray:
@@ -133,6 +135,7 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
             *discriminator, state_dim=6, control_dim=3, period=record_period, features="state"))
         builder.Connect(task_state.GetOutputPort("state"), monitor.GetInputPort("state"))
         builder.Connect(pol.GetOutputPort("command"), monitor.GetInputPort("command"))
+    push = None
     if disturbance is not None:
         push = builder.AddNamedSystem("disturbance", disturbance(plant, panda))
         builder.Connect(push.get_output_port(), plant.get_applied_spatial_force_input_port())
@@ -142,7 +145,7 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     diagram = builder.Build()
     diagram.set_name("hardware_equivalent")
     return HardwareDiagram(diagram, plant, panda, pol, state_log, command_log, visualizer, meshcat,
-                           record_period, table_height, monitor)
+                           record_period, table_height, monitor, controller, push)
 
 
 def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
@@ -194,6 +197,46 @@ def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
             hw.discriminator.GetMyContextFromRoot(context))[2])
     return ExecutionRecord(states[:n], commands[:n], hw.record_period,
                            context.get_time() / max(wall, 1e-9), stopped, log_dq)
+
+
+_RUN_DIAGRAMS: dict = {}  # this process's diagrams of HardwareRuns, reused across seeds
+
+
+@dataclass(frozen=True)
+class HardwareRuns:
+    """Runs of one policy on the hardware-equivalent diagram from Q_REFERENCE, one per seed (the
+    policy's noise): what workers receive (the policy as its numpy table), each building the
+    diagram once. Called with a seed."""
+
+    policy: FrozenPolicy
+    duration: float
+    contact: str = "point"
+
+    def __call__(self, seed):
+        key = (self.policy.duration, self.contact)
+        hw = _RUN_DIAGRAMS.get(key)
+        if hw is None:
+            hw = _RUN_DIAGRAMS[key] = build_hardware_diagram(self.policy, self.policy.duration, contact=self.contact)
+            while len(_RUN_DIAGRAMS) > 2:
+                _RUN_DIAGRAMS.pop(next(iter(_RUN_DIAGRAMS)))
+        else:
+            hw.policy.set_policy(self.policy)
+        return run_hardware(hw, self.duration, seed=int(seed))
+
+
+def run_hardware_many(policy, seeds, duration: float, policy_duration: float | None = None,
+                      contact: str = "point", executor=None, time_limit: float | None = 300.0) -> list:
+    """run_hardware of `policy` (tabulated over policy_duration, default `duration`) once per
+    seed, on an executor (gamp_drake.parallel; an int: a local pool of that many processes;
+    default 2); a run that fails or exceeds time_limit comes back stopped, with the reason."""
+    from ..parallel import TaskFailure, as_executor
+    if contact not in CONTACT_MODELS:
+        raise ValueError(f"contact: expected one of {tuple(CONTACT_MODELS)}, got {contact!r}")
+    table = FrozenPolicy(policy, 1e-3, duration if policy_duration is None else float(policy_duration))
+    results = as_executor(executor).map(HardwareRuns(table, float(duration), contact), [int(s) for s in seeds],
+                                        time_limit=time_limit, desc="runs")
+    return [ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {r.message}")
+            if isinstance(r, TaskFailure) else r for r in results]
 
 
 def scripted_letter_policy(positions, dt: float, center, height: float, kp: float = 2000.0,

@@ -17,11 +17,12 @@ from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from ..data.painting import CONTAINER_XY, DT, TABLE_HEIGHT
 from ..gaussian import bhattacharyya
-from ..parallel import LocalExecutor, TaskFailure
+from ..parallel import TaskFailure, as_executor
 from ..taskspaces import IdentityMap, KinematicChain, PoseMap
 from .controllers import JointAccelerationController
 from .diagrams import add_policy
 from .hardware import HardwareDiagram, run_hardware
+from .policy_system import FrozenPolicy
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda, add_scene_model, filter_self_collisions
 
 TABLE_CENTRE = (0.5, 0.0)  # the 0.6 × 0.8 m table under the container and the box
@@ -173,19 +174,41 @@ def execute_painting(policy, context, seeds, duration: float, initial_positions=
     return out
 
 
-def _execute_job(job):
-    return execute_painting(*job)
+@dataclass(frozen=True)
+class PaintingJob:
+    """What the painting executions of one call share, shipped once to each worker: the
+    distinct policies as numpy tables (FrozenPolicy), the duration and the start. Called with
+    (policy index or one index per seed, context, seeds)."""
+
+    policies: tuple
+    duration: float
+    initial_positions: np.ndarray | None = None
+
+    def __call__(self, item):
+        which, context, seeds = item
+        policy = [self.policies[i] for i in which] if isinstance(which, list) else self.policies[which]
+        return execute_painting(policy, context, seeds, self.duration, self.initial_positions)
 
 
 def execute_painting_many(policies, contexts, seeds, duration: float, initial_positions=None,
-                          processes: int = 2, time_limit: float | None = 900.0) -> list[list[PaintingExecution]]:
-    """execute_painting at each context, with its policy (or list of policies) and its seeds,
-    the contexts spread over a local process pool (one per core); a context whose executions
-    fail or exceed `time_limit` wall-clock seconds (ten executions take about 20 s here) comes
-    back as failed executions, with the reason."""
-    jobs = [(p, np.asarray(c, float), list(s), duration, initial_positions)
-            for p, c, s in zip(policies, contexts, seeds)]
-    results = LocalExecutor(processes, time_limit=time_limit, desc="painting").map(_execute_job, jobs)
+                          executor=None, time_limit: float | None = 900.0) -> list[list[PaintingExecution]]:
+    """execute_painting at each context, with its policy (or list of policies, one per seed) and
+    its seeds, the contexts spread over an executor (gamp_drake.parallel; an int: a local pool
+    of that many processes; default 2, one per core); each distinct policy travels once, as its
+    numpy table. A context whose executions fail or exceed `time_limit` wall-clock seconds (ten
+    executions take about 20 s here) comes back as failed executions, with the reason."""
+    tables, index_of = [], {}
+
+    def index(policy):
+        if id(policy) not in index_of:
+            index_of[id(policy)] = len(tables)
+            tables.append(FrozenPolicy(policy, DT, duration))
+        return index_of[id(policy)]
+    items = [([index(q) for q in p] if isinstance(p, (list, tuple)) else index(p), np.asarray(c, float), list(s))
+             for p, c, s in zip(policies, contexts, seeds)]
+    job = PaintingJob(tuple(tables), float(duration),
+                      None if initial_positions is None else np.asarray(initial_positions, float))
+    results = as_executor(executor).map(job, items, time_limit=time_limit, desc="painting")
     return [r if not isinstance(r, TaskFailure) else
-            [PaintingExecution(np.zeros((0, 14)), np.zeros((0, 7)), f"execution failed: {r.message}") for _ in job[2]]
-            for r, job in zip(results, jobs)]
+            [PaintingExecution(np.zeros((0, 14)), np.zeros((0, 7)), f"execution failed: {r.message}") for _ in item[2]]
+            for r, item in zip(results, items)]

@@ -10,6 +10,27 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from ..dynamics.parameters import per_axis_std
 
 
+class FrozenPolicy:
+    """A policy's numpy table at one (period, duration), standing in for the policy wherever it
+    travels to other processes (executor workers): PolicySystem takes it like the policy, and
+    what is pickled is arrays and configs, never torch modules."""
+
+    def __init__(self, policy, period: float, duration: float | None):
+        source = getattr(policy, "snapshot", None)
+        if source is None:
+            raise TypeError(f"policy: {type(policy).__name__} has no snapshot(period, duration)")
+        self.period, self.duration = float(period), duration
+        self.table = source(self.period, duration)
+        self.state_dim, self.control_dim = self.table.state_dim, self.table.control_dim
+        self.context_dim = getattr(self.table, "context_dim", 0)
+
+    def snapshot(self, period: float, duration: float | None = None):
+        if float(period) != self.period or (duration is not None and duration != self.duration):
+            raise ValueError(f"period/duration: this frozen policy was tabulated at {self.period} s over "
+                             f"{self.duration} s, not {period} s over {duration} s")
+        return self.table
+
+
 class PolicySystem(LeafSystem):
     """A gamp_drake policy as a Drake system.
 
