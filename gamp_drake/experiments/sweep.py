@@ -212,6 +212,8 @@ def build_config(cls, fields: dict):
                              f"{', '.join(sorted(known))})")
         if rest:
             nested.setdefault(head, {})[rest] = value
+        elif isinstance(getattr(cls(), name), tuple) and not isinstance(value, (list, tuple)):
+            flat[name] = (value,)  # one element of a tuple setting (methods=gamp)
         else:
             flat[name] = value
     for head, values in nested.items():
@@ -270,7 +272,11 @@ def sweep(experiment: str, out, *, seeds=(0,), items=None, iterations: int | Non
         if reserved in settings:
             raise ValueError(f"--set {reserved}: give it with its own option (--seeds, --letters, --data-dir)")
     base = {}
-    if data_dir is not None:
+    if experiment == "letters":  # resolved here: the workers' environment may differ
+        from ..data import default_data_dir
+        from .letters import LASA
+        base["data_dir"] = str(data_dir or default_data_dir() or LASA)
+    elif data_dir is not None:
         base["data_dir"] = str(data_dir)
     if iterations is not None:
         base.update({name: iterations for name in adapter.iteration_fields})

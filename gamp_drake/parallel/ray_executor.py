@@ -51,6 +51,20 @@ def _actor_class():
     return _ACTOR_CLASS
 
 
+def _ship_by_value(fn) -> None:
+    """Functions of the user's own modules (scripts, tests: not installed on the workers) travel
+    by value; installed packages' functions by reference, imported on the worker."""
+    import sys
+    from ray import cloudpickle
+    name = getattr(fn, "__module__", None) or type(fn).__module__
+    module = sys.modules.get(name)
+    path = getattr(module, "__file__", None)
+    if module is None or path is None or name == "__main__" or name.split(".")[0] == "gamp_drake":
+        return
+    if not any(part in ("site-packages", "dist-packages") for part in os.path.normpath(path).split(os.sep)):
+        cloudpickle.register_pickle_by_value(module)
+
+
 def _import_ray():
     try:
         import ray
@@ -130,6 +144,7 @@ class RayExecutor(Executor):
         from ray.exceptions import RayError, RayTaskError
         results: list = [None] * len(items)
         bar = tqdm(total=len(items), desc=desc or self.desc, disable=None if self.progress else True, leave=False)
+        _ship_by_value(fn)
         boxed = [ray.put(fn)]
         pending = list(range(len(items)))[::-1]
         attempts = [0] * len(items)

@@ -1,0 +1,79 @@
+"""Where Algorithm 2's executions run: 10 executions of 2 s on the hardware-equivalent Panda
+(the letter G's eq.-15 policy before training, random arm configurations), in this process one
+after another, in the local pool (2 processes) and on Ray (2 actors, warm: a first map has
+built their diagrams); prints one JSON object.
+
+serial_s, local_s, ray_s: wall-clock seconds of the 10 executions; ray_speedup = serial_s /
+ray_s; ray_vs_local = ray_s / local_s; ray_startup_s: ray.init and the actors' creation;
+*_item_overhead_ms: one trivial item's round trip (200 items) on each executor. Every backend
+gives the same executions value for value (checked here too). --repeats N times each backend N
+times and keeps the fastest (this machine is noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def noop(x):
+    return x
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--executions", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    from gamp_drake.experiments.workflow import import_demonstrations
+    from gamp_drake.parallel import LocalExecutor, RayExecutor
+    from gamp_drake.policies import TimeFeedbackPolicy
+    from gamp_drake.systems.executions import ExecutionSetup, execute_many
+    demos = import_demonstrations(lasa="GShape", plane="panda")
+    torch.manual_seed(0)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, kp_init=300.0)
+    setup = ExecutionSetup(duration=2.0)
+    picks = np.random.default_rng(0).integers(0, demos.n_demos, args.executions)
+    starts, seeds = demos.state[picks, 0, :3], np.arange(args.executions)
+
+    def timed(executor):
+        best, records = float("inf"), None
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            records = execute_many(policy, starts, seeds, setup, executor=executor)
+            best = min(best, time.perf_counter() - start)
+        return best, records
+
+    serial = LocalExecutor(1)
+    execute_many(policy, starts[:1], seeds[:1], setup, executor=serial)  # this process's diagram, built once
+    figures = {}
+    figures["serial_s"], reference = timed(serial)
+    figures["local_s"], local = timed(LocalExecutor(2))
+    ray_executor = RayExecutor(2)
+    ray_executor.start()
+    figures["ray_startup_s"] = ray_executor.startup_seconds
+    execute_many(policy, starts, seeds, setup, executor=ray_executor)  # warm: the actors' diagrams
+    figures["ray_s"], remote = timed(ray_executor)
+    for name, executor in (("local", LocalExecutor(2)), ("ray", ray_executor)):
+        executor.map(noop, range(10))
+        start = time.perf_counter()
+        executor.map(noop, range(200))
+        figures[f"{name}_item_overhead_ms"] = (time.perf_counter() - start) / 200 * 1e3
+    ray_executor.close()
+    figures["ray_speedup"] = figures["serial_s"] / figures["ray_s"]
+    figures["local_speedup"] = figures["serial_s"] / figures["local_s"]
+    figures["ray_vs_local"] = figures["ray_s"] / figures["local_s"]
+    figures["identical"] = all(np.array_equal(a.state, b.state) and np.array_equal(a.state, c.state)
+                               for a, b, c in zip(reference, local, remote))
+    figures["stopped"] = sum(r.stopped is not None for r in reference)
+    figures["executions"] = args.executions
+    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in figures.items()}))
+
+
+if __name__ == "__main__":
+    main()
