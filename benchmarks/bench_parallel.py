@@ -6,8 +6,8 @@ built their diagrams); prints one JSON object.
 serial_s, local_s, ray_s: wall-clock seconds of the 10 executions; ray_speedup = serial_s /
 ray_s; ray_vs_local = ray_s / local_s; ray_startup_s: ray.init and the actors' creation;
 *_item_overhead_ms: one trivial item's round trip (200 items) on each executor. Every backend
-gives the same executions value for value (checked here too). --repeats N times each backend N
-times and keeps the fastest (this machine is noisy).
+gives the same executions value for value (checked here too). --repeats N: each backend N times,
+interleaved, the fastest kept (this machine is noisy).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def noop(x):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--executions", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(1)
     from gamp_drake.experiments.workflow import import_demonstrations
@@ -41,24 +41,20 @@ def main() -> None:
     picks = np.random.default_rng(0).integers(0, demos.n_demos, args.executions)
     starts, seeds = demos.state[picks, 0, :3], np.arange(args.executions)
 
-    def timed(executor):
-        best, records = float("inf"), None
-        for _ in range(args.repeats):
-            start = time.perf_counter()
-            records = execute_many(policy, starts, seeds, setup, executor=executor)
-            best = min(best, time.perf_counter() - start)
-        return best, records
-
-    serial = LocalExecutor(1)
+    serial, local = LocalExecutor(1), LocalExecutor(2)
     execute_many(policy, starts[:1], seeds[:1], setup, executor=serial)  # this process's diagram, built once
-    figures = {}
-    figures["serial_s"], reference = timed(serial)
-    figures["local_s"], local = timed(LocalExecutor(2))
     ray_executor = RayExecutor(2)
     ray_executor.start()
-    figures["ray_startup_s"] = ray_executor.startup_seconds
+    figures = {"ray_startup_s": ray_executor.startup_seconds}
     execute_many(policy, starts, seeds, setup, executor=ray_executor)  # warm: the actors' diagrams
-    figures["ray_s"], remote = timed(ray_executor)
+    best, records = {}, {}
+    for _ in range(args.repeats):  # interleaved: the machine's noise hits every backend alike
+        for name, executor in (("serial", serial), ("local", local), ("ray", ray_executor)):
+            start = time.perf_counter()
+            records[name] = execute_many(policy, starts, seeds, setup, executor=executor)
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - start)
+    figures.update({f"{name}_s": seconds for name, seconds in best.items()})
+    reference, local_records, remote = records["serial"], records["local"], records["ray"]
     for name, executor in (("local", LocalExecutor(2)), ("ray", ray_executor)):
         executor.map(noop, range(10))
         start = time.perf_counter()
@@ -69,7 +65,7 @@ def main() -> None:
     figures["local_speedup"] = figures["serial_s"] / figures["local_s"]
     figures["ray_vs_local"] = figures["ray_s"] / figures["local_s"]
     figures["identical"] = all(np.array_equal(a.state, b.state) and np.array_equal(a.state, c.state)
-                               for a, b, c in zip(reference, local, remote))
+                               for a, b, c in zip(reference, local_records, remote))
     figures["stopped"] = sum(r.stopped is not None for r in reference)
     figures["executions"] = args.executions
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in figures.items()}))

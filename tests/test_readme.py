@@ -19,9 +19,10 @@ def readme_blocks():
 
 def test_readme_has_the_api_drake_and_refine_blocks():
     blocks = readme_blocks()
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     assert "gd.fit(demos, seconds=10, seed=0)" in blocks[0] and "gd.load(\"f8.gamp\")" in blocks[0]
     assert "add_policy(builder, model)" in blocks[1] and "gd.refine(" in blocks[2]
+    assert "RayExecutor(" in blocks[3]
 
 
 @pytest.mark.slow
@@ -40,3 +41,6 @@ def test_readme_blocks_run_as_written(tmp_path, monkeypatch, capsys):
     assert np.mean(model.dynamics.apparent_mass.detach().numpy()) > 1.5  # the real mass is 2 kg, the model's 1
     assert np.isfinite(report["final"]["real"]["bd"]) and report["final"]["n_used"] == 10
     assert (tmp_path / "f8.gamp").is_file()
+    runs = namespace["runs"]  # the cluster block: the refined model's runs on a local Ray, in order
+    assert len(runs) == 8 and all(r.stopped is None for r in runs)
+    np.testing.assert_array_equal(runs[3].state, namespace["execute"](model, 1, 3)[0].state)
