@@ -51,6 +51,35 @@ class DoubleIntegrator(PositionVelocityDimensions):
         return {"dim": self.dim, "dt": self.dt, "mass": self.mass}
 
 
+class SimpleIntegrator:
+    """A point commanded in velocity in `dim` dimensions (paper, eqs. 13–14): state x, command
+    u = ẋ, x_{t+1} = x_t + dt (u_t + ε_t), with ε_t ~ N(0, σ_f² I) a velocity perturbation."""
+
+    def __init__(self, dim: int, dt: float):
+        if dim < 1:
+            raise ValueError(f"dim: expected ≥ 1, got {dim}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: expected a finite number > 0, got {dt}")
+        self.dim, self.dt = int(dim), float(dt)
+        self.A = np.eye(self.dim)
+        self.B = dt * np.eye(self.dim)
+
+    @property
+    def state_dim(self) -> int:
+        return self.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.dim
+
+    def step(self, state, velocity):
+        """One step for any batch shape (numpy or torch): state (..., d), velocity (..., d)."""
+        return state + self.dt * velocity
+
+    def to_dict(self) -> dict:
+        return {"dim": self.dim, "dt": self.dt}
+
+
 class GaussianInitialState:
     """p(ξ1) = N(mean, cov), fitted on the demonstrations' first states.
 

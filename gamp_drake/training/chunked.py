@@ -17,6 +17,7 @@ import torch
 
 from ..data.chunks import sample_chunks
 from ..discriminators import BatchedGMM, generator_loss
+from ..dynamics.policy_rollout import compiled_rollout_supports, rollout_compiled
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.maps import IdentityMap, task_space_states
 from .loop import TrainingLoop
@@ -39,6 +40,7 @@ class ChunkedConfig:
     learning_rate: float = 1e-3
     grad_clip: float = 10.0
     seed: int = 0
+    compiled: bool = True            # the compiled rollout and adjoint where the policy allows it
 
     def __post_init__(self):
         for name in ("n_chunks", "n_components", "q_data_iterations", "reinit_every"):
@@ -67,10 +69,12 @@ def _as_tensor(x):
 
 def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, context=None,
                              noise_scale: float = 1.0, generator: torch.Generator | None = None,
-                             force_noise_std: float = 0.0):
+                             force_noise_std: float = 0.0, compiled: bool = True):
     """Reparametrized rollout of a time-independent policy: states (T, N, n) and commands
     (T, N, d_u) from initial_state (N, n), context (N, c) or None; noise_scale 0 rolls out the
-    policy's mean. Differentiable (wrap in torch.no_grad() to evaluate)."""
+    policy's mean. Differentiable (wrap in torch.no_grad() to evaluate). compiled: the compiled
+    rollout and adjoint (dynamics.policy_rollout) for the policies it supports (the same values
+    and gradients as the per-step torch graph, to rounding), else the torch graph."""
     N = np.shape(initial_state)[0]
     du = dynamics.control_dim
     eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
@@ -78,6 +82,8 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
     # A copy: contexts often arrive as read-only broadcast views.
     ctx = _as_tensor(context)
+    if compiled and compiled_rollout_supports(policy, dynamics):
+        return rollout_compiled(policy, dynamics, initial_state, eps, sigma, eta, ctx)
     return rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics,
                           torch.as_tensor(initial_state, dtype=torch.float64), eps, sigma, eta)
 
@@ -136,7 +142,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
 
     def rollout(self, initial_state, n_steps: int, context=None, noise_scale: float = 1.0):
         return rollout_time_independent(self.policy, self.dynamics, initial_state, n_steps, context,
-                                        noise_scale, self.noise_rng, self.config.force_noise_std)
+                                        noise_scale, self.noise_rng, self.config.force_noise_std,
+                                        self.config.compiled)
 
     def train_discriminator(self, z_samples) -> list[BatchedGMM]:
         """Stochastic EM of each q_samples on the new samples' features (detached); k-means

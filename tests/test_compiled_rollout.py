@@ -1,0 +1,159 @@
+"""The compiled rollout of time-independent policies (MLP Gaussian policies, products of MLP
+experts over affine task spaces) against the per-step torch graph it replaces: the same states
+and commands (1e-10) and the same gradients (1e-8, relative) for every policy kind, covariance
+and map, with and without context, under both control modes and both integrators."""
+
+import numpy as np
+import pytest
+import torch
+
+from gamp_drake.dynamics import DoubleIntegrator, SimpleIntegrator, compiled_rollout_supports, rollout_compiled
+from gamp_drake.dynamics.rollout import rollout_policy
+from gamp_drake.policies import MLPGaussianPolicy, ProductOfPolicies
+from gamp_drake.taskspaces import FixedFrameMap, IdentityMap, ObjectFrameMap
+
+T, N = 7, 5
+
+
+def pose_contexts(rng, n, d=2):
+    """Object poses [p, row-major R] (rotations about z in 3-D)."""
+    angle = rng.uniform(-np.pi, np.pi, n)
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros((n, d, d))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
+    if d == 3:
+        R[:, 2, 2] = 1.0
+    return np.concatenate([rng.normal(size=(n, d)), R.reshape(n, d * d)], 1)
+
+
+def perturbed(policy, seed):
+    """Weights away from their initialization (the head starts near zero) and a normalization."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.4 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+        experts = policy.experts if isinstance(policy, ProductOfPolicies) else [policy]
+        for e in experts:
+            e.input_mean.copy_(0.1 * torch.randn(e.input_mean.shape, generator=g, dtype=torch.float64))
+            e.input_scale.copy_(0.5 + torch.rand(e.input_scale.shape, generator=g, dtype=torch.float64))
+            e.output_scale.copy_(0.5 + torch.rand(e.output_scale.shape, generator=g, dtype=torch.float64))
+    return policy
+
+
+def cases():
+    rng = np.random.default_rng(0)
+    ctx2, ctx3 = pose_contexts(rng, N), pose_contexts(rng, N, 3)
+    fixed = FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))
+    yield "mlp expm, context", MLPGaussianPolicy(4, 2, context_dim=6, hidden=(9, 7)), DoubleIntegrator(2, 0.05), ctx2
+    yield "mlp cholesky", MLPGaussianPolicy(4, 2, hidden=(8,), covariance="cholesky"), DoubleIntegrator(2, 0.05), None
+    yield "mlp expm 3-D, 3 layers", MLPGaussianPolicy(6, 3, hidden=(6, 5, 4)), DoubleIntegrator(3, 0.05, mass=2.0), None
+    yield "mlp 4-D cholesky", MLPGaussianPolicy(8, 4, hidden=(7,), covariance="cholesky"), DoubleIntegrator(4, 0.05), None
+    yield "mlp velocity control", MLPGaussianPolicy(2, 2, hidden=(8, 8)), SimpleIntegrator(2, 0.05), None
+    yield ("product expm, object frame", ProductOfPolicies.with_mlp_experts([fixed, ObjectFrameMap(2)], 2, context_dim=6,
+                                                                           hidden=(9, 7)), DoubleIntegrator(2, 0.05), ctx2)
+    yield ("product cholesky, force control", ProductOfPolicies.with_mlp_experts(
+        [IdentityMap(2), ObjectFrameMap(2)], 2, context_dim=6, hidden=(8,), covariance="cholesky", control="force",
+        mass=2.5), DoubleIntegrator(2, 0.05, mass=2.5), ctx2)
+    yield ("product 3-D, one context for all", ProductOfPolicies.with_mlp_experts(
+        [IdentityMap(3), ObjectFrameMap(3)], 3, context_dim=12, hidden=(6, 6)), DoubleIntegrator(3, 0.05), ctx3[0])
+    yield ("product without context", ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2, hidden=(5, 5)),
+           DoubleIntegrator(2, 0.05), None)
+
+
+@pytest.mark.parametrize("name, policy, dynamics, context", list(cases()), ids=[c[0] for c in cases()])
+def test_compiled_rollout_matches_the_torch_graph(name, policy, dynamics, context):
+    perturbed(policy, 1)
+    assert compiled_rollout_supports(policy, dynamics)
+    g = torch.Generator().manual_seed(2)
+    n, du = dynamics.state_dim, dynamics.control_dim
+    xi0 = torch.randn((N, n), generator=g, dtype=torch.float64)
+    eps = torch.randn((T, N, du), generator=g, dtype=torch.float64)
+    eta = torch.randn((T, N, du), generator=g, dtype=torch.float64)
+    sigma = torch.linspace(0.0, 0.7, N, dtype=torch.float64)
+    ctx = None if context is None else torch.as_tensor(context)
+    X_ref, U_ref = rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics, xi0, eps, sigma, eta)
+    X, U = rollout_compiled(policy, dynamics, xi0, eps, sigma, eta, context)
+    np.testing.assert_allclose(X.detach().numpy(), X_ref.detach().numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(U.detach().numpy(), U_ref.detach().numpy(), rtol=0, atol=1e-10)
+    assert float(U_ref.detach().std()) > 0.1  # the policy does something
+    gX = torch.randn(X.shape, generator=g, dtype=torch.float64)
+    gU = torch.randn(U.shape, generator=g, dtype=torch.float64)
+    params = list(policy.parameters())
+    reference = torch.autograd.grad((X_ref * gX).sum() + (U_ref * gU).sum(), params)
+    compiled = torch.autograd.grad((X * gX).sum() + (U * gU).sum(), params)
+    for a, b in zip(reference, compiled):
+        scale = float(a.abs().max()) + 1e-12
+        assert float((a - b).abs().max()) <= 1e-8 * scale
+    assert all(float(a.abs().max()) > 0 for a in reference)
+
+
+def test_gradient_check_against_finite_differences():
+    """Independent of the torch path: central differences of the loss in a few weights."""
+    policy = perturbed(ProductOfPolicies.with_mlp_experts([IdentityMap(2), ObjectFrameMap(2)], 2, context_dim=6,
+                                                          hidden=(6,)), 3)
+    dynamics = DoubleIntegrator(2, 0.05)
+    rng = np.random.default_rng(4)
+    ctx = pose_contexts(rng, N)
+    xi0, eps, eta = rng.normal(size=(N, 4)), rng.normal(size=(T, N, 2)), rng.normal(size=(T, N, 2))
+    sigma = np.full(N, 0.3)
+    weights = rng.normal(size=(T, N, 4))
+
+    def loss():
+        X, U = rollout_compiled(policy, dynamics, xi0, eps, sigma, eta, ctx)
+        return (X * torch.from_numpy(weights)).sum() + (U ** 2).sum()
+    value = loss()
+    grads = torch.autograd.grad(value, list(policy.parameters()))
+    for param, grad in zip(list(policy.parameters())[:3], grads[:3]):
+        flat = param.data.view(-1)
+        for k in (0, flat.numel() // 2, flat.numel() - 1):
+            old = float(flat[k])
+            with torch.no_grad():
+                flat[k] = old + 1e-6
+                up = float(loss())
+                flat[k] = old - 1e-6
+                down = float(loss())
+                flat[k] = old
+            assert (up - down) / 2e-6 == pytest.approx(float(grad.view(-1)[k]), rel=1e-5, abs=1e-7)
+
+
+def test_unsupported_policies_and_dynamics_take_the_torch_graph():
+    from gamp_drake.experiments.painting import painting_task_maps
+    from gamp_drake.policies import TimeFeedbackPolicy
+    from gamp_drake.taskspaces import PoseMap
+    product = ProductOfPolicies.with_mlp_experts([IdentityMap(2)], 2, hidden=(4,))
+    assert not compiled_rollout_supports(product, object())  # no A, B: not linear
+    pose = [m for m in painting_task_maps() if isinstance(m, PoseMap)][:1]
+    assert not compiled_rollout_supports(ProductOfPolicies.with_mlp_experts(pose, 7, hidden=(4,)),
+                                         DoubleIntegrator(7, 0.05))  # kinematics: not affine
+    assert not compiled_rollout_supports(TimeFeedbackPolicy(4, 2, n_basis=5), DoubleIntegrator(2, 0.05))
+
+
+def test_a_non_finite_policy_gives_non_finite_states_not_a_crash():
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(4,))
+    with torch.no_grad():
+        policy.experts[0].head.bias.fill_(float("nan"))
+    X, U = rollout_compiled(policy, DoubleIntegrator(2, 0.05), np.zeros((3, 4)), torch.randn(4, 3, 2),
+                            torch.zeros(3), torch.randn(4, 3, 2))
+    assert not torch.isfinite(X).all()
+
+
+def test_the_chunked_trainer_takes_the_same_steps_compiled_and_in_torch(data_dir):
+    from dataclasses import replace
+    import gamp_drake as gd
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.primitives.fit import chunk_config, discriminator_maps, time_independent_policy
+    from gamp_drake.training import ChunkedAdversarialTrainer
+    letters = load_letters(data_dir, "S,J")
+    train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    config = gd.FitConfig(policy="product", iterations=1, hidden=(16, 16))
+    losses, weights = [], []
+    for compiled in (True, False):
+        torch.manual_seed(0)
+        trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
+                                            train, discriminator_maps(train),
+                                            replace(chunk_config(config), compiled=compiled))
+        trainer.train(iterations=4, progress=False)
+        losses.append(trainer.history["loss"])
+        weights.append(torch.cat([p.detach().reshape(-1) for p in trainer.policy.parameters()]))
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-9)
+    assert float((weights[0] - weights[1]).abs().max()) < 1e-8
