@@ -1,20 +1,40 @@
-"""Timed figures of the GMM discriminator; prints one JSON object.
+"""Timed figures of the GMM discriminator and of the chunked (time-independent) trainer; prints
+one JSON object. Every figure comes with alg1_iteration_ms measured in the same run (the letters
+core: one Algorithm-1 iteration of gd.fit's trainer on letter G), as ratios survive this
+machine's noise.
 
 em10_ms: median time of 10 EM steps on 1,000 2-D points with K = 20 components.
 pogp_iteration_ms: median time of one adversarial iteration of the moving-object experiment's
 product of policies (two task spaces, fixed and object frame; one MLP expert of 2 × 150 tanh
 units per space; one GMM with K = 10 per space for q_data and q_samples): 64 chunks of 25 steps
-(1,600 states) rolled out, q_samples updated by stochastic EM, one Adam step through the rollout.
-Needs the letters data ($GAMP_DATA_DIR or ../shared/data); without it the figure is null.
+(1,600 states) rolled out (the compiled rollout and adjoint), q_samples updated by stochastic EM,
+one Adam step through the rollout; pogp_iteration_ms_torch: the same through the per-step torch
+graph. pogp_paper_iteration_ms: the paper's discriminator setting (K = 20 per space, 10 EM steps
+on 1,000 of the samples' states before every policy step). Needs the letters data
+($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
+
+
+def median_ms(step, iterations: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(iterations):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return round(1e3 * float(np.median(times)), 2)
 
 
 def main() -> None:
@@ -24,43 +44,60 @@ def main() -> None:
     angle = torch.rand(1000, generator=g, dtype=torch.float64) * 2 * np.pi
     x = torch.stack([torch.cos(angle), torch.sin(2 * angle)], -1) + 0.05 * torch.randn(1000, 2, generator=g, dtype=torch.float64)
     model = BatchedGMM.fit(x, 20, iterations=2, reg=1e-6, generator=g)
-    times = []
-    for _ in range(30):
-        start = time.perf_counter()
+    points = x.numpy()
+
+    def em10():
         for _ in range(10):
-            model.em_step(x)
-        times.append(time.perf_counter() - start)
-    em10 = round(1e3 * float(np.median(times)), 3)
-    pogp = pogp_iteration_ms()
-    print(json.dumps({"em10_ms": em10, "points": 1000, "K": 20, "D": 2, "pogp_iteration_ms": pogp,
-                      "pogp_batch": {"chunks": 64, "chunk_length": 25, "task_spaces": 2, "K": 10,
-                                     "hidden": [150, 150], "covariance": "expm"},
-                      "torch_threads": torch.get_num_threads()}))
+            model.em_step(points)
+    figures = {"em10_ms": median_ms(em10, 30), "alg1_iteration_ms": alg1_iteration_ms()}
+    figures.update(pogp_figures())
+    alg1 = figures["alg1_iteration_ms"]
+    for key in ("em10_ms", "pogp_iteration_ms", "pogp_iteration_ms_torch", "pogp_paper_iteration_ms"):
+        if figures.get(key) is not None:
+            figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / alg1, 2)
+    figures.update({"em10": {"points": 1000, "K": 20, "D": 2},
+                    "pogp_batch": {"chunks": 64, "chunk_length": 25, "task_spaces": 2, "K": 10,
+                                   "hidden": [150, 150], "covariance": "expm"},
+                    "torch_threads": torch.get_num_threads()})
+    print(json.dumps(figures))
 
 
-def pogp_iteration_ms(iterations: int = 20):
-    import os
-    from pathlib import Path
+def data_dir():
+    data = os.environ.get("GAMP_DATA_DIR") or str(Path(__file__).resolve().parents[2] / "shared" / "data")
+    return data if (Path(data) / "letters2d").is_dir() else None
+
+
+def alg1_iteration_ms(iterations: int = 200) -> float:
+    import gamp_drake as gd
+    from gamp_drake.data import load_lasa, load_letters
+    from gamp_drake.primitives.fit import build_time_feedback_trainer
+    demos = load_letters(data_dir(), "G")["G"] if data_dir() else load_lasa(["GShape"])["GShape"]
+    trainer = build_time_feedback_trainer(demos, gd.FitConfig(iterations=iterations))
+    return median_ms(trainer.step, iterations, warmup=30)
+
+
+def pogp_figures(iterations: int = 20) -> dict:
+    if data_dir() is None:
+        return {"pogp_iteration_ms": None, "pogp_iteration_ms_torch": None, "pogp_paper_iteration_ms": None}
     import gamp_drake as gd
     from gamp_drake.data import build_moving_object_dataset, load_letters
     from gamp_drake.primitives.fit import chunk_config, discriminator_maps, time_independent_policy
     from gamp_drake.training import ChunkedAdversarialTrainer
-    data = os.environ.get("GAMP_DATA_DIR") or str(Path(__file__).resolve().parents[2] / "shared" / "data")
-    if not (Path(data) / "letters2d").is_dir():
-        return None
-    letters = load_letters(data, "S,J")
+    letters = load_letters(data_dir(), "S,J")
     train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
     # What gd.fit(policy="product") trains: MLP experts 2 × 150 (expm), 64 chunks × 25 steps, K = 10.
     config = gd.FitConfig(policy="product", iterations=1)
-    trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
-                                        train, discriminator_maps(train), chunk_config(config))
-    trainer.train(iterations=3, progress=False)  # warm-up: compilation, first q_samples fit
-    times = []
-    for _ in range(iterations):
-        start = time.perf_counter()
-        trainer.step()
-        times.append(time.perf_counter() - start)
-    return round(1e3 * float(np.median(times)), 2)
+    settings = {"pogp_iteration_ms": {},
+                "pogp_iteration_ms_torch": {"compiled": False},
+                "pogp_paper_iteration_ms": {"n_components": 20, "q_samples_em_steps": 10,
+                                            "q_samples_points": 1000, "memory": 0.0}}
+    figures = {}
+    for key, changes in settings.items():
+        torch.manual_seed(0)
+        trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
+                                            train, discriminator_maps(train), replace(chunk_config(config), **changes))
+        figures[key] = median_ms(trainer.step, iterations)
+    return figures
 
 
 if __name__ == "__main__":

@@ -70,3 +70,17 @@ def test_kmeans_and_reinitialization():
                            np.tile(np.eye(2), (1, 3, 1, 1)))
     collapsed.reinitialize(x, generator=torch.Generator().manual_seed(0))
     assert np.ptp(collapsed.means[0, :, 0]) > 3.0
+
+
+def test_compiled_log_density_matches_the_torch_graph_with_its_gradient():
+    import torch
+    from gamp_drake.discriminators.gmm import BatchedGMM
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 300, 4, generator=g, dtype=torch.float64)
+    model = BatchedGMM.fit(x, 7, iterations=5, reg=1e-3, generator=g)
+    y = (2 * torch.randn(2, 50, 4, generator=g, dtype=torch.float64)).requires_grad_()
+    compiled, reference = model.log_prob(y), model.log_prob(y, compiled=False)
+    np.testing.assert_allclose(compiled.detach().numpy(), reference.detach().numpy(), rtol=0, atol=1e-10)
+    w = torch.randn(compiled.shape, generator=g, dtype=torch.float64)
+    (ga,), (gb,) = (torch.autograd.grad((v * w).sum(), y) for v in (compiled, reference))
+    assert float((ga - gb).abs().max()) <= 1e-8 * float(gb.abs().max())

@@ -75,6 +75,55 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     return ll
 
 
+@numba.njit(cache=True)
+def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
+    """log q(x) = logsumexp_k [log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x] into out (B, N), and its
+    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D)."""
+    B, N, D = x.shape
+    K = log_w.shape[1]
+    logp = np.empty(K)
+    Px = np.empty((K, D))
+    for b in range(B):
+        for n in range(N):
+            top = -np.inf
+            for k in range(K):
+                acc = log_w[b, k] + const[b, k]
+                for i in range(D):
+                    pxi = 0.0
+                    for j in range(D):
+                        pxi += precision[b, k, i, j] * x[b, n, j]
+                    Px[k, i] = pxi
+                    acc += x[b, n, i] * (precision_mean[b, k, i] - 0.5 * pxi)
+                logp[k] = acc
+                top = max(top, acc)
+            total = 0.0
+            for k in range(K):
+                logp[k] = np.exp(logp[k] - top)
+                total += logp[k]
+            out[b, n] = top + np.log(total)
+            for i in range(D):
+                acc = 0.0
+                for k in range(K):
+                    acc += logp[k] * (precision_mean[b, k, i] - Px[k, i])
+                grad[b, n, i] = acc / total
+
+
+class _CompiledLogProb(torch.autograd.Function):
+    """log q(x) (B, N) in one compiled pass; its gradient in x comes out of the same pass."""
+
+    @staticmethod
+    def forward(ctx, x, model):
+        xs = np.ascontiguousarray(x.detach().numpy())
+        out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
+        _log_prob_kernel(xs, model.log_weights, model._precision, model._precision_mean, model._const, out, grad)
+        ctx.grad = grad
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        return grad_out.unsqueeze(-1) * torch.from_numpy(ctx.grad), None
+
+
 class BatchedGMM:
     """B independent mixtures of K full-covariance Gaussians in D dimensions:
     log_weights (B, K), means (B, K, D), covs (B, K, D, D) (numpy). Covariances get reg · I
@@ -182,13 +231,18 @@ class BatchedGMM:
         return (-0.5 * quad + x @ torch.from_numpy(self._precision_mean).transpose(1, 2)
                 + torch.from_numpy(self._const).unsqueeze(1))
 
-    def log_prob(self, x):
-        """log q(x) (B, N) (or (N,) for unbatched x), torch, differentiable in x."""
+    def log_prob(self, x, compiled: bool = True):
+        """log q(x) (B, N) (or (N,) for unbatched x), torch, differentiable in x: one compiled
+        pass (value and gradient), or the torch graph of component_log_prob (compiled=False, the
+        reference)."""
         x = torch.as_tensor(x, dtype=torch.float64)
         squeeze = x.ndim == 2
         if squeeze:
             x = x.unsqueeze(0)
-        out = torch.logsumexp(self.component_log_prob(x) + torch.from_numpy(self.log_weights).unsqueeze(1), dim=-1)
+        if compiled:
+            out = _CompiledLogProb.apply(x, self)
+        else:
+            out = torch.logsumexp(self.component_log_prob(x) + torch.from_numpy(self.log_weights).unsqueeze(1), dim=-1)
         return out[0] if squeeze else out
 
 

@@ -641,6 +641,21 @@ class _PolicyArrays:
         return Js, offsets
 
 
+@numba.njit(cache=True)
+def _times_tanh_derivative(delta, h):
+    """delta *= 1 − h² (tanh' at the layer's output h), in place."""
+    N, M = delta.shape
+    for i in range(N):
+        for j in range(M):
+            delta[i, j] *= 1.0 - h[i, j] * h[i, j]
+
+
+def _matmul(a, b, out):
+    """out = a @ b through torch's BLAS (MKL: faster than numpy's at these sizes), in place."""
+    torch.matmul(torch.from_numpy(a), torch.from_numpy(b), out=torch.from_numpy(out))
+    return out
+
+
 class _CompiledRollout(torch.autograd.Function):
     """One call for the whole rollout: per step, the experts' layers as BLAS products and numpy's
     vectorized tanh over all samples (numba's scalar tanh costs 10× more), and the compiled
@@ -667,12 +682,12 @@ class _CompiledRollout(torch.autograd.Function):
                 h = Zins[p][t]
                 for l, (_, WT, bias) in enumerate(expert[:-1]):
                     out = H[p][l][t]
-                    np.matmul(h, WT, out=out)
+                    _matmul(h, WT, out)
                     out += bias
                     np.tanh(out, out=out)
                     h = out
                 _, WT, bias = expert[-1]
-                np.matmul(h, WT, out=Outs[p][t])
+                _matmul(h, WT, Outs[p][t])
                 Outs[p][t] += bias
             if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
                                  Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs):
@@ -694,28 +709,28 @@ class _CompiledRollout(torch.autograd.Function):
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
         deltas = [[np.empty((T, N, W.shape[0])) for W, _, _ in expert] for expert in layers]
         out_bars = tuple(np.empty((N, m)) for _, m in arrays.widths)
+        zbars = tuple(np.empty((N, w)) for w, _ in arrays.widths)
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
                            arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
                            out_bars, lam_t)
             for p, expert in enumerate(layers):
-                delta = out_bars[p]
-                for l in range(len(expert) - 1, -1, -1):
-                    deltas[p][l][t] = delta
-                    back = delta @ expert[l][0]
-                    if l > 0:
-                        below = H[p][l - 1][t]
-                        back *= 1.0 - below * below  # tanh' at the layer below
-                    delta = back
-                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, delta, lam_t)
+                deltas[p][-1][t] = out_bars[p]
+                for l in range(len(expert) - 1, 0, -1):  # into the layer below, times tanh' there
+                    below = deltas[p][l - 1][t]
+                    _matmul(deltas[p][l][t], expert[l][0], below)
+                    _times_tanh_derivative(below, H[p][l - 1][t])
+                zbar = _matmul(deltas[p][0][t], expert[0][0], zbars[p])
+                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbar, lam_t)
             lam_next, lam_t = lam_t, lam_next
         flat = []
         for p, expert in enumerate(layers):
             for l in range(len(expert)):
                 below = Zins[p] if l == 0 else H[p][l - 1]
                 delta = deltas[p][l].reshape(T * N, -1)
-                flat += [torch.from_numpy(delta.T @ below.reshape(T * N, -1)), torch.from_numpy(delta.sum(0))]
+                grad_W = torch.from_numpy(delta).T @ torch.from_numpy(below.reshape(T * N, -1))
+                flat += [grad_W, torch.from_numpy(delta.sum(0))]
         return (None,) * 7 + tuple(flat)
 
 

@@ -35,6 +35,8 @@ class ChunkedConfig:
     n_components: int = 10           # K of every q_data and q_samples GMM
     q_data_iterations: int = 50      # EM steps of the q_data fits
     memory: float = 0.5              # stochastic EM of q_samples: weight of the previous statistics
+    q_samples_em_steps: int = 1      # EM steps of q_samples per policy step (the paper: 10) ...
+    q_samples_points: int | None = None  # ... on this many of the samples' states (the paper: 1,000; None: all)
     reinit_every: int = 50           # k-means re-initialization of q_samples every this many steps
     q_reg: float = 1e-3              # covariance floor: this fraction of each feature's demo variance
     learning_rate: float = 1e-3
@@ -43,7 +45,10 @@ class ChunkedConfig:
     compiled: bool = True            # the compiled rollout and adjoint where the policy allows it
 
     def __post_init__(self):
-        for name in ("n_chunks", "n_components", "q_data_iterations", "reinit_every"):
+        if self.q_samples_points is not None and self.q_samples_points < self.n_components:
+            raise ValueError(f"q_samples_points: expected ≥ n_components ({self.n_components}) or None, got "
+                             f"{self.q_samples_points}")
+        for name in ("n_chunks", "n_components", "q_data_iterations", "reinit_every", "q_samples_em_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
         if self.chunk_length < 2:
@@ -150,6 +155,9 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         re-initialization at the first and every `reinit_every`-th iteration."""
         cfg = self.config
         points = [z.detach().reshape(-1, z.shape[-1]).numpy() for z in z_samples]
+        if cfg.q_samples_points is not None and cfg.q_samples_points < len(points[0]):
+            pick = self.rng.choice(len(points[0]), cfg.q_samples_points, replace=False)
+            points = [x[pick] for x in points]
         if self.q_samples is None:
             self.q_samples = [BatchedGMM.fit(x, cfg.n_components, iterations=5, reg=reg,
                                              generator=self.noise_rng)
@@ -158,7 +166,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         for model, x in zip(self.q_samples, points):
             if self.iteration % cfg.reinit_every == 0:
                 model.reinitialize(x, generator=self.noise_rng)
-            model.stochastic_update(x, cfg.memory)
+            model.stochastic_update(x, cfg.memory, iterations=cfg.q_samples_em_steps)
         return self.q_samples
 
     def log_densities(self, z, models) -> torch.Tensor:
