@@ -13,12 +13,12 @@ adaptive movement primitives", CoRL 2020. Numpy in, numpy out at the public API;
 __version__ = "0.1.0"
 
 from .data import Demonstrations, DemonstrationsError, ExecutionRecord, load_lasa, load_letters
-from .dynamics import DoubleIntegrator, DynamicsParameters, PerturbedPointMassEnsemble
+from .dynamics import DoubleIntegrator, DynamicsParameters, PerturbedPointMassEnsemble, SimpleIntegrator
 from .primitives import (TEST_ENVIRONMENTS, ArtifactError, FitConfig, GampModel, fit, load,
                          refine)
 from .training import Algorithm1Config, Algorithm2Config
 
 __all__ = ["Demonstrations", "DemonstrationsError", "ExecutionRecord", "load_lasa", "load_letters",
-           "DoubleIntegrator", "DynamicsParameters", "PerturbedPointMassEnsemble",
+           "DoubleIntegrator", "DynamicsParameters", "PerturbedPointMassEnsemble", "SimpleIntegrator",
            "TEST_ENVIRONMENTS", "ArtifactError", "FitConfig", "GampModel", "fit", "load", "refine",
            "Algorithm1Config", "Algorithm2Config", "__version__"]

@@ -127,18 +127,60 @@ def test_trajectory_metrics():
         mae_to_closest(x[:, :3], refs)
 
 
-def test_moving_object_cli_end_to_end(tmp_path, data_dir):
+@pytest.mark.parametrize("system", ["simple_integrator", "double_integrator"])
+def test_moving_object_cli_end_to_end(tmp_path, data_dir, system):
     from gamp_drake.experiments.cli import main
     out = tmp_path / "mo.json"
     assert main(["moving-object", "--data-dir", str(data_dir), "--out", str(out), "--plots", str(tmp_path),
-                 "--rows", "task_space", "--imitation-seconds", "0.5", "--adversarial-seconds", "0.5",
-                 "--no-progress"]) == 0
+                 "--system", system, "--imitation-seconds", "0.5", "--adversarial-seconds", "60",
+                 "--adversarial-iterations", "20", "--no-progress"]) == 0
     result = json.loads(out.read_text())
-    row = result["rows"]["task_space"]
-    assert set(row) == {"gamp_noise", "gamp", "imitation"}
-    for r in row.values():
-        assert r["train_mae"]["mean"] > 0 and r["test_mae"]["std"] >= 0 and isinstance(r["diverged"], int)
-    assert (tmp_path / "flow_task_space.png").stat().st_size > 10_000
+    assert result["config"]["system"] == system
+    for name in ("task_space", "mlp"):
+        row = result["rows"][name]
+        assert set(row) == {"gamp_noise", "gamp", "imitation"}
+        for r in row.values():
+            assert r["train_mae"]["mean"] > 0 and r["test_mae"]["std"] >= 0 and isinstance(r["diverged"], int)
+        assert result["iterations"][name]["gamp"] == 20
+        assert (tmp_path / f"flow_{name}.png").stat().st_size > 10_000
+
+
+def test_velocity_commanded_demonstrations_replay_on_the_simple_integrator(data_dir):
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.dynamics import SimpleIntegrator
+    letters = load_letters(data_dir, "S,J")
+    train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    demos = train.velocity_control()
+    assert demos.state_dim == 2 and demos.velocity_commanded and demos.velocity_control() is demos
+    np.testing.assert_array_equal(demos.positions, train.positions)
+    x = demos.state[:, 0]
+    for t in range(demos.n_steps - 1):
+        x = SimpleIntegrator(2, demos.dt).step(x, demos.control[:, t])
+    np.testing.assert_allclose(x, demos.state[:, -1], atol=1e-12)
+
+
+def test_velocity_control_product_uses_commands_in_its_discriminator(data_dir):
+    """Under velocity control each space's features are [y_p, J_p u] (eq. 7): the object-frame
+    features of a demo step are its position and velocity in the object's axes."""
+    import gamp_drake as gd
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.experiments.moving_object import discriminator_maps
+    from gamp_drake.policies import ProductOfPolicies
+    from gamp_drake.training import ChunkedAdversarialTrainer, ChunkedConfig
+    letters = load_letters(data_dir, "S,J")
+    train = build_moving_object_dataset(letters["S"], letters["J"], seed=0)[0].velocity_control()
+    policy = ProductOfPolicies.with_mlp_experts(discriminator_maps(), 2, context_dim=6, hidden=(8,),
+                                                control="velocity").normalize_to_demonstrations(train)
+    trainer = ChunkedAdversarialTrainer(policy, gd.SimpleIntegrator(2, train.dt), train, discriminator_maps(),
+                                        ChunkedConfig(n_chunks=8, chunk_length=10, n_components=3, q_samples_points=50))
+    c = train.context[0]
+    p, R = c[:2], c[2:].reshape(2, 2)
+    z = trainer.features(torch.as_tensor(train.state[:1, :1]), torch.as_tensor(c[None, None]),
+                         torch.as_tensor(train.control[:1, :1]))
+    np.testing.assert_allclose(z[1][0, 0].numpy(), np.r_[R.T @ (train.state[0, 0] - p), R.T @ train.control[0, 0]],
+                               atol=1e-12)
+    trainer.train(iterations=3, progress=False)
+    assert np.isfinite(trainer.history["loss"]).all()
 
 
 def test_high_dim_end_to_end(tmp_path, data_dir):

@@ -56,6 +56,11 @@ def cases():
         mass=2.5), DoubleIntegrator(2, 0.05, mass=2.5), ctx2)
     yield ("product 3-D, one context for all", ProductOfPolicies.with_mlp_experts(
         [IdentityMap(3), ObjectFrameMap(3)], 3, context_dim=12, hidden=(6, 6)), DoubleIntegrator(3, 0.05), ctx3[0])
+    yield ("product velocity control", ProductOfPolicies.with_mlp_experts(
+        [fixed, ObjectFrameMap(2)], 2, context_dim=6, hidden=(9, 7), control="velocity"), SimpleIntegrator(2, 0.05), ctx2)
+    yield ("product velocity control, cholesky", ProductOfPolicies.with_mlp_experts(
+        [IdentityMap(2), ObjectFrameMap(2)], 2, context_dim=6, hidden=(6,), covariance="cholesky", control="velocity"),
+        SimpleIntegrator(2, 0.05), ctx2)
     yield ("product without context", ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2, hidden=(5, 5)),
            DoubleIntegrator(2, 0.05), None)
 

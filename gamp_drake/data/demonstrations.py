@@ -88,13 +88,30 @@ class Demonstrations:
 
     # Double-integrator views --------------------------------------------------------------
     @property
+    def velocity_commanded(self) -> bool:
+        """Demonstrations of a point commanded in velocity (state x, control ẋ)."""
+        return self.metadata.get("control") == "velocity"
+
+    @property
     def positions(self) -> np.ndarray:
-        """(n_demos, n_steps, d) positions: the first half of ξ = [x, ẋ]."""
-        return self.state[..., : self._half()]
+        """(n_demos, n_steps, d) positions: the first half of ξ = [x, ẋ] (all of ξ = x for
+        velocity-commanded demonstrations)."""
+        return self.state if self.velocity_commanded else self.state[..., : self._half()]
 
     @property
     def velocities(self) -> np.ndarray:
-        return self.state[..., self._half():]
+        return self.control if self.velocity_commanded else self.state[..., self._half():]
+
+    def velocity_control(self) -> "Demonstrations":
+        """The demonstrations of a point commanded in velocity (paper, eqs. 13–14): state x,
+        control u_t = (x_{t+1} − x_t) / dt (the last step repeats the one before), which the
+        simple integrator x_{t+1} = x_t + dt u_t replays exactly. Metadata "control": "velocity"."""
+        if self.velocity_commanded:
+            return self
+        x = self.positions
+        u = np.diff(x, axis=1) / self.dt
+        u = np.concatenate([u, u[:, -1:]], axis=1)
+        return Demonstrations(x.copy(), u, self.dt, self.context, self.name, {**self.metadata, "control": "velocity"})
 
     def _half(self) -> int:
         if self.state_dim % 2:

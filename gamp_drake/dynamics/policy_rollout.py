@@ -305,9 +305,20 @@ def _mlp_factor(out_row, d, rows, cols, expm, oscale, S, E, Q, lam, W, K):
 
 @numba.njit(cache=True)
 def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
-    """The network input of expert p (normalized): [J x + o, J ẋ] (product) or [ξ, c] (MLP)."""
+    """The network input of expert p (normalized): [J x + o, J ẋ] (product), J x + o (product
+    under velocity control, ξ = x) or [ξ, c] (MLP)."""
     N, n = X_t.shape
     m, s = in_mean[p], in_scale[p]
+    if kind == 2:
+        dp = dims[p]
+        J, o = Js[p], offsets[p]
+        for i in range(N):
+            for a in range(dp):
+                y = o[i, a]
+                for j in range(n):
+                    y += J[i, a, j] * X_t[i, j]
+                Zin[i, a] = (y - m[a]) / s[a]
+        return
     if kind == 0:
         c = context.shape[1]
         for i in range(N):
@@ -550,6 +561,15 @@ def _add_input_adjoint(kind, p, dims, in_scale, Js, zbar, lam_t):
             for j in range(n):
                 lam_t[i, j] += zbar[i, j] / s[j]
         return
+    if kind == 2:
+        dp = dims[p]
+        J = Js[p]
+        for i in range(N):
+            for a in range(dp):
+                gy = zbar[i, a] / s[a]
+                for j in range(n):
+                    lam_t[i, j] += J[i, a, j] * gy
+        return
     d = n // 2
     dp = dims[p]
     J = Js[p]
@@ -572,13 +592,14 @@ def _affine_map_types():
 
 
 def _experts_of(policy):
-    """(kind, experts) of a policy the compiled rollout runs, or None."""
+    """(kind, experts) of a policy the compiled rollout runs, or None. kind: 0 an MLP policy,
+    1 a product over [x, ẋ] (acceleration or force control), 2 a product under velocity control."""
     from ..policies import MLPGaussianPolicy, ProductOfPolicies
     if isinstance(policy, MLPGaussianPolicy):
         return 0, [policy]
     if isinstance(policy, ProductOfPolicies) and all(isinstance(e, MLPGaussianPolicy) for e in policy.experts) \
             and all(type(m) in _affine_map_types() for m in policy.task_maps):
-        return 1, list(policy.experts)
+        return (2 if policy.control == "velocity" else 1), list(policy.experts)
     return None
 
 
@@ -610,7 +631,7 @@ class _PolicyArrays:
         self.cols = tuple(np.ascontiguousarray(e._tril[1].numpy()) for e in experts)
         self.widths = [(e.input_mean.shape[0], e.control_dim + e._tril.shape[1]) for e in experts]
         self.hidden = [tuple(e.hidden) for e in experts]
-        if self.kind == 1:
+        if self.kind in (1, 2):
             self.maps = policy.task_maps
             self.control_scale = 1.0 / policy.mass if policy.control == "force" else 1.0
             self.prior_precision = float(policy.prior_precision)
@@ -667,7 +688,7 @@ class _CompiledRollout(torch.autograd.Function):
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
         layers = arrays.layers()  # per expert: [(W, Wᵀ, b)]
-        Js, offsets = arrays.affine_maps(context, N, n // 2)
+        Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
         H = [[np.empty((T, N, h)) for h in hidden] for hidden in arrays.hidden]

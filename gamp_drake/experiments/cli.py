@@ -43,7 +43,7 @@ def _panda_demo(args) -> int:
 
 def _moving_object(args) -> int:
     from .moving_object import MovingObjectConfig, run_moving_object
-    config = MovingObjectConfig(data_dir=args.data_dir, seed=args.seed, rows=args.rows.split(","),
+    config = MovingObjectConfig(data_dir=args.data_dir, seed=args.seed, rows=args.rows.split(","), system=args.system,
                                 imitation_seconds=args.imitation_seconds,
                                 adversarial_seconds=args.adversarial_seconds,
                                 imitation_iterations=args.imitation_iterations,
@@ -305,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the flow-field PNGs")
     p.add_argument("--rows", default="task_space,mlp", help="comma-separated subset of task_space,mlp")
+    p.add_argument("--system", default="simple_integrator", choices=["simple_integrator", "double_integrator"],
+                   help="the paper's point commanded in velocity, or a point mass under acceleration control")
     p.add_argument("--imitation-seconds", type=float, default=5.0)
     p.add_argument("--adversarial-seconds", type=float, default=15.0)
     p.add_argument("--imitation-iterations", type=int, default=None, help="optional cap (with the seconds)")

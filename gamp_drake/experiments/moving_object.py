@@ -1,14 +1,18 @@
 """The moving-object experiment (paper, section 2.1.1 and appendix B.2, its MAE table).
 
 Demonstrations: the S→J blend (gamp_drake.data.moving_object), 5 training and 5 testing object
-poses. Two time-independent policies for a 2-D point mass under acceleration control:
+poses. The paper's system (appendix B.2, eqs. 13–14) is a point commanded in velocity (a simple
+integrator, state x); the double integrator (state [x, ẋ], acceleration control) is an option.
+Two time-independent policies:
 - "task_space": a product of two MLP Gaussian policies, one in the fixed frame and one in the
   object's frame (pose from the context), fused in closed form;
 - "mlp": one MLP Gaussian policy that takes the object pose (position, vectorized rotation) as an
   extra input ("MLP adaptation").
 Each is initialized by maximum likelihood on the demos' (ξ, u) pairs ("imitation"), then trained
 adversarially on random chunks ("gamp"), or on chunks with perturbed initial states
-("gamp_noise"), with one GMM discriminator per task space (fixed frame and object frame).
+("gamp_noise"), with one GMM discriminator per task space (fixed frame and object frame): the
+paper's K = 20, 10 EM steps on 1,000 of the samples' states before each policy step, k-means
+every 50 steps.
 Metric: rollouts of the policy mean from every demo's initial state over the whole horizon; MAE
 (over steps and coordinates) between its positions and the closest demo of the same situation;
 mean ± std over the rollouts of the training and of the testing situations. A rollout that
@@ -28,7 +32,7 @@ import torch
 
 from ..data import default_data_dir, load_letters
 from ..data.moving_object import N_PER_SITUATION, build_moving_object_dataset
-from ..dynamics import DoubleIntegrator
+from ..dynamics import DoubleIntegrator, SimpleIntegrator
 from ..metrics import diverged, mae_to_closest
 from ..policies import MLPGaussianPolicy, ProductOfPolicies
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
@@ -37,6 +41,7 @@ from ..training import (ChunkedAdversarialTrainer, ChunkedConfig, fit_behaviour_
 from .common import config_hash, number, resume_results, run_units
 
 ROWS = ("task_space", "mlp")
+SYSTEMS = ("simple_integrator", "double_integrator")
 VARIANTS = ("gamp_noise", "gamp", "imitation")
 
 
@@ -47,6 +52,7 @@ class MovingObjectConfig:
     data_dir: str | None = None
     seed: int = 0
     dataset_seed: int = 0
+    system: str = "simple_integrator"    # the paper's (velocity control), or "double_integrator"
     rows: tuple[str, ...] = ROWS
     imitation_seconds: float = 5.0       # the paper's schedule: 5 s imitation ...
     adversarial_seconds: float = 15.0    # ... then 15 s adversarial training
@@ -58,14 +64,17 @@ class MovingObjectConfig:
     covariance: str = "expm"             # the paper's Σ = expm(A); "cholesky" trains unstably (README)
     init_log_std: float = -1.0
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
-        n_chunks=64, chunk_length=25, n_components=10, learning_rate=1e-3))
+        n_chunks=64, chunk_length=25, n_components=20, q_samples_em_steps=10, q_samples_points=1000,
+        memory=0.0, reinit_every=50, learning_rate=1e-3))
     position_noise_std: float = 0.03     # "GAMP + noise": chunk start perturbation (m) ...
-    velocity_noise_std: float = 0.1      # ... and (m/s)
+    velocity_noise_std: float = 0.1      # ... and (m/s, double integrator)
 
     def __post_init__(self):
         if isinstance(self.chunks, dict):
             self.chunks = ChunkedConfig(**self.chunks)
         self.rows, self.hidden = tuple(self.rows), tuple(self.hidden)
+        if self.system not in SYSTEMS:
+            raise ValueError(f"system: expected one of {SYSTEMS}, got {self.system!r}")
         bad = [r for r in self.rows if r not in ROWS]
         if bad or not self.rows:
             raise ValueError(f"rows: expected a non-empty subset of {ROWS}, got {self.rows}")
@@ -83,7 +92,14 @@ def load_dataset(config: MovingObjectConfig):
         raise FileNotFoundError("data_dir: the moving-object dataset needs the PbDlib S and J letters "
                                 "(pass --data-dir or set GAMP_DATA_DIR)")
     letters = load_letters(data_dir, "S,J")
-    return build_moving_object_dataset(letters["S"], letters["J"], seed=config.dataset_seed)
+    train, test = build_moving_object_dataset(letters["S"], letters["J"], seed=config.dataset_seed)
+    if config.system == "simple_integrator":
+        return train.velocity_control(), test.velocity_control()
+    return train, test
+
+
+def system_dynamics(config: MovingObjectConfig, dt: float):
+    return SimpleIntegrator(2, dt) if config.system == "simple_integrator" else DoubleIntegrator(2, dt)
 
 
 def discriminator_maps():
@@ -94,12 +110,13 @@ def discriminator_maps():
 def build_policy(row: str, config: MovingObjectConfig, demos):
     torch.manual_seed(config.seed)
     if row == "task_space":
+        control = "velocity" if config.system == "simple_integrator" else "acceleration"
         policy = ProductOfPolicies.with_mlp_experts(discriminator_maps(), 2, context_dim=6, hidden=config.hidden,
                                                     covariance=config.covariance,
-                                                    init_log_std=config.init_log_std)
+                                                    init_log_std=config.init_log_std, control=control)
     else:
-        policy = MLPGaussianPolicy(4, 2, context_dim=6, hidden=config.hidden, covariance=config.covariance,
-                                   init_log_std=config.init_log_std)
+        policy = MLPGaussianPolicy(demos.state_dim, 2, context_dim=6, hidden=config.hidden,
+                                   covariance=config.covariance, init_log_std=config.init_log_std)
     return policy.normalize_to_demonstrations(demos)
 
 
@@ -131,7 +148,7 @@ def run_moving_object(config: MovingObjectConfig, out=None, plots=None, progress
         if path is not None:
             check_output_file(path)
     train, test = load_dataset(config)
-    dynamics = DoubleIntegrator(2, train.dt)
+    dynamics = system_dynamics(config, train.dt)
     results = resume_results(out, config, resume) if out is not None else None
     if results is None:
         results = {"config": asdict(config), "config_hash": config_hash(config), "rows": {}, "train_seconds": {},

@@ -26,7 +26,8 @@ def plot_flow_fields(path, policies: dict, dynamics, train, test, rollouts: dict
     pad = 0.15 * (hi - lo)
     lo, hi = lo - pad, hi + pad
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
-    starts = np.stack([gx.ravel(), gy.ravel(), np.zeros(grid * grid), np.zeros(grid * grid)], -1)
+    starts = np.zeros((grid * grid, dynamics.state_dim))  # at rest (double integrator: zero velocity)
+    starts[:, 0], starts[:, 1] = gx.ravel(), gy.ravel()
     fig, axes = plt.subplots(len(policies), len(columns), figsize=(3.2 * len(columns), 3.0 * len(policies)),
                              squeeze=False)
     for i, (name, policy) in enumerate(policies.items()):

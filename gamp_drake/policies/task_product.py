@@ -25,8 +25,9 @@ class ProductOfPolicies(nn.Module):
     task_maps: TaskMap objects (y_p = T_p(x, c), Jacobian J_p); experts: Gaussian policies with
     forward([y_p, ẏ_p]) → (mean (..., d_p), Cholesky factor (..., d_p, d_p)), e.g.
     MLPGaussianPolicy(2 d_p, d_p). control: "acceleration" (u = ẍ) or "force" (u = M ẍ for a
-    constant mass matrix `mass` · I, the point-mass robot). All maps read the same context
-    vector, of width context_dim.
+    constant mass matrix `mass` · I, the point-mass robot) for states ξ = [x, ẋ]; or "velocity"
+    (u = ẋ, paper eqs. 13–14) for states ξ = x, with experts over y_p alone that output ẏ_p
+    (MLPGaussianPolicy(d_p, d_p)). All maps read the same context vector, of width context_dim.
     """
 
     def __init__(self, task_maps, experts, state_dim: int, control: str = "acceleration",
@@ -35,27 +36,36 @@ class ProductOfPolicies(nn.Module):
         if len(task_maps) != len(experts) or not task_maps:
             raise ValueError(f"task_maps, experts: expected the same number (≥ 1), got "
                              f"{len(task_maps)} and {len(experts)}")
-        if control not in ("acceleration", "force"):
-            raise ValueError(f"control: expected 'acceleration' or 'force', got {control!r}")
-        if state_dim % 2:
+        if control not in ("acceleration", "force", "velocity"):
+            raise ValueError(f"control: expected 'acceleration', 'force' or 'velocity', got {control!r}")
+        if control != "velocity" and state_dim % 2:
             raise ValueError(f"state_dim: expected [x, ẋ] of even width, got {state_dim}")
         self.task_maps = list(task_maps)
         self.experts = nn.ModuleList(experts)
-        self.state_dim, self.control_dim, self.context_dim = state_dim, state_dim // 2, context_dim
+        self.control_dim = state_dim if control == "velocity" else state_dim // 2
+        self.state_dim, self.context_dim = state_dim, context_dim
         self.control, self.mass, self.prior_precision = control, float(mass), prior_precision
 
     @classmethod
     def with_mlp_experts(cls, task_maps, dim: int, context_dim: int = 0, hidden=(150, 150),
                          covariance: str = "expm", init_log_std: float = 0.0, **kwargs):
-        """One MLPGaussianPolicy expert per task map, over [y_p, ẏ_p]."""
-        experts = [MLPGaussianPolicy(2 * m.dim, m.dim, hidden=hidden, covariance=covariance,
+        """One MLPGaussianPolicy expert per task map, over [y_p, ẏ_p] (over y_p for velocity
+        control)."""
+        velocity = kwargs.get("control") == "velocity"
+        experts = [MLPGaussianPolicy((1 if velocity else 2) * m.dim, m.dim, hidden=hidden, covariance=covariance,
                                      init_log_std=init_log_std) for m in task_maps]
-        return cls(task_maps, experts, 2 * dim, context_dim=context_dim, **kwargs)
+        return cls(task_maps, experts, (1 if velocity else 2) * dim, context_dim=context_dim, **kwargs)
 
     def normalize_to_demonstrations(self, demos) -> "ProductOfPolicies":
         """Standardize each expert by the demos seen in its task space: inputs [y_p, ẏ_p],
-        outputs ÿ_p = J_p ẍ + J̇_p ẋ (ẍ = u, or u / mass under force control)."""
+        outputs ÿ_p = J_p ẍ + J̇_p ẋ (ẍ = u, or u / mass under force control); velocity control:
+        inputs y_p, outputs ẏ_p = J_p u."""
         context = None if demos.context is None else torch.tensor(demos.step_context())
+        if self.control == "velocity":
+            with torch.no_grad():
+                for (y, J), expert in zip(self.velocity_task_states(demos.state, context), self.experts):
+                    expert.set_normalization(y, (J @ torch.as_tensor(demos.control).unsqueeze(-1)).squeeze(-1))
+            return self
         acc = torch.as_tensor(demos.control) / (self.mass if self.control == "force" else 1.0)
         with torch.no_grad():
             for (z, ydd), expert in zip(task_space_accelerations(self.task_maps, demos.state, acc, context),
@@ -67,21 +77,24 @@ class ProductOfPolicies(nn.Module):
         """[y_p, ẏ_p] per task space and the Jacobians J_p."""
         return task_space_states(self.task_maps, state, context)
 
+    def velocity_task_states(self, state, context=None):
+        """[(y_p, J_p)] for positions ξ = x (velocity control)."""
+        x = torch.as_tensor(state, dtype=torch.float64)
+        return [(m(x, context), m.jacobian(x, context)) for m in self.task_maps]
+
     def experts_at(self, state, context=None) -> list[GaussianExpert]:
+        if self.control == "velocity":  # ẏ_p = J_p u: A_p = J_p, b_p = 0
+            return [_expert(_expert_gaussian(expert, y), J, None)
+                    for (y, J), expert in zip(self.velocity_task_states(state, context), self.experts)]
         experts = []
         for (z, J, jdot), expert in zip(task_space_states(self.task_maps, state, context, with_bias=True),
                                         self.experts):
-            if hasattr(expert, "precision_factor"):  # no factorization of Σ_p needed
-                mean, root = expert.precision_factor(z)
-                chol = None
-            else:
-                (mean, chol), root = expert(z), None
             if self.control == "force":
                 M = self.mass * torch.eye(self.control_dim, dtype=torch.float64)
                 A, b = control_map("force", J, jdot, M.expand(J.shape[:-2] + M.shape))
             else:
                 A, b = control_map("acceleration", J, jdot)
-            experts.append(GaussianExpert(mean, chol, A, b, precision_factor=root))
+            experts.append(_expert(_expert_gaussian(expert, z), A, b))
         return experts
 
     def forward(self, state, context=None):
@@ -116,6 +129,21 @@ class ProductOfPolicies(nn.Module):
                    prior_precision=config["prior_precision"])
 
 
+def _expert(gaussian, A, b) -> GaussianExpert:
+    mean, chol, root = gaussian
+    return GaussianExpert(mean, chol, A, b, precision_factor=root)
+
+
+def _expert_gaussian(expert, z):
+    """(mean, Cholesky factor of Σ_p or None, precision factor or None) of an expert at its
+    task-space input: the precision factor where the expert has one (no factorization)."""
+    if hasattr(expert, "precision_factor"):
+        mean, root = expert.precision_factor(z)
+        return mean, None, root
+    mean, chol = expert(z)
+    return mean, chol, None
+
+
 class ProductSnapshot:
     """Numpy copy of a ProductOfPolicies (MLP experts, affine task maps) for per-step evaluation
     inside Drake systems: the experts' compiled MLPs, the task maps' (J, offset) cached per
@@ -126,6 +154,7 @@ class ProductSnapshot:
         self.task_maps = policy.task_maps
         self.state_dim, self.control_dim, self.context_dim = policy.state_dim, policy.control_dim, policy.context_dim
         self.scale = 1.0 / policy.mass if policy.control == "force" else 1.0  # A_p = J_p M⁻¹
+        self.velocity = policy.control == "velocity"
         self.prior_precision = policy.prior_precision
         self._cached_context, self._maps = None, None
 
@@ -156,7 +185,8 @@ class ProductSnapshot:
         precision = self.prior_precision * np.eye(d)
         rhs = np.zeros(d)
         for (J, offset), expert in zip(self._affine_maps(context), self.experts):
-            mean, S = expert.gaussian(np.concatenate([J @ x + offset, J @ xdot]))
+            y = J @ x + offset
+            mean, S = expert.gaussian(y if self.velocity else np.concatenate([y, J @ xdot]))
             A = self.scale * J
             W = np.linalg.solve(S, np.column_stack([A, mean]))  # S⁻¹ [A_p, μ_p] (b_p = 0: affine maps)
             precision += W[:, :-1].T @ W[:, :-1]

@@ -99,7 +99,9 @@ class ChunkedAdversarialTrainer(TrainingLoop):
 
     discriminator_maps: the task spaces of the discriminator (default: the identity, one GMM
     over [x, ẋ]); each gets its own q_data (fitted once on all demo steps, mapped with each
-    demo's context) and q_samples.
+    demo's context) and q_samples. On first-order dynamics (state x, command u = ẋ: the simple
+    integrator of velocity control) each space's features are [y_p, J_p u], the state and the
+    command in task space (eq. 7).
     """
 
     progress_label = "GAMP (chunks)"
@@ -114,6 +116,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
             raise ValueError(f"chunk_length: expected ≤ n_steps = {demos.n_steps}, got "
                              f"{self.config.chunk_length}")
         self.policy, self.dynamics, self.demos = policy, dynamics, demos
+        self.velocity_control = dynamics.state_dim == dynamics.control_dim
         self.maps = list(discriminator_maps) if discriminator_maps else [IdentityMap(dynamics.dim)]
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate)
         self.rng = np.random.default_rng(self.config.seed)
@@ -123,15 +126,21 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.q_samples: list[BatchedGMM] | None = None
         self.fit_q_data()
 
-    def features(self, state, context=None) -> list[torch.Tensor]:
-        """[y_p, ẏ_p] (..., D_p) for each discriminator space."""
+    def features(self, state, context=None, commands=None) -> list[torch.Tensor]:
+        """[y_p, ẏ_p] (..., D_p) for each discriminator space; [y_p, J_p u] under velocity
+        control."""
+        if self.velocity_control:
+            x, u = torch.as_tensor(state, dtype=torch.float64), torch.as_tensor(commands, dtype=torch.float64)
+            return [torch.cat([m(x, context), (m.jacobian(x, context) @ u.unsqueeze(-1)).squeeze(-1)], -1)
+                    for m in self.maps]
         return [z for z, _ in task_space_states(self.maps, state, context)]
 
     def fit_q_data(self) -> list[BatchedGMM]:
         cfg = self.config
         generator = torch.Generator().manual_seed(cfg.seed)
         self.q_data, self.q_regs = [], []
-        for z in self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context())):
+        for z in self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context()),
+                               torch.as_tensor(self.demos.control)):
             points = z.reshape(-1, z.shape[-1]).numpy()
             var = points.var(0)
             # A feature the demos never vary (e.g. an axis held still) still gets a floor.
@@ -143,6 +152,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
 
     def initial_noise_std(self) -> np.ndarray:
         d = self.dynamics.dim
+        if self.velocity_control:
+            return np.full(d, self.config.position_noise_std)
         return np.r_[np.full(d, self.config.position_noise_std), np.full(d, self.config.velocity_noise_std)]
 
     def rollout(self, initial_state, n_steps: int, context=None, noise_scale: float = 1.0):
@@ -181,12 +192,12 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         cfg = self.config
         chunks = sample_chunks(self.demos, cfg.n_chunks, cfg.chunk_length, self.rng,
                                self.initial_noise_std())
-        states, _ = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
+        states, commands = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
         if not torch.isfinite(states).all():
             return self.reject_step("the rollouts diverged to non-finite states")
         context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
             (cfg.chunk_length,) + chunks.context.shape)
-        z = self.features(states, context)  # each (T, N, D_p)
+        z = self.features(states, context, commands)  # each (T, N, D_p)
         try:
             self.train_discriminator(z)
         except np.linalg.LinAlgError:  # samples so spread (or collapsed) that no GMM fits them
