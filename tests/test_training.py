@@ -109,6 +109,28 @@ def test_letters_cli_end_to_end(tmp_path, data_dir):
     assert (tmp_path / "plots" / "G.png").stat().st_size > 10_000
     assert (tmp_path / "checkpoints" / "S.pt").is_file()
     assert results["config"]["seconds"] == 2
+    assert set(results["summary"]) == {"gamp", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc"}
+    gains = results["promp_pd_gains"]["G"]
+    assert gains["kp"] in (25.0, 100.0, 400.0, 1600.0) and gains["kv"] == pytest.approx(2 * gains["kp"] ** 0.5)
+    # Tracking its own samples keeps the ProMP stable where its closed-form controller is not.
+    assert results["letters"]["G"]["promp_pd"]["theta2"]["bd"] < results["letters"]["G"]["promp"]["theta2"]["bd"]
+
+
+def test_per_sample_controllers_see_the_same_noise_as_one_shared_controller(letter_g):
+    """PerSampleControllerGenerator with n copies of one controller is TrajectoryGenerator's
+    sample of it: the same p(ξ1) draws, policy and force noise, column by column."""
+    from gamp_drake.baselines import ProMP
+    from gamp_drake.dynamics import DoubleIntegrator, DynamicsParameters, GaussianInitialState
+    from gamp_drake.training import PerSampleControllerGenerator, TrajectoryGenerator
+    demos = letter_g
+    controller = ProMP.fit(demos, n_basis=10).controller(DoubleIntegrator(2, demos.dt), demos.n_steps)
+    initial = GaussianInitialState.fit(demos)
+    params = [DynamicsParameters(force_noise_std=3.0, init_position_noise_std=0.01), DynamicsParameters()]
+    shared = TrajectoryGenerator(controller, DoubleIntegrator(2, demos.dt), initial, demos.n_steps)
+    each = PerSampleControllerGenerator(lambda n, rng: [controller] * n, DoubleIntegrator(2, demos.dt), initial,
+                                        demos.n_steps)
+    for a, b in zip(shared.sample(params, 6, seed=3), each.sample(params, 6, seed=3)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
 def test_letters_cli_reports_bad_input(tmp_path, capsys):

@@ -280,8 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="optional iteration cap per letter")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-samples", type=int, default=20)
-    p.add_argument("--methods", default="gamp,promp,gmr_lqt,hmm_lqt,bc",
-                   help="comma-separated subset of gamp,promp,gmr_lqt,hmm_lqt,bc")
+    p.add_argument("--methods", default="gamp,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
+                   help="comma-separated subset of gamp,promp,promp_pd,gmr_lqt,hmm_lqt,bc")
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")

@@ -18,17 +18,19 @@ from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
 from ..primitives.plots import draw_demos_and_samples, frame_on_demos
 from ..primitives.fit import build_time_feedback_trainer
-from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt
+from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt, promp_tracker
 from ..policies import TimeFeedbackPolicy
 from .common import config_hash, resume_results, run_units
-from ..training import (Algorithm1Config, RobustTrainer, TrajectoryGenerator,
+from ..training import (Algorithm1Config, PerSampleControllerGenerator, RobustTrainer, TrajectoryGenerator,
                         fit_behaviour_cloning, save_checkpoint)
 
 #: The paper's three evaluation environments (paper scale: metres, newtons, unit mass).
 PAPER_ENVIRONMENTS = TEST_ENVIRONMENTS
 DEFAULT_LASA_SHAPES = ("GShape", "Sshape")
 LASA = "lasa"  # data_dir naming the bundled LASA shapes (whatever $GAMP_DATA_DIR says)
-METHODS = ("gamp", "promp", "gmr_lqt", "hmm_lqt", "bc")
+METHODS = ("gamp", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc")
+#: PD gains (stiffness 1/s², critically damped) among which promp_pd's are chosen per letter.
+PROMP_PD_STIFFNESS = (25.0, 100.0, 400.0, 1600.0)
 
 
 @dataclass
@@ -128,7 +130,8 @@ def evaluate_sampler(sample_states, demos, environments=None, n_samples: int = 2
 
 
 def generator_sampler(generator: TrajectoryGenerator):
-    """sample_states for evaluate_sampler from any policy or controller's generator."""
+    """sample_states for evaluate_sampler from any policy or controller's generator (or a
+    PerSampleControllerGenerator)."""
     def sample(params, n_samples, seed):
         return generator.sample([params], n_samples, seed)[0][0]
     return sample
@@ -138,10 +141,47 @@ def gamp_sampler(trainer: RobustTrainer):
     return generator_sampler(trainer.generator)
 
 
+def promp_pd_generator(promp, demos, stiffness: float) -> PerSampleControllerGenerator:
+    """Samples of a ProMP as a ProMP user deploys it: each sample tracks its own trajectory drawn
+    from the ProMP with PD + feed-forward u = ẍ* + K_p (x* − x) + K_v (ẋ* − ẋ) (unit mass, K_v =
+    2 √K_p: critically damped), through the same rollout code, p(ξ1) and noise as the others."""
+    dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
+    mass = float(demos.metadata.get("mass", 1.0))
+    gains = (stiffness, 2.0 * np.sqrt(stiffness))
+
+    def trackers(n, rng):
+        controllers = promp_tracker(promp, demos.n_steps, demos.dt, gains, rng, n)
+        if mass != 1.0:  # forces on the demos' mass
+            for c in controllers:
+                c.K, c.k = c.K * mass, c.k * mass
+        return controllers
+    generator = PerSampleControllerGenerator(trackers, dynamics, GaussianInitialState.fit(demos), demos.n_steps)
+    generator.gains = {"kp": gains[0], "kv": gains[1]}
+    return generator
+
+
+def fit_promp_pd(demos, config: LettersConfig) -> PerSampleControllerGenerator:
+    """promp_pd with the stiffness of PROMP_PD_STIFFNESS whose tracked samples are closest (BD)
+    to the demos in the nominal dynamics (θ1: the training condition; θ2 and θ3 are not used)."""
+    from ..dynamics import DynamicsParameters
+    from ..metrics import distribution_metrics
+    promp = ProMP.fit(demos, n_basis=config.promp_basis)
+    best = None
+    for stiffness in PROMP_PD_STIFFNESS:
+        generator = promp_pd_generator(promp, demos, stiffness)
+        states = generator.sample([DynamicsParameters()], config.n_eval_samples, config.seed + 7)[0][0]
+        bd = distribution_metrics(demos.state, states)["bd"] if np.isfinite(states).all() else np.inf
+        if best is None or bd < best[0]:
+            best = (bd, generator)
+    return best[1]
+
+
 def fit_baseline(method: str, demos, config: LettersConfig) -> TrajectoryGenerator:
     """Fit one baseline on the demos; its controller runs through the same rollout code and
     p(ξ1) as GAMP."""
     dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
+    if method == "promp_pd":
+        return fit_promp_pd(demos, config)
     if method == "promp":
         controller = ProMP.fit(demos, n_basis=config.promp_basis).controller(dynamics, demos.n_steps)
     elif method == "gmr_lqt":
@@ -270,6 +310,8 @@ def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress
                                        "initial_state": trainer.generator.initial_state.to_dict()})
         else:
             generators[method] = fit_baseline(method, demos, config)
+            if method == "promp_pd":
+                part["promp_pd_gains"] = generators[method].gains
         fit_seconds[method] = time.perf_counter() - start
     if "gamp" in fit_seconds:
         part["setup_seconds"] = fit_seconds["gamp"] - part["train_seconds"]

@@ -67,6 +67,35 @@ class TrajectoryGenerator:
         return states.numpy().copy(), controls.numpy().copy()
 
 
+class PerSampleControllerGenerator(TrajectoryGenerator):
+    """Samples of a method that runs its own linear controller in each sample, e.g. PD trackers
+    of trajectories sampled from a ProMP: controllers(n, rng) → n LinearGaussianControllers.
+    Each rolls out through the same compiled rollout, from the same p(ξ1), with the same noise
+    draws as TrajectoryGenerator.sample with the same seed (sample m gets column m); the
+    controllers are drawn with numpy's generator seeded by the seed."""
+
+    def __init__(self, controllers, dynamics, initial_state, n_steps: int):
+        self.controllers = controllers
+        super().__init__(controllers(1, np.random.default_rng(0))[0], dynamics, initial_state, n_steps)
+
+    def sample(self, params, n_samples: int, seed: int = 0):
+        generator = torch.Generator().manual_seed(int(seed))
+        noise = self.noise(len(params), n_samples, generator)
+        controllers = self.controllers(n_samples, np.random.default_rng(int(seed)))
+        L, M = len(params), n_samples
+        states, commands = [], []
+        with torch.no_grad():
+            for m, controller in enumerate(controllers):
+                columns = [l * M + m for l in range(L)]
+                column_noise = RolloutNoise(noise.initial[:, columns], noise.policy[:, :, columns],
+                                            noise.force[:, :, columns], L)
+                one = TrajectoryGenerator(controller, self.dynamics, self.initial_state, self.n_steps)
+                x, u = one.rollout(params, column_noise)
+                states.append(x.numpy().copy())
+                commands.append(u.numpy().copy())
+        return np.concatenate(states, axis=1), np.concatenate(commands, axis=1)
+
+
 class EnsembleTrajectoryGenerator(TrajectoryGenerator):
     """TrajectoryGenerator's interface for a time-dependent linear-Gaussian policy driving the L
     members of a learned-dynamics ensemble (e.g. PerturbedPointMassEnsemble): sample group j of
