@@ -352,3 +352,25 @@ def test_refine_against_a_heavier_user_system(shape):
     assert final < 0.8 * first, (first, final)
     assert refined.is_ensemble and max(refined.dynamics.apparent_mass.detach().numpy().ravel()) > 1.3
     assert len(report["iterations"]) == 1 and report["final"]["n_used"] == 10
+
+
+def test_refine_reports_the_model_on_held_out_executions(model):
+    """With n_heldout_executions, every iteration asks for M + H executions, updates and selects
+    the ensemble on the first M only and reports the model-vs-real BD on the last H as well."""
+    from gamp_drake.systems.simulation import point_mass_executor
+    calls = []
+    heavy = point_mass_executor(2.0)
+
+    def execute(m, n, seed):
+        calls.append(n)
+        return heavy(m, n, seed)
+    _, report = gd.refine(model, execute, iterations=1, executions=6, seed=0, progress=False,
+                          policy_iterations=20, dynamics_iterations=60, n_members=2, n_heldout_executions=4,
+                          final_update=False)
+    it = report["iterations"][0]
+    assert calls[0] == 10 and it["n_executions"] == 6 and it["n_heldout"] == 4 and it["n_heldout_used"] == 4
+    for key in ("heldout_model_vs_real_bd_before", "heldout_model_vs_real_bd_after"):
+        assert np.isfinite(it[key]) and it[key] > 0
+    assert it["heldout_model_vs_real_bd_after"] != it["model_vs_real_bd_after"]  # other executions
+    with pytest.raises(ValueError, match="n_heldout_executions"):
+        gd.Algorithm2Config(n_heldout_executions=1)

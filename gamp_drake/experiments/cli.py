@@ -72,7 +72,8 @@ def _panda_draw(args) -> int:
     from .panda_draw import PandaDrawConfig, run_panda_draw
     config = PandaDrawConfig(letter=args.letter, environment=args.env, data_dir=args.data_dir,
                              iterations=args.iterations, ensemble=args.ensemble,
-                             n_executions=args.executions, policy_seconds=args.policy_seconds,
+                             n_executions=args.executions, heldout_executions=args.heldout_executions,
+                             policy_seconds=args.policy_seconds,
                              dynamics_seconds=args.dynamics_seconds, single_model_inits=args.single_inits,
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
@@ -280,8 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="optional iteration cap per letter")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-samples", type=int, default=20)
-    p.add_argument("--methods", default="gamp,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
-                   help="comma-separated subset of gamp,promp,promp_pd,gmr_lqt,hmm_lqt,bc")
+    p.add_argument("--methods", default="gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
+                   help="comma-separated subset of gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc")
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")
@@ -344,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--ensemble", type=int, default=5, help="ensemble size L")
     p.add_argument("--executions", type=int, default=10)
+    p.add_argument("--heldout-executions", type=int, default=5,
+                   help="extra executions per iteration, used neither by the dynamics update nor by its model "
+                   "selection: the out-of-sample model-vs-real BD (0 or ≥ 2)")
     p.add_argument("--policy-seconds", type=float, default=10.0)
     p.add_argument("--dynamics-seconds", type=float, default=10.0)
     p.add_argument("--policy-iterations", type=int, default=None, help="optional cap (with the seconds)")

@@ -13,6 +13,7 @@ import torch
 
 from ..data import default_data_dir, lasa_names, load_lasa, load_letter_file
 from ..data.loaders import letter_files
+from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
@@ -28,7 +29,7 @@ from ..training import (Algorithm1Config, PerSampleControllerGenerator, RobustTr
 PAPER_ENVIRONMENTS = TEST_ENVIRONMENTS
 DEFAULT_LASA_SHAPES = ("GShape", "Sshape")
 LASA = "lasa"  # data_dir naming the bundled LASA shapes (whatever $GAMP_DATA_DIR says)
-METHODS = ("gamp", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc")
+METHODS = ("gamp", "gamp_nn", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc")
 #: PD gains (stiffness 1/s², critically damped) among which promp_pd's are chosen per letter.
 PROMP_PD_STIFFNESS = (25.0, 100.0, 400.0, 1600.0)
 
@@ -70,6 +71,8 @@ class LettersConfig:
     # the 14 letters: mean BD in theta1 0.475 → 0.363).
     algorithm: Algorithm1Config = field(
         default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3))
+    # gamp_nn: the same trainer and budget, D_q alone first, then D_q · D_φ (eq. 8).
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
 
     def fit_config(self) -> FitConfig:
         """What gamp_drake.fit would be given for these settings (validates them)."""
@@ -82,6 +85,8 @@ class LettersConfig:
     def __post_init__(self):
         if isinstance(self.algorithm, dict):
             self.algorithm = Algorithm1Config(**self.algorithm)
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
         if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"seconds: expected a finite number > 0, got {self.seconds}")
         if self.iterations is not None and self.iterations < 1:
@@ -296,7 +301,15 @@ def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress
     generators, fit_seconds, part = {}, {}, {}
     for method in config.methods:
         start = time.perf_counter()
-        if method == "gamp":
+        if method == "gamp_nn":
+            trainer = build_gamp(demos, config)
+            trainer.train_with_learned_discriminator(config.iterations, config.seconds, config.neural, progress)
+            part["gamp_nn"] = {"iterations": trainer.iteration,
+                               "neural_from_iteration": trainer.history["neural_from_iteration"],
+                               "train_seconds": float(sum(trainer.history["seconds"])),
+                               "classifier_loss_last": trainer.neural.history[-1] if trainer.neural.history else None}
+            generators[method] = trainer.generator
+        elif method == "gamp":
             trainer = build_gamp(demos, config)
             trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
             part["iterations"] = trainer.iteration

@@ -47,6 +47,7 @@ class PandaDrawConfig:
     iterations: int = 3
     ensemble: int = 5
     n_executions: int = 10
+    heldout_executions: int = 5     # per iteration, for the out-of-sample model-vs-real BD
     policy_seconds: float = 10.0
     dynamics_seconds: float = 10.0
     policy_iterations: int | None = None
@@ -73,6 +74,9 @@ class PandaDrawConfig:
             raise ValueError(f"environment: expected one of {ENVIRONMENTS}, got {self.environment!r}")
         if self.iterations < 1 or self.ensemble < 1:
             raise ValueError("iterations ≥ 1 and ensemble ≥ 1 expected")
+        if self.single_model_inits < 0:
+            raise ValueError(f"single_model_inits: expected ≥ 0, got {self.single_model_inits}")
+        self.algorithm(self.ensemble, self.seed)  # the executions' counts validated before any work
         if not (self.push_force >= 0 and self.push_duration > 0):
             raise ValueError(f"push_force, push_duration: expected ≥ 0 N and > 0 s, got {self.push_force}, "
                              f"{self.push_duration}")
@@ -85,7 +89,7 @@ class PandaDrawConfig:
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
                                 learn_mass=self.learn_mass, mass_spread=self.mass_spread if self.learn_mass else 0.0,
-                                n_executions=self.n_executions,
+                                n_executions=self.n_executions, n_heldout_executions=self.heldout_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
                                 policy_iterations=self.policy_iterations,
                                 dynamics_iterations=self.dynamics_iterations, seed=seed)
@@ -145,7 +149,8 @@ def run_loop(demos, setup, algorithm_config, iterations: int, executor, progress
         if record is not None:
             record(loop, i)
         log(f"  iteration {i}: real BD {_fmt(figures['real'], 'bd')} | model-vs-real BD "
-            f"{_fmt(figures, 'model_vs_real_bd_before')} → {_fmt(figures, 'model_vs_real_bd_after')} | "
+            f"{_fmt(figures, 'model_vs_real_bd_before')} → {_fmt(figures, 'model_vs_real_bd_after')} (held out "
+            f"{_fmt(figures, 'heldout_model_vs_real_bd_before')} → {_fmt(figures, 'heldout_model_vs_real_bd_after')}) | "
             f"kp {figures['gains']['kp_mean']:.0f} kv {figures['gains']['kv_mean']:.0f} | log D_q "
             f"{figures['log_dq_mean']:.3g} | stopped {len(figures['stopped'])} | {figures['seconds']:.1f} s")
     refine(initial_model(demos, algorithm_config), panda_executor(setup, executor), iterations=iterations,

@@ -52,6 +52,8 @@ class _Letters:
                    for name in ("mse", "bd")}
         if item in results["iterations"]:
             metrics["gamp/iterations"] = results["iterations"][item]
+        if item in results.get("gamp_nn", {}):
+            metrics["gamp_nn/iterations"] = results["gamp_nn"][item]["iterations"]
         return metrics
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ..data import Demonstrations
+from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, GaussianInitialState, UniformParameterDistribution
 from ..policies import MLPGaussianPolicy, ProductOfPolicies, TimeFeedbackPolicy
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
@@ -76,12 +77,20 @@ class FitConfig:
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=10, learning_rate=1e-3))
     progress: bool = True
+    # The learned classifier D_φ multiplying D_q (eq. 8), on the paper's schedule (D_q alone for
+    # neural.start_fraction of the budget, then both at a smaller policy learning rate).
+    neural_discriminator: bool = False
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
 
     def __post_init__(self):
         if isinstance(self.algorithm, dict):
             self.algorithm = Algorithm1Config(**self.algorithm)
         if isinstance(self.chunks, dict):
             self.chunks = ChunkedConfig(**self.chunks)
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
+        if not isinstance(self.neural_discriminator, bool):
+            raise ValueError(f"neural_discriminator: expected True or False, got {self.neural_discriminator!r}")
         if self.policy not in POLICY_KINDS:
             raise ValueError(f"policy: expected one of {POLICY_KINDS}, got {self.policy!r}")
         if self.seconds is None and self.iterations is None:
@@ -180,7 +189,7 @@ def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
     if cfg.policy == "time_feedback":
         trainer = build_time_feedback_trainer(demos, cfg, dynamics, initial_state)
         setup = time.perf_counter() - start
-        trainer.train(iterations=cfg.iterations, seconds=cfg.seconds, progress=cfg.progress)
+        _train(trainer, cfg, cfg.seconds)
         history = _history(trainer, setup)
         q_data = trainer.q_data
         _check_trained(trainer, cfg)
@@ -189,8 +198,7 @@ def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
         trainer = ChunkedAdversarialTrainer(policy_net, dynamics, demos, discriminator_maps(demos),
                                             chunk_config(cfg))
         setup = time.perf_counter() - start
-        adversarial = None if cfg.seconds is None else cfg.seconds * (1 - IMITATION_SHARE)
-        trainer.train(iterations=cfg.iterations, seconds=adversarial, progress=cfg.progress)
+        _train(trainer, cfg, None if cfg.seconds is None else cfg.seconds * (1 - IMITATION_SHARE))
         history = _history(trainer, setup)
         history["imitation"] = imitation
         q_data = trainer.q_data
@@ -230,6 +238,13 @@ def check_trainable(demos) -> None:
     if float(np.ptp(demos.state, axis=0).max()) == 0.0:
         raise ValueError(f"demos: the {demos.n_demos} demonstrations are identical; GAMP matches the demos' "
                          "distribution, so it needs demonstrations that differ")
+
+
+def _train(trainer, cfg: FitConfig, seconds) -> None:
+    if cfg.neural_discriminator:
+        trainer.train_with_learned_discriminator(cfg.iterations, seconds, cfg.neural, cfg.progress)
+    else:
+        trainer.train(iterations=cfg.iterations, seconds=seconds, progress=cfg.progress)
 
 
 def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None) -> RobustTrainer:
@@ -299,9 +314,13 @@ def _check_trained(trainer, cfg: FitConfig) -> None:
 
 
 def _history(trainer, setup_seconds: float) -> dict:
-    return {"loss": list(trainer.history["loss"]), "iterations": trainer.iteration,
-            "train_seconds": float(sum(trainer.history["seconds"])),
-            "setup_seconds": float(setup_seconds + sum(trainer.history.get("warmup_seconds", [])))}
+    history = {"loss": list(trainer.history["loss"]), "iterations": trainer.iteration,
+               "train_seconds": float(sum(trainer.history["seconds"])),
+               "setup_seconds": float(setup_seconds + sum(trainer.history.get("warmup_seconds", [])))}
+    if "neural_from_iteration" in trainer.history:
+        history["neural_from_iteration"] = trainer.history["neural_from_iteration"]
+        history["classifier_loss"] = list(trainer.neural.history)
+    return history
 
 
 def _check_number(value, name: str, low: float | None = None, open_low: bool = False) -> None:

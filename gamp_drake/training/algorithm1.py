@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..discriminators import (TIME_REDUCTIONS, TimeGaussian, fused_generator_loss, relative_reg,
-                              trajectory_features)
+from ..discriminators import (TIME_REDUCTIONS, NeuralDiscriminator, TimeGaussian, fused_generator_loss,
+                              parameter_features, relative_reg, trajectory_features)
 from .generator import TrajectoryGenerator
 from .loop import TrainingLoop
 
@@ -84,7 +84,17 @@ class RobustTrainer(TrainingLoop):
         self.params = None
         self.iteration = 0
         self.history: dict[str, list] = {"loss": [], "seconds": []}
+        self.neural: NeuralDiscriminator | None = None
         self.fit_q_data()
+
+    def enable_neural_discriminator(self, config=None) -> NeuralDiscriminator:
+        """From now on the loss is −log D_q − log D_φ (eq. 8), D_φ a classifier of whole
+        trajectories fed θ_f, trained a few steps per policy step; the policy's learning rate is
+        scaled by config.policy_lr_scale (the paper's schedule: D_q alone first)."""
+        self.neural = NeuralDiscriminator(self.demo_features(), parameter_dim=2, config=config)
+        for group in self.optimizer.param_groups:
+            group["lr"] *= self.neural.config.policy_lr_scale
+        return self.neural
 
     @property
     def policy(self):
@@ -156,4 +166,13 @@ class RobustTrainer(TrainingLoop):
             self.q_samples = None
             return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
         loss = fused_generator_loss(z_groups, self.q_data, self.q_samples, cfg.time_reduction)
+        if self.neural is not None:
+            samples = z.permute(2, 0, 1)  # (N, T, D), dynamics-major as the θ_f rows below
+            theta = np.repeat(parameter_features(self.params), cfg.n_samples, axis=0)
+            data = self.demo_features()
+            try:
+                self.neural.train_step(data, samples, theta[self.rng.integers(0, N, len(data))], theta)
+            except FloatingPointError as exc:
+                return self.reject_step(str(exc))
+            loss = loss - self.neural.log_d(samples, theta).mean()
         return self.descend(loss, self.parameters, cfg.grad_clip)

@@ -26,6 +26,10 @@ class Algorithm2Config:
 
     n_members: int = 5               # L learned models (1: the single-model comparison)
     n_executions: int = 10           # M executions per iteration
+    # Extra executions per iteration used neither by the dynamics update nor by its model
+    # selection: the model-vs-real BD on them (heldout_model_vs_real_bd_before/after) is out of
+    # sample, where the figures on the M executions are what the update was fitted (and chosen) on.
+    n_heldout_executions: int = 0
     policy_seconds: float = 10.0     # (a) Algorithm 1 over the L members
     dynamics_seconds: float = 10.0   # (d) dynamics update, policy frozen
     policy_iterations: int | None = None    # optional caps on (a) and (d) (reproducible runs)
@@ -72,6 +76,9 @@ class Algorithm2Config:
             raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
         if self.n_members < 1 or self.n_executions < 2:
             raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
+        if isinstance(self.n_heldout_executions, bool) or not isinstance(self.n_heldout_executions, int) \
+                or self.n_heldout_executions < 0 or self.n_heldout_executions == 1:
+            raise ValueError(f"n_heldout_executions: expected 0 or an integer ≥ 2, got {self.n_heldout_executions!r}")
         for name in ("policy_seconds", "dynamics_seconds", "mass"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value > 0):
@@ -170,12 +177,15 @@ class Algorithm2:
         except FloatingPointError as exc:
             gains, policy_update = self.policy.gains_summary(self.demos.n_steps), f"stopped early: {exc}"
         # (b) executions from random demo initial states (random arm configurations inside).
-        picks = self.rng.integers(0, self.demos.n_demos, cfg.n_executions)
-        seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(cfg.n_executions)
+        M, H = cfg.n_executions, cfg.n_heldout_executions
+        picks = self.rng.integers(0, self.demos.n_demos, M + H)
+        seeds = cfg.seed * 100_000 + self.iteration * 1_000 + np.arange(M + H)
         records = as_execution_records(self.executor(
             self.policy, self.demos.state[picks, 0, :self.demos.state_dim // 2], seeds, self.discriminator_models()))
         mark_diverged(records)
-        good = [r for r in records if r.stopped is None and len(r.state) >= self.demos.n_steps]
+        records, heldout_records = records[:M], records[M:]
+        complete = lambda rs: [r for r in rs if r.stopped is None and len(r.state) >= self.demos.n_steps]
+        good, heldout = complete(records), complete(heldout_records)
         figures = {"iteration": self.iteration, "gains": gains,
                    "stopped": [r.stopped for r in records if r.stopped is not None],
                    "n_executions": len(records), "n_used": len(good),
@@ -185,6 +195,17 @@ class Algorithm2:
                    "policy_iterations": self.policy_trainer.iteration}
         if policy_update is not None:
             figures["policy_update"] = policy_update
+        held = None
+        if H:
+            figures.update({"n_heldout": len(heldout_records), "n_heldout_used": len(heldout),
+                            "heldout_stopped": [r.stopped for r in heldout_records if r.stopped is not None],
+                            "heldout_model_vs_real_bd_before": None, "heldout_model_vs_real_bd_after": None})
+            if len(heldout) >= 2:
+                held_states = np.stack([r.state[:self.demos.n_steps] for r in heldout])
+                held = (held_states, GaussianInitialState.fit(Demonstrations(
+                    state=held_states, control=np.stack([r.control[:self.demos.n_steps] for r in heldout]),
+                    dt=self.demos.dt)))
+                figures["heldout_model_vs_real_bd_before"] = self._heldout_bd(held)
         if len(good) < 2:
             figures.update({"real": None, "model_vs_real_bd_before": None, "model_vs_real_bd_after": None,
                             "seconds": time.perf_counter() - start})
@@ -224,6 +245,8 @@ class Algorithm2:
             figures["dynamics_selected_iteration"] = selection.iteration
         figures["model_vs_real_bd_after"] = bhattacharyya_distance(
             executions.state, self.model_samples(exec_init, seed=self.iteration))
+        if held is not None:
+            figures["heldout_model_vs_real_bd_after"] = self._heldout_bd(held)
         figures["dynamics_iterations"] = dyn.iteration
         figures["force_noise_std"] = self.ensemble.force_noise_std.detach().numpy().tolist()
         figures["apparent_mass"] = self.ensemble.apparent_mass.detach().numpy().tolist()
@@ -231,6 +254,11 @@ class Algorithm2:
         self.history.append(figures)
         self.iteration += 1
         return figures
+
+    def _heldout_bd(self, held) -> float:
+        """Model-vs-real BD on the held-out executions (model samples from their starts)."""
+        states, initial = held
+        return bhattacharyya_distance(states, self.model_samples(initial, seed=self.iteration))
 
     def config_dict(self) -> dict:
         return asdict(self.config)

@@ -10,13 +10,13 @@ so that a trajectory must look like the demonstrations in every task space at on
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 
 from ..data.chunks import sample_chunks
-from ..discriminators import BatchedGMM, generator_loss
+from ..discriminators import BatchedGMM, NeuralDiscriminator, NeuralDiscriminatorConfig, generator_loss
 from ..dynamics.policy_rollout import compiled_rollout_supports, rollout_compiled
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.maps import IdentityMap, task_space_states
@@ -124,7 +124,21 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.iteration = 0
         self.history: dict[str, list] = {"loss": [], "seconds": []}
         self.q_samples: list[BatchedGMM] | None = None
+        self.neural = None
         self.fit_q_data()
+
+    def enable_neural_discriminator(self, config=None):
+        """From now on the loss is −log D_q − log D_φ (eq. 8), D_φ a classifier of chunks (all
+        task spaces' features over the chunk), trained on the iteration's demonstration chunks
+        against its rollouts; the policy's learning rate is scaled by config.policy_lr_scale."""
+        config = config or NeuralDiscriminatorConfig()
+        demo = self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context()),
+                             torch.as_tensor(self.demos.control))
+        self.neural = NeuralDiscriminator(torch.cat(demo, -1), parameter_dim=0,
+                                          config=replace(config, use_parameters=False))
+        for group in self.optimizer.param_groups:
+            group["lr"] *= self.neural.config.policy_lr_scale
+        return self.neural
 
     def features(self, state, context=None, commands=None) -> list[torch.Tensor]:
         """[y_p, ẏ_p] (..., D_p) for each discriminator space; [y_p, J_p u] under velocity
@@ -205,4 +219,13 @@ class ChunkedAdversarialTrainer(TrainingLoop):
             return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
         loss = generator_loss(self.log_densities(z, self.q_data), self.log_densities(z, self.q_samples),
                               "mean", time_axis=0)
+        if self.neural is not None:
+            samples = torch.cat(z, -1).transpose(0, 1)  # (N, T, D)
+            real = self.features(torch.as_tensor(chunks.state).transpose(0, 1), context,
+                                 torch.as_tensor(chunks.control).transpose(0, 1))
+            try:
+                self.neural.train_step(torch.cat(real, -1).transpose(0, 1), samples)
+            except FloatingPointError as exc:
+                return self.reject_step(str(exc))
+            loss = loss - self.neural.log_d(samples).mean()
         return self.descend(loss, list(self.policy.parameters()), cfg.grad_clip)

@@ -73,8 +73,22 @@ class TrainingLoop:
         self.history["seconds"].append(time.perf_counter() - start)
         return self.history
 
-
-
+    def train_with_learned_discriminator(self, iterations: int | None = None, seconds: float | None = None,
+                                         config=None, progress: bool = True) -> dict:
+        """The paper's schedule (§2.2) within one budget: D_q alone for config.start_fraction of
+        the iterations and of the seconds, then D_q · D_φ (enable_neural_discriminator, the policy
+        at a smaller learning rate) for the rest. history["neural_from_iteration"] records where
+        the classifier joined."""
+        from ..discriminators import NeuralDiscriminatorConfig
+        config = config or NeuralDiscriminatorConfig()
+        share = config.start_fraction
+        first = None if iterations is None else int(round(share * iterations))
+        self.train(iterations=first, seconds=None if seconds is None else share * seconds, progress=progress)
+        self.history["neural_from_iteration"] = self.iteration
+        self.enable_neural_discriminator(config)
+        rest = None if iterations is None else iterations - first
+        self.train(iterations=rest, seconds=None if seconds is None else (1 - share) * seconds, progress=progress)
+        return self.history
 
     # Guarded optimizer steps -------------------------------------------------------------
     def descend(self, loss, parameters, grad_clip: float) -> float:
