@@ -137,3 +137,22 @@ def test_metric_conventions():
     assert mse_of_means(x, shifted) == pytest.approx((0.1 ** 2 + 0.3 ** 2) / 4)
     with pytest.raises(ValueError, match="samples: expected"):
         mse_of_means(x, x[:, :10])
+
+
+def test_a_temperature_between_the_sum_and_the_mean():
+    """time_reduction τ (steps): log q(τ) = Σ_t log N / τ; τ = T is "mean", τ = 1 is "sum", in
+    the autograd loss and in the fused kernel's closed form alike."""
+    import torch
+    from gamp_drake.discriminators.loss import generator_loss, generator_loss_and_step_weights
+    from gamp_drake.training import Algorithm1Config
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(40, 6)) * 3, rng.normal(size=(40, 6)) * 3  # (T, n)
+    ta, tb = torch.as_tensor(a), torch.as_tensor(b)
+    for name, tau in (("mean", 40.0), ("sum", 1.0)):
+        assert float(generator_loss(ta, tb, name, time_axis=0)) == pytest.approx(float(generator_loss(ta, tb, tau, 0)))
+        assert generator_loss_and_step_weights(a, b, name)[0] == pytest.approx(generator_loss_and_step_weights(a, b, tau)[0])
+    losses = [float(generator_loss(ta, tb, tau, 0)) for tau in (1.0, 5.0, 40.0)]
+    assert losses[0] != losses[1] != losses[2]
+    for bad in ("median", 0.0, -3.0, float("nan"), True):
+        with pytest.raises(ValueError, match="time_reduction"):
+            Algorithm1Config(time_reduction=bad)

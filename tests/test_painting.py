@@ -194,3 +194,16 @@ def test_painting_tutorial_runs_top_to_bottom(monkeypatch):
     from pathlib import Path
     monkeypatch.setenv("TUTORIAL_ITERATIONS", "1")
     runpy.run_path(str(Path(__file__).resolve().parents[1] / "notebooks" / "02_painting_product_of_policies.py"))
+
+
+def test_promp_context_ridge_by_leave_one_out(demos):
+    from gamp_drake.baselines import ContextualProMP
+    best, errors = ContextualProMP.choose_context_reg(demos, (1e-6, 1e-2, 1e2), n_basis=6)
+    assert set(errors) == {1e-6, 1e-2, 1e2} and best == min(errors, key=errors.get)
+    assert all(np.isfinite(v) and v > 0 for v in errors.values())
+    # A huge ridge ignores the context: the conditioned mean is the mean of the others.
+    assert errors[1e2] != errors[1e-6]
+    with pytest.raises(ValueError, match="leave-one-out"):
+        ContextualProMP.choose_context_reg(demos.subset([0, 1]), (1e-3,), n_basis=6)
+    with pytest.raises(ValueError, match="promp_context_reg"):
+        PaintingConfig(promp_context_reg="cv")

@@ -124,3 +124,30 @@ def test_evaluate_of_a_refined_model_skips_the_force_noise_environment(tmp_path)
         2, 2, model.dt, 1.0, (8,), 0.1, demos.state, 0.1, seed=0))
     metrics = refined.evaluate()
     assert "skipped" in metrics["theta2"] and "bd" in metrics["theta1"] and "bd" in metrics["theta3"]
+
+
+def test_several_seeds_give_their_mean_and_each_run(tmp_path, data_dir):
+    import json
+    from gamp_drake.experiments.cli import main
+    out = tmp_path / "r.json"
+    assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--seconds", "5", "--iterations", "20",
+                 "--methods", "gamp,promp", "--eval-samples", "5", "--seeds", "0,1", "--out", str(out),
+                 "--no-progress"]) == 0
+    combined = json.loads(out.read_text())
+    runs = [json.loads((tmp_path / f"r.seed{s}.json").read_text()) for s in (0, 1)]
+    assert combined["seeds"] == [0, 1] and [r["config"]["seed"] for r in combined["per_seed"]] == [0, 1]
+    bd = [r["letters"]["G"]["gamp"]["theta2"]["bd"] for r in runs]
+    assert bd[0] != bd[1]
+    assert combined["letters"]["G"]["gamp"]["theta2"]["bd"] == pytest.approx(np.mean(bd))
+    assert combined["iterations"]["G"] == 20 and combined["config"]["letters"] == ["G"]
+    assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--seeds", "1,1", "--iterations", "5",
+                 "--out", str(tmp_path / "x.json")]) == 2
+
+
+def test_mean_over_seeds_keeps_the_structure():
+    from gamp_drake.experiments.common import mean_over_seeds
+    runs = [{"a": 1.0, "b": [1, 2], "c": "x", "d": {"e": None, "f": 2}, "g": [1], "flag": True},
+            {"a": 3.0, "b": [3, 4], "c": "y", "d": {"e": 4.0, "f": 4}, "g": [1, 2], "flag": False}]
+    out = mean_over_seeds(runs)
+    assert out["a"] == 2.0 and out["b"] == [2.0, 3.0] and out["c"] == "x" and out["g"] == [1] and out["flag"] is True
+    assert np.isnan(out["d"]["e"]) and out["d"]["f"] == 3.0

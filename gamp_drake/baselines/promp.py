@@ -148,6 +148,24 @@ class ContextualProMP:
         cov += np.diag(np.r_[np.full(weights.shape[1], reg), np.full(demos.context.shape[1], context_reg)])
         return cls(basis, demos.state_dim // 2, demos.time_span, joint.mean(0), cov)
 
+    @classmethod
+    def choose_context_reg(cls, demos, candidates, n_basis: int = 30) -> tuple[float, dict]:
+        """The context ridge of `candidates` with the smallest leave-one-out error: for each
+        demo, fit on the others, condition on its context and compare the conditioned mean
+        trajectory with its positions (mean squared error). Returns (best, {reg: error})."""
+        if demos.n_demos < 3:
+            raise ValueError(f"demos: leave-one-out needs at least 3 demonstrations, got {demos.n_demos}")
+        phase = phase_of_steps(demos.n_steps)
+        errors = {}
+        for reg in candidates:
+            sq = []
+            for i in range(demos.n_demos):
+                rest = demos.subset([j for j in range(demos.n_demos) if j != i])
+                promp = cls.fit(rest, n_basis=n_basis, context_reg=float(reg)).condition(demos.context[i])
+                sq.append(np.mean((promp.mean_trajectory(phase) - demos.positions[i]) ** 2))
+            errors[float(reg)] = float(np.mean(sq))
+        return min(errors, key=errors.get), errors
+
     def condition(self, context) -> ProMP:
         """The ProMP of the weights given the context (c,)."""
         c = np.asarray(context, float)

@@ -8,6 +8,20 @@ import torch
 TIME_REDUCTIONS = ("sum", "mean")
 
 
+def time_scale(time_reduction, n_steps: int) -> float:
+    """The factor on Σ_t log N(z_t) that gives log q(τ): "sum" 1 (eq. 8 as written), "mean"
+    1/T (a temperature of T on D_q's log-ratio), a number τ > 0: 1/τ (a temperature of τ)."""
+    if time_reduction == "sum":
+        return 1.0
+    if time_reduction == "mean":
+        return 1.0 / n_steps
+    if isinstance(time_reduction, (int, float, np.integer, np.floating)) and not isinstance(time_reduction, bool) \
+            and np.isfinite(time_reduction) and time_reduction > 0:
+        return 1.0 / float(time_reduction)
+    raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS} or a temperature > 0 (steps), "
+                     f"got {time_reduction!r}")
+
+
 def log_discriminator(log_q_data, log_q_samples):
     """log D_q = log q_data − log(q_data + q_samples), computed with logaddexp."""
     return log_q_data - torch.logaddexp(log_q_data, log_q_samples)
@@ -26,21 +40,13 @@ def generator_loss(log_q_data_steps, log_q_samples_steps, time_reduction: str = 
               keeps a gradient. Same fixed point (q_samples = q_data gives D_q = ½ everywhere),
               better conditioned.
     """
-    if time_reduction == "sum":
-        a, b = log_q_data_steps.sum(time_axis), log_q_samples_steps.sum(time_axis)
-    elif time_reduction == "mean":
-        a, b = log_q_data_steps.mean(time_axis), log_q_samples_steps.mean(time_axis)
-    else:
-        raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS}, got {time_reduction!r}")
+    scale = time_scale(time_reduction, log_q_data_steps.shape[time_axis])
+    a, b = scale * log_q_data_steps.sum(time_axis), scale * log_q_samples_steps.sum(time_axis)
     return -log_discriminator(a, b).mean()
 
 
-def reduce_time(log_q_steps: np.ndarray, time_reduction: str, time_axis: int = 0) -> np.ndarray:
-    if time_reduction == "sum":
-        return log_q_steps.sum(time_axis)
-    if time_reduction == "mean":
-        return log_q_steps.mean(time_axis)
-    raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS}, got {time_reduction!r}")
+def reduce_time(log_q_steps: np.ndarray, time_reduction, time_axis: int = 0) -> np.ndarray:
+    return time_scale(time_reduction, log_q_steps.shape[time_axis]) * log_q_steps.sum(time_axis)
 
 
 def generator_loss_and_step_weights(log_q_data_steps, log_q_samples_steps,
@@ -55,7 +61,7 @@ def generator_loss_and_step_weights(log_q_data_steps, log_q_samples_steps,
     b = reduce_time(log_q_samples_steps, time_reduction, time_axis)
     loss = float(np.mean(-a + np.logaddexp(a, b)))
     s = 0.5 * (1.0 + np.tanh(0.5 * (b - a)))  # σ(b − a) without overflow
-    per_step = 1.0 / log_q_data_steps.shape[time_axis] if time_reduction == "mean" else 1.0
+    per_step = time_scale(time_reduction, log_q_data_steps.shape[time_axis])
     w_samples = np.expand_dims(s * (per_step / a.size), time_axis)
     w_samples = np.ascontiguousarray(np.broadcast_to(w_samples, log_q_data_steps.shape))
     return loss, -w_samples, w_samples

@@ -17,6 +17,7 @@ def _executor(args, local_workers: int = 2):
 
 
 def _letters(args) -> int:
+    from .common import run_seeds
     from .letters import LettersConfig, run_letters
     config = LettersConfig(data_dir=args.data_dir,
                            letters=args.letters.split(",") if args.letters else None,
@@ -27,8 +28,10 @@ def _letters(args) -> int:
         from pathlib import Path
         checkpoints = Path(args.out).parent / "checkpoints"
     with _executor(args, local_workers=1) as executor:
-        results = run_letters(config, out=args.out, plots=args.plots, checkpoints=checkpoints,
-                              progress=not args.no_progress, resume=args.resume, executor=executor)
+        run = lambda cfg, out, plots, ckpt: run_letters(cfg, out=out, plots=plots, checkpoints=ckpt,
+                                                       progress=not args.no_progress, resume=args.resume,
+                                                       executor=executor)
+        results = run_seeds(run, config, _seeds(args), args.out, folders=(args.plots, checkpoints))
     return 1 if results["failed"] else 0
 
 
@@ -42,19 +45,23 @@ def _panda_demo(args) -> int:
 
 
 def _moving_object(args) -> int:
+    from .common import run_seeds
     from .moving_object import MovingObjectConfig, run_moving_object
     config = MovingObjectConfig(data_dir=args.data_dir, seed=args.seed, rows=args.rows.split(","), system=args.system,
                                 imitation_seconds=args.imitation_seconds,
                                 adversarial_seconds=args.adversarial_seconds,
                                 imitation_iterations=args.imitation_iterations,
-                                adversarial_iterations=args.adversarial_iterations)
+                                adversarial_iterations=args.adversarial_iterations,
+                                neural_discriminator=args.neural_discriminator)
     with _executor(args, local_workers=1) as executor:
-        results = run_moving_object(config, out=args.out, plots=args.plots, progress=not args.no_progress,
-                                    resume=args.resume, executor=executor)
+        run = lambda cfg, out, plots: run_moving_object(cfg, out=out, plots=plots, progress=not args.no_progress,
+                                                        resume=args.resume, executor=executor)
+        results = run_seeds(run, config, _seeds(args), args.out, folders=(args.plots,))
     return 1 if results["failed"] else 0
 
 
 def _high_dim(args) -> int:
+    from .common import run_seeds
     from .high_dim import HighDimConfig, run_high_dim
     config = HighDimConfig(data_dir=args.data_dir, seed=args.seed,
                            dims=tuple(_numbers(args.dims, int, "--dims")),
@@ -63,12 +70,14 @@ def _high_dim(args) -> int:
                            iterations_per_eval=args.iterations_per_eval,
                            eval_times_s=tuple(_numbers(args.eval_times, float, "--eval-times")))
     with _executor(args, local_workers=1) as executor:
-        results = run_high_dim(config, out=args.out, plots=args.plots, progress=not args.no_progress,
-                               resume=args.resume, executor=executor)
+        run = lambda cfg, out, plots: run_high_dim(cfg, out=out, plots=plots, progress=not args.no_progress,
+                                                   resume=args.resume, executor=executor)
+        results = run_seeds(run, config, _seeds(args), args.out, folders=(args.plots,))
     return 1 if results["failed"] else 0
 
 
 def _panda_draw(args) -> int:
+    from .common import run_seeds
     from .panda_draw import PandaDrawConfig, run_panda_draw
     config = PandaDrawConfig(letter=args.letter, environment=args.env, data_dir=args.data_dir,
                              iterations=args.iterations, ensemble=args.ensemble,
@@ -81,8 +90,9 @@ def _panda_draw(args) -> int:
                              learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     with _executor(args) as executor:
-        results = run_panda_draw(config, args.out, progress=not args.no_progress, resume=args.resume,
-                                 executor=executor)
+        run = lambda cfg, out: run_panda_draw(cfg, out, progress=not args.no_progress, resume=args.resume,
+                                              executor=executor)
+        results = run_seeds(run, config, _seeds(args), args.out, results_name="results.json")
     return 1 if results["failed"] else 0
 
 
@@ -94,6 +104,16 @@ def _sweep(args) -> int:
                         items=args.letters.split(",") if args.letters else None, iterations=args.iterations,
                         data_dir=args.data_dir, settings=settings, executor=executor)
     return 0 if results["complete"] else 1
+
+
+def _seeds(args) -> list[int]:
+    """--seeds (comma-separated, distinct, ≥ 0) or [--seed]."""
+    if not args.seeds:
+        return [args.seed]
+    seeds = _numbers(args.seeds, int, "--seeds")
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds: expected distinct integers ≥ 0, got {args.seeds!r}")
+    return seeds
 
 
 def _numbers(text: str, kind, option: str) -> list:
@@ -163,14 +183,16 @@ def _refine(args) -> int:
 
 
 def _painting(args) -> int:
+    from .common import run_seeds
     from .painting import PaintingConfig, run_painting
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
                             bc_iterations=args.bc_iterations,
                             record_html=not args.no_html, evaluate_imitation=not args.no_imitation)
     with _executor(args) as executor:
-        results = run_painting(config, args.out, progress=not args.no_progress, resume=args.resume,
-                               executor=executor)
+        run = lambda cfg, out: run_painting(cfg, out, progress=not args.no_progress, resume=args.resume,
+                                            executor=executor)
+        results = run_seeds(run, config, _seeds(args), args.out, results_name="painting.json")
     return 1 if results["failed"] else 0
 
 
@@ -306,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the flow-field PNGs")
     p.add_argument("--rows", default="task_space,mlp", help="comma-separated subset of task_space,mlp")
+    p.add_argument("--neural-discriminator", action="store_true",
+                   help="multiply D_q with a learned chunk classifier (eq. 8) for the last 40 %% of each budget")
     p.add_argument("--system", default="simple_integrator", choices=["simple_integrator", "double_integrator"],
                    help="the paper's point commanded in velocity, or a point mass under acceleration control")
     p.add_argument("--imitation-seconds", type=float, default=5.0)
@@ -402,6 +426,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="results JSON (its .csv twin beside it); rerun to resume")
     p.set_defaults(func=_sweep)
 
+    for name in ("letters", "moving-object", "high-dim", "panda-draw", "painting"):
+        sub.choices[name].add_argument(
+            "--seeds", help="comma-separated seeds (overrides --seed): one run each beside --out (OUT.seedS.json, "
+            "or OUT/seed_S/), and in --out their combined results: each figure the mean over the seeds, with "
+            "'per_seed' and 'seeds'")
     for name in ("simulate", "refine", "letters", "panda-demo", "moving-object", "high-dim", "panda-draw",
                  "painting", "sweep"):
         add_executor_options(sub.choices[name], EXECUTOR_WORK[name] if name in EXECUTOR_WORK else

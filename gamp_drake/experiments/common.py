@@ -114,3 +114,50 @@ class _UnitRunner:
 
     def __call__(self, name):
         return self.units[name]()
+
+
+def mean_over_seeds(runs: list) -> object:
+    """One run's structure with every figure the mean over the runs: numbers (bools excepted)
+    and, element by element, lists and dicts of the same shape in every run; anything else
+    (text, flags, lists whose lengths differ) is the first run's. null (NaN) stays in the mean."""
+    first = runs[0]
+    if isinstance(first, dict):
+        return {k: (mean_over_seeds([r[k] for r in runs]) if all(isinstance(r, dict) and k in r for r in runs)
+                    else first[k]) for k in first}
+    if isinstance(first, (list, tuple)):
+        if all(isinstance(r, (list, tuple)) and len(r) == len(first) for r in runs):
+            return [mean_over_seeds([r[i] for r in runs]) for i in range(len(first))]
+        return first
+    numeric = lambda v: v is None or (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool))
+    if all(numeric(v) for v in runs) and any(v is not None for v in runs):
+        return float(np.mean([np.nan if v is None else float(v) for v in runs]))
+    return first
+
+
+def run_seeds(run, config, seeds, out, folders=(), results_name: str | None = None, log=print) -> dict:
+    """run(config, out, *folders) for each seed; one seed: exactly that run. Several: each
+    seed's run writes beside `out` (OUT.seedS.json; for experiments whose `out` is a folder,
+    results_name given: OUT/seed_S/), its plots and checkpoints in FOLDER/seed_S, each
+    resumable on its own; the combined results (today's structure with each figure the mean over
+    the seeds, plus "seeds" and "per_seed", the single runs) go to `out` (OUT/results_name)."""
+    from dataclasses import replace
+    seeds = list(seeds)
+    if len(seeds) == 1:
+        return run(replace(config, seed=seeds[0]), out, *folders)
+    runs = []
+    for i, seed in enumerate(seeds):
+        log(f"seed {seed} ({i + 1} of {len(seeds)})")
+        if out is None:
+            here = None
+        elif results_name is None:
+            here = Path(out).with_name(f"{Path(out).stem}.seed{seed}{Path(out).suffix}")
+        else:
+            here = Path(out) / f"seed_{seed}"
+        runs.append(run(replace(config, seed=seed), here,
+                        *(None if f is None else Path(f) / f"seed_{seed}" for f in folders)))
+    combined = mean_over_seeds(runs)
+    combined.update({"seeds": seeds, "per_seed": runs,
+                     "failed": {f"seed_{s}/{k}": v for s, r in zip(seeds, runs) for k, v in r.get("failed", {}).items()}})
+    if out is not None:
+        write_json(Path(out) if results_name is None else Path(out) / results_name, combined)
+    return combined

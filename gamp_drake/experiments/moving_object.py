@@ -32,6 +32,7 @@ import torch
 
 from ..data import default_data_dir, load_letters
 from ..data.moving_object import N_PER_SITUATION, build_moving_object_dataset
+from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, SimpleIntegrator
 from ..metrics import diverged, mae_to_closest
 from ..policies import MLPGaussianPolicy, ProductOfPolicies
@@ -66,12 +67,16 @@ class MovingObjectConfig:
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=20, q_samples_em_steps=10, q_samples_points=1000,
         memory=0.0, reinit_every=50, learning_rate=1e-3))
+    neural_discriminator: bool = False   # D_q · D_φ (eq. 8) on the paper's schedule within each budget
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
     position_noise_std: float = 0.03     # "GAMP + noise": chunk start perturbation (m) ...
     velocity_noise_std: float = 0.1      # ... and (m/s, double integrator)
 
     def __post_init__(self):
         if isinstance(self.chunks, dict):
             self.chunks = ChunkedConfig(**self.chunks)
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
         self.rows, self.hidden = tuple(self.rows), tuple(self.hidden)
         if self.system not in SYSTEMS:
             raise ValueError(f"system: expected one of {SYSTEMS}, got {self.system!r}")
@@ -183,8 +188,12 @@ def _run_row(row, config, train, test, dynamics, plots, progress, log) -> dict:
         trainer = ChunkedAdversarialTrainer(copy.deepcopy(policy), dynamics, train,
                                             discriminator_maps(), chunks)
         start = time.perf_counter()
-        trainer.train(iterations=config.adversarial_iterations, seconds=config.adversarial_seconds,
-                      progress=progress)
+        if config.neural_discriminator:
+            trainer.train_with_learned_discriminator(config.adversarial_iterations, config.adversarial_seconds,
+                                                     config.neural, progress)
+        else:
+            trainer.train(iterations=config.adversarial_iterations, seconds=config.adversarial_seconds,
+                          progress=progress)
         results["train_seconds"][row][variant] = imitation_seconds + time.perf_counter() - start
         results["iterations"][row][variant] = trainer.iteration
         policies[variant] = trainer.policy

@@ -63,8 +63,10 @@ class PaintingConfig:
     q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
     # ProMP baseline.
     promp_basis: int = 20
-    promp_context_reg: float = 1e-4   # ridge on the context covariance (7 poses, 12-D context):
-                                      # best of 1e-6 … 1e-1 on test poses (1e-6: BD ×1.5, wild joints)
+    # Ridge on the context covariance (7 poses, 12-D context): "loo" chooses it among
+    # PROMP_CONTEXT_REGS by leave-one-out over the training poses (painting.json "promp_context_reg");
+    # a number fixes it.
+    promp_context_reg: float | str = "loo"
     promp_gains: tuple = (100.0, 20.0)  # joint PD (1/s², 1/s) around each sampled trajectory
     # Metric: covariance floor of the final-pose Gaussians ((m², rad²): 2 mm, 0.01 rad).
     bd_reg: tuple = (4e-6, 1e-4)
@@ -75,6 +77,10 @@ class PaintingConfig:
         return TimeProductConfig(**{f.name: getattr(self, f.name) for f in fields(TimeProductConfig)})
 
     def __post_init__(self):
+        if self.promp_context_reg != "loo" and not (isinstance(self.promp_context_reg, (int, float))
+                                                    and np.isfinite(self.promp_context_reg)
+                                                    and self.promp_context_reg > 0):
+            raise ValueError(f"promp_context_reg: expected 'loo' or a number > 0, got {self.promp_context_reg!r}")
         for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name}: expected ≥ 2, got {getattr(self, name)}")
@@ -89,6 +95,9 @@ class PaintingConfig:
             raise ValueError(f"n_test_contexts: expected ≥ 0, got {self.n_test_contexts}")
         if any(not s > 0 for s in self.sigma_scales):
             raise ValueError(f"sigma_scales: expected positive scales, got {self.sigma_scales}")
+
+
+PROMP_CONTEXT_REGS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
 
 
 def draw_test_contexts(demos, config: PaintingConfig) -> dict:
@@ -132,17 +141,20 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
     for column, ctx in contexts.items():
         policies, seeds = make_jobs(column, ctx)
         runs = execute_painting_many(policies, ctx, seeds, duration, executor=executor)
-        bds, n_fail, reasons = [], 0, []
+        bds, n_fail, reasons, n_stopped, n_unusable = [], 0, [], 0, 0
         for c, executions in zip(ctx, runs):
             n_fail += sum(e.failure is not None for e in executions)
             reasons += [e.failure for e in executions if e.failure is not None]
-            # Executions that ran to the end but left a joint limit still have a final pose:
-            # they stay in the metric (and are counted as failures); stopped ones cannot.
-            usable = [e for e in executions if len(e.state) == demo_final["n_steps"]]
-            final = (final_box_poses(np.stack([e.state for e in usable]), np.repeat(c[None], len(usable), 0))
+            # Every execution that logged a state counts, at its final pose: a stopped run (too
+            # fast, a simulator failure) at the pose where it stopped, one that left a joint limit
+            # at its last pose. Runs that logged nothing cannot, and are counted apart.
+            usable = [e for e in executions if len(e.state)]
+            n_stopped += sum(len(e.state) < demo_final["n_steps"] for e in usable)
+            n_unusable += len(executions) - len(usable)
+            final = (final_box_poses(np.stack([e.state[-1:] for e in usable]), np.repeat(c[None], len(usable), 0))
                      if usable else np.zeros((0, 6)))
             if column not in first:
-                first[column] = (final, len(executions) - len(usable))
+                first[column] = (final, sum(len(e.state) < demo_final["n_steps"] for e in executions))
             bds.append(final_pose_bd(demo_final["poses"], final, config.bd_reg) if len(usable) >= 2 else float("nan"))
         bds = np.array(bds)
         finite = np.isfinite(bds).any()
@@ -150,6 +162,7 @@ def evaluate(method: str, make_jobs, contexts: dict, demo_final, config: Paintin
                         "std": float(np.nanstd(bds)) if finite else float("nan"),
                         "per_context": bds.tolist(), "contexts_without_metric": int((~np.isfinite(bds)).sum())}
         failures[column] = {"executions": int(sum(len(e) for e in runs)), "failed": n_fail,
+                            "stopped_in_metric": n_stopped, "without_metric": n_unusable,
                             "reasons": sorted(set(reasons))[:10]}
     return rows, failures, first
 
@@ -204,7 +217,12 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, 
 
     def promp_jobs(column, ctx):
         if "promp" not in joint:
-            joint["promp"] = ContextualProMP.fit(demos, n_basis=config.promp_basis, context_reg=config.promp_context_reg)
+            reg = config.promp_context_reg
+            if reg == "loo":
+                reg, errors = ContextualProMP.choose_context_reg(demos, PROMP_CONTEXT_REGS, n_basis=config.promp_basis)
+                results["promp_context_reg"] = {"chosen": reg, "loo_mse": {f"{k:g}": v for k, v in errors.items()}}
+                log(f"painting: ProMP context ridge {reg:g} by leave-one-out")
+            joint["promp"] = ContextualProMP.fit(demos, n_basis=config.promp_basis, context_reg=reg)
         return ([promp_tracker(joint["promp"].condition(c), demos.n_steps, demos.dt, config.promp_gains, promp_rng,
                                config.n_executions) for c in ctx], seeds(column, ctx))
 

@@ -127,9 +127,11 @@ class _PandaDraw:
         metrics = {}
         for i, it in enumerate(results.get("iterations", [])):
             metrics[f"ensemble/iteration_{i}/real_bd"] = number((it.get("real") or {}).get("bd"))
-            for key in ("model_vs_real_bd_before", "model_vs_real_bd_after"):
+            for key in ("model_vs_real_bd_before", "model_vs_real_bd_after", "heldout_model_vs_real_bd_before",
+                        "heldout_model_vs_real_bd_after"):
                 metrics[f"ensemble/iteration_{i}/{key}"] = number(it.get(key))
-        metrics["single/first_execution_bd_median"] = number(results["single_model"]["first_execution_bd_median"])
+        if results["single_model"]["runs"]:
+            metrics["single/first_execution_bd_median"] = number(results["single_model"]["first_execution_bd_median"])
         return metrics
 
 

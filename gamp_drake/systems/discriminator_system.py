@@ -7,6 +7,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from ..discriminators import TimeGaussian
+from ..discriminators.loss import time_scale
 
 
 class DiscriminatorSystem(LeafSystem):
@@ -58,6 +59,6 @@ class DiscriminatorSystem(LeafSystem):
         if n == 0:
             output.SetFromVector([0.0, 0.0, 0.0])
             return
-        scale = 1.0 / n if self.time_reduction == "mean" else 1.0
+        scale = time_scale(self.time_reduction, int(n))
         a, b = scale * sum_data, scale * sum_samples
         output.SetFromVector([sum_data, sum_samples, a - np.logaddexp(a, b)])

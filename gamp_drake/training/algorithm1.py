@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..discriminators import (TIME_REDUCTIONS, NeuralDiscriminator, TimeGaussian, fused_generator_loss,
+from ..discriminators.loss import time_scale
+from ..discriminators import (NeuralDiscriminator, TimeGaussian, fused_generator_loss,
                               parameter_features, relative_reg, trajectory_features)
 from .generator import TrajectoryGenerator
 from .loop import TrainingLoop
@@ -26,7 +27,7 @@ class Algorithm1Config:
     memory: float = 0.5            # q_samples update: weight of the previous model
     resample_every: int = 1        # redraw the L θ_f every this many iterations (q_samples
                                    # restarts then: memory acts between redraws only)
-    time_reduction: str = "mean"   # "mean" or "sum" of per-step log-densities (see generator_loss)
+    time_reduction: str | float = "mean"  # "mean", "sum" or a temperature in steps (see time_scale)
     q_reg: float = 0.01            # covariance floor of q_data and q_samples, as a fraction of
                                    # each coordinate's time-averaged demo variance
     q_data_shrinkage: float = 0.0  # blend q_data's covariances with their diagonals (few demos)
@@ -42,8 +43,7 @@ class Algorithm1Config:
             raise ValueError(f"n_samples: expected ≥ 2 to fit q_samples, got {self.n_samples}")
         if not 0.0 <= self.memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {self.memory}")
-        if self.time_reduction not in TIME_REDUCTIONS:
-            raise ValueError(f"time_reduction: expected one of {TIME_REDUCTIONS}, got {self.time_reduction!r}")
+        time_scale(self.time_reduction, 1)  # validates: "sum", "mean" or a temperature > 0
         if self.features not in FEATURES:
             raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
         for name in ("learning_rate", "q_reg"):
