@@ -20,6 +20,13 @@ class ExecutionRecord:
     stopped: str | None = None  # why the run stopped early (unstable, simulator failure), if it did
     log_dq: float | None = None  # the DiscriminatorSystem's final log D_q, when one monitored the run
 
+    @classmethod
+    def failed(cls, message: str, state_dim: int = 6, control_dim: int = 3, dt: float = 0.01) -> "ExecutionRecord":
+        """An execution that produced nothing (it raised, timed out or lost its worker): stopped,
+        with the reason."""
+        return cls(np.zeros((0, state_dim)), np.zeros((0, control_dim)), dt, 0.0,
+                   stopped=f"execution failed: {message}")
+
 
 def executions_to_demonstrations(records, name: str = "panda_executions") -> Demonstrations:
     """Stack ≥ 2 executions (cut to the shortest) into Demonstrations."""

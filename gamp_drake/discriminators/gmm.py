@@ -113,6 +113,9 @@ class _CompiledLogProb(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, model):
+        B, _, D = model.means.shape
+        if x.ndim != 3 or x.shape[0] != B or x.shape[2] != D:
+            raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
         xs = np.ascontiguousarray(x.detach().numpy())
         out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
         _log_prob_kernel(xs, model.log_weights, model._precision, model._precision_mean, model._const, out, grad)

@@ -102,7 +102,7 @@ def _sweep(args) -> int:
     with _executor(args, local_workers=2) as executor:
         results = sweep(args.experiment, args.out, seeds=_numbers(args.seeds, int, "--seeds"),
                         items=args.letters.split(",") if args.letters else None, iterations=args.iterations,
-                        data_dir=args.data_dir, settings=settings, executor=executor)
+                        data_dir=args.data_dir, settings=settings, executor=executor, time_limit=args.time_limit)
     return 0 if results["complete"] else 1
 
 
@@ -423,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a setting of the experiment's config and its values (a grid axis; one value: fixed); "
                    "dotted names reach nested configs (algorithm.q_data_shrinkage=0,0.3); repeatable")
     p.add_argument("--grid", help="a TOML file: [grid] NAME = [values] axes, [fixed] NAME = value settings")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="seconds one unit may take before it is stopped and reported as failed")
     p.add_argument("--out", required=True, help="results JSON (its .csv twin beside it); rerun to resume")
     p.set_defaults(func=_sweep)
 

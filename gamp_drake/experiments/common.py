@@ -65,10 +65,13 @@ def run_units(units: dict, results: dict, done_key: str, out=None, log=print, af
         if error is None:
             try:
                 if update is not None:
+                    if not (isinstance(update, dict) and isinstance(update.get(done_key), dict)
+                            and name in update[done_key]):
+                        raise TypeError(f"the unit returned no results[{done_key!r}][{name!r}]")
                     merge_unit(results, update)
                 if name not in results[done_key]:
                     raise RuntimeError(f"the unit did not write results[{done_key!r}][{name!r}]")
-            except (TypeError, RuntimeError) as exc:
+            except Exception as exc:  # a malformed part fails its unit, not the run
                 error = f"{type(exc).__name__}: {exc}"
         if error is not None:
             results[done_key].pop(name, None)  # a half-written unit is not a finished one
@@ -116,14 +119,22 @@ class _UnitRunner:
         return self.units[name]()
 
 
-def mean_over_seeds(runs: list) -> object:
+def mean_over_seeds(runs: list, missing: list | None = None, path: str = "") -> object:
     """One run's structure with every figure the mean over the runs: numbers (bools excepted)
     and, element by element, lists and dicts of the same shape in every run; anything else
-    (text, flags, lists whose lengths differ) is the first run's. null (NaN) stays in the mean."""
+    (text, flags, lists whose lengths differ) is the first run's. null (NaN) stays in the mean.
+    A dict entry that only some runs have (a unit that failed in a seed) is the mean over those
+    that have it, and its path goes to `missing`."""
     first = runs[0]
     if isinstance(first, dict):
-        return {k: (mean_over_seeds([r[k] for r in runs]) if all(isinstance(r, dict) and k in r for r in runs)
-                    else first[k]) for k in first}
+        keys = list(dict.fromkeys(k for r in runs if isinstance(r, dict) for k in r))
+        out = {}
+        for k in keys:
+            having = [r[k] for r in runs if isinstance(r, dict) and k in r]
+            if len(having) < len(runs) and missing is not None:
+                missing.append(f"{path}{k}")
+            out[k] = mean_over_seeds(having, missing, f"{path}{k}/")
+        return out
     if isinstance(first, (list, tuple)):
         if all(isinstance(r, (list, tuple)) and len(r) == len(first) for r in runs):
             return [mean_over_seeds([r[i] for r in runs]) for i in range(len(first))]
@@ -140,10 +151,13 @@ def run_seeds(run, config, seeds, out, folders=(), results_name: str | None = No
     results_name given: OUT/seed_S/), its plots and checkpoints in FOLDER/seed_S, each
     resumable on its own; the combined results (today's structure with each figure the mean over
     the seeds, plus "seeds" and "per_seed", the single runs) go to `out` (OUT/results_name)."""
-    from dataclasses import replace
+    from dataclasses import asdict, replace
+    from ..primitives.serialization import check_output_file
     seeds = list(seeds)
     if len(seeds) == 1:
         return run(replace(config, seed=seeds[0]), out, *folders)
+    if out is not None:  # the combined file's place, before any run
+        check_output_file(Path(out) if results_name is None else Path(out) / results_name)
     runs = []
     for i, seed in enumerate(seeds):
         log(f"seed {seed} ({i + 1} of {len(seeds)})")
@@ -155,8 +169,11 @@ def run_seeds(run, config, seeds, out, folders=(), results_name: str | None = No
             here = Path(out) / f"seed_{seed}"
         runs.append(run(replace(config, seed=seed), here,
                         *(None if f is None else Path(f) / f"seed_{seed}" for f in folders)))
-    combined = mean_over_seeds(runs)
-    combined.update({"seeds": seeds, "per_seed": runs,
+    missing = []
+    combined = mean_over_seeds(runs, missing)
+    combined.update({"config": {**asdict(config), "seed": None}, "seeds": seeds, "per_seed": runs,
+                     "config_hash": config_hash(replace(config, seed=seeds[0])) + f"+seeds{seeds}",
+                     "missing_in_some_seeds": missing, "complete": all(r.get("complete", True) for r in runs),
                      "failed": {f"seed_{s}/{k}": v for s, r in zip(seeds, runs) for k, v in r.get("failed", {}).items()}})
     if out is not None:
         write_json(Path(out) if results_name is None else Path(out) / results_name, combined)

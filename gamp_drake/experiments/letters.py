@@ -148,10 +148,11 @@ def gamp_sampler(trainer: RobustTrainer):
 
 def promp_pd_generator(promp, demos, stiffness: float) -> PerSampleControllerGenerator:
     """Samples of a ProMP as a ProMP user deploys it: each sample tracks its own trajectory drawn
-    from the ProMP with PD + feed-forward u = ẍ* + K_p (x* − x) + K_v (ẋ* − ẋ) (unit mass, K_v =
-    2 √K_p: critically damped), through the same rollout code, p(ξ1) and noise as the others."""
-    dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt)
+    from the ProMP with PD + feed-forward u = m (ẍ* + K_p (x* − x) + K_v (ẋ* − ẋ)) (m the demos'
+    mass, K_v = 2 √K_p: critically damped), through the same rollout code, p(ξ1) and noise as
+    the others."""
     mass = float(demos.metadata.get("mass", 1.0))
+    dynamics = DoubleIntegrator(demos.state_dim // 2, demos.dt, mass)  # the demos' controls are forces on it
     gains = (stiffness, 2.0 * np.sqrt(stiffness))
 
     def trackers(n, rng):

@@ -77,9 +77,10 @@ class PaintingConfig:
         return TimeProductConfig(**{f.name: getattr(self, f.name) for f in fields(TimeProductConfig)})
 
     def __post_init__(self):
-        if self.promp_context_reg != "loo" and not (isinstance(self.promp_context_reg, (int, float))
+        if self.promp_context_reg != "loo" and (isinstance(self.promp_context_reg, bool) or not (
+                isinstance(self.promp_context_reg, (int, float))
                                                     and np.isfinite(self.promp_context_reg)
-                                                    and self.promp_context_reg > 0):
+                                                    and self.promp_context_reg > 0)):
             raise ValueError(f"promp_context_reg: expected 'loo' or a number > 0, got {self.promp_context_reg!r}")
         for name in ("n_demos", "n_executions", "n_samples", "n_basis", "promp_basis"):
             if getattr(self, name) < 2:

@@ -4,6 +4,7 @@ chosen executor (gamp_drake.parallel.sweep gathers, saves and resumes)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import re
 import tomllib
@@ -248,17 +249,23 @@ class SweepUnit:
         import torch
         torch.set_num_threads(1)
         adapter = EXPERIMENTS[self.experiment]
-        unit_dir = Path(self.units_dir) / re.sub(r"[^A-Za-z0-9_.=,-]", "_", unit_key(params))
+        key = unit_key(params)
+        # Readable and unique: the cleaned key may merge distinct keys, its hash does not.
+        unit_dir = Path(self.units_dir) / (re.sub(r"[^A-Za-z0-9_.=,-]", "_", key)[:80] + "-"
+                                           + hashlib.sha256(key.encode()).hexdigest()[:8])
         metrics = adapter.run(self.config(params), unit_dir, params.get(adapter.item))
         return {"metrics": metrics}
 
 
 def sweep(experiment: str, out, *, seeds=(0,), items=None, iterations: int | None = None,
-          data_dir: str | None = None, settings: dict | None = None, executor=None, log=print) -> dict:
+          data_dir: str | None = None, settings: dict | None = None, executor=None, log=print,
+          time_limit: float | None = None) -> dict:
     """Run `experiment` for every item (letters: the letters; panda-draw: --letter values) ×
     seed × combination of settings {name: [values]} on `executor` (default a local pool of 2);
-    `iterations` sets every iteration cap of the experiment (reproducible units). Every unit's
-    config is built (validated) before any work. Writes `out` (JSON) and its .csv twin."""
+    `iterations` sets every iteration cap of the experiment (the seconds budgets still apply:
+    raise them, e.g. settings {"seconds": [600]}, for units that do not depend on the load);
+    time_limit: seconds a unit may take before it is stopped and reported. Every unit's config
+    is built (validated) before any work. Writes `out` (JSON) and its .csv twin."""
     if experiment not in EXPERIMENTS:
         raise ValueError(f"--experiment: expected one of {sorted(EXPERIMENTS)}, got {experiment!r}")
     adapter = EXPERIMENTS[experiment]
@@ -276,12 +283,15 @@ def sweep(experiment: str, out, *, seeds=(0,), items=None, iterations: int | Non
         if reserved in settings:
             raise ValueError(f"--set {reserved}: give it with its own option (--seeds, --letters, --data-dir)")
     base = {}
+    from ..data import default_data_dir
+    takes_data = "data_dir" in {f.name for f in dataclasses.fields(adapter.config_class())}
     if experiment == "letters":  # resolved here: the workers' environment may differ
-        from ..data import default_data_dir
         from .letters import LASA
         base["data_dir"] = str(data_dir or default_data_dir() or LASA)
+    elif takes_data and (data_dir or default_data_dir()) is not None:
+        base["data_dir"] = str(data_dir or default_data_dir())
     elif data_dir is not None:
-        base["data_dir"] = str(data_dir)
+        raise ValueError(f"--data-dir: {experiment} reads no data folder")
     if iterations is not None:
         base.update({name: iterations for name in adapter.iteration_fields})
     axes = {}
@@ -299,7 +309,7 @@ def sweep(experiment: str, out, *, seeds=(0,), items=None, iterations: int | Non
     owned = executor is None
     executor = LocalExecutor(2) if owned else executor
     try:
-        return run_sweep(unit, grid, executor, out, spec, log)
+        return run_sweep(unit, grid, executor, out, spec, log, time_limit=time_limit)
     finally:
         if owned:
             executor.close()

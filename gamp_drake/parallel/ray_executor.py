@@ -59,7 +59,8 @@ def _ship_by_value(fn) -> None:
     name = getattr(fn, "__module__", None) or type(fn).__module__
     module = sys.modules.get(name)
     path = getattr(module, "__file__", None)
-    if module is None or path is None or name == "__main__" or name.split(".")[0] == "gamp_drake":
+    top = name.split(".")[0]
+    if module is None or path is None or name == "__main__" or top == "gamp_drake" or top in sys.stdlib_module_names:
         return
     if not any(part in ("site-packages", "dist-packages") for part in os.path.normpath(path).split(os.sep)):
         cloudpickle.register_pickle_by_value(module)

@@ -78,16 +78,19 @@ def _cell(value) -> str:
     return str(value)
 
 
-def run_sweep(run_unit, grid: list[dict], executor: Executor, out, spec: dict, log=print) -> dict:
+def run_sweep(run_unit, grid: list[dict], executor: Executor, out, spec: dict, log=print,
+              time_limit: float | None = None) -> dict:
     """Run run_unit(params) → {"metrics": {name: number}, ...} for every params of the grid not
     finished in `out` by an earlier run of the same spec, on `executor`. After each unit, `out`
     (JSON: spec, units, failures, table) and its .csv twin are rewritten atomically. A unit that
-    raised, timed out or lost its worker more often than the executor retries is listed in
-    "failed" (rerun on the next run). Returns the results."""
+    raised, ran past `time_limit` seconds or lost its worker more often than the executor
+    retries is listed in "failed" (rerun on the next run). Returns the results."""
     from ..data import atomic_write
     from ..data.jsonio import finite_for_json, write_json
     from ..primitives.serialization import check_output_file
     out = Path(out)
+    if out.suffix.lower() == ".csv":
+        raise ValueError(f"--out: {out} is the CSV twin's name; give the JSON path (F.json writes F.csv beside it)")
     csv_path = out.with_suffix(".csv")
     for path in (out, csv_path):
         check_output_file(path)
@@ -123,6 +126,7 @@ def run_sweep(run_unit, grid: list[dict], executor: Executor, out, spec: dict, l
             log(f"sweep: {key} failed: {value.message.strip().splitlines()[0] if value.message else ''}")
         elif not isinstance(value, dict) or not isinstance(value.get("metrics"), dict):
             results["failed"][key] = f"the unit returned {type(value).__name__}, expected {{'metrics': {{...}}}}"
+            log(f"sweep: {key} failed: {results['failed'][key]}")
         else:
             results["failed"].pop(key, None)
             results["units"][key] = {"params": params, **value}
@@ -130,7 +134,7 @@ def run_sweep(run_unit, grid: list[dict], executor: Executor, out, spec: dict, l
         save()
 
     save()
-    executor.map(run_unit, todo, desc="sweep", on_result=on_result)
+    executor.map(run_unit, todo, desc="sweep", on_result=on_result, time_limit=time_limit)
     results["complete"] = not results["failed"] and len(results["units"]) == len(keys)
     save()
     return results

@@ -22,6 +22,7 @@ class DiscriminatorSystem(LeafSystem):
                  control_dim: int, period: float, features: str = "state_control",
                  time_reduction: str = "mean"):
         super().__init__()
+        time_scale(time_reduction, 1)  # validated before any run
         self.features, self.time_reduction = features, time_reduction
         self.set_models(q_data, q_samples)
         self.state_port = self.DeclareVectorInputPort("state", state_dim)

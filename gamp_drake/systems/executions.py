@@ -17,7 +17,7 @@ from pydrake.systems.framework import LeafSystem
 
 from ..data import ExecutionRecord
 from ..parallel import TaskFailure, as_executor
-from .hardware import build_hardware_diagram, run_hardware
+from .hardware import build_hardware_diagram, remember, run_hardware
 from .policy_system import FrozenPolicy
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
@@ -119,19 +119,19 @@ PUSH_SEED_OFFSET = 7919  # the pushes' seed: the execution's seed + this (apart 
 _DIAGRAMS: dict = {}
 
 
-def _setup_key(setup: ExecutionSetup, monitored: bool) -> str:
-    return repr((sorted(asdict(setup).items()), monitored))
+def _diagram_key(policy, setup: ExecutionSetup, discriminator) -> str:
+    """What a built diagram fixes: the setup, the policy's sizes, the monitor's horizon."""
+    sizes = (getattr(policy, "state_dim", None), getattr(policy, "control_dim", None),
+             getattr(policy, "context_dim", 0))
+    horizon = None if discriminator is None else discriminator[0].n_steps
+    return repr((sorted(asdict(setup).items()), sizes, horizon))
 
 
 def _hardware(policy, setup: ExecutionSetup, q0, seed: int, discriminator):
-    key = _setup_key(setup, discriminator is not None)
+    key = _diagram_key(policy, setup, discriminator)
     hw = _DIAGRAMS.get(key)
     if hw is None:
-        hw = _build_execution_diagram(policy, setup, q0, seed, discriminator, meshcat=None)
-        if len(_DIAGRAMS) >= 4:
-            _DIAGRAMS.pop(next(iter(_DIAGRAMS)))
-        _DIAGRAMS[key] = hw
-        return hw
+        return remember(_DIAGRAMS, key, _build_execution_diagram(policy, setup, q0, seed, discriminator, meshcat=None))
     hw.policy.set_policy(policy)
     hw.controller.set_posture_reference(q0)
     if hw.disturbance is not None:
@@ -197,10 +197,6 @@ class ExecutionJob:
         return record
 
 
-def failed_execution(message: str) -> ExecutionRecord:
-    return ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {message}")
-
-
 def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, executor=None,
                  discriminator=None, time_limit: float | None = 300.0):
     """Executions from each initial tip position on an executor (gamp_drake.parallel; an int: a
@@ -210,7 +206,7 @@ def execute_many(policy, initial_positions, seeds, setup: ExecutionSetup, execut
     job = ExecutionJob(FrozenPolicy(policy, POLICY_PERIOD, setup.duration), setup, discriminator)
     items = [(np.asarray(p, float), int(s)) for p, s in zip(initial_positions, seeds)]
     results = as_executor(executor).map(job, items, time_limit=time_limit, desc="executions")
-    return [failed_execution(r.message) if isinstance(r, TaskFailure) else r for r in results]
+    return [ExecutionRecord.failed(r.message) if isinstance(r, TaskFailure) else r for r in results]
 
 
 def panda_executor(setup: ExecutionSetup | None = None, executor=None):

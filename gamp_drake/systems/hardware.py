@@ -200,6 +200,15 @@ def run_hardware(hw: HardwareDiagram, duration: float, seed: int = 0,
 
 
 _RUN_DIAGRAMS: dict = {}  # this process's diagrams of HardwareRuns, reused across seeds
+DIAGRAMS_KEPT = 4  # diagrams a process keeps per cache (the oldest goes first)
+
+
+def remember(cache: dict, key, diagram):
+    """Keep a built diagram in a process's cache of at most DIAGRAMS_KEPT; returns it."""
+    while len(cache) >= DIAGRAMS_KEPT:
+        cache.pop(next(iter(cache)))
+    cache[key] = diagram
+    return diagram
 
 
 @dataclass(frozen=True)
@@ -213,12 +222,11 @@ class HardwareRuns:
     contact: str = "point"
 
     def __call__(self, seed):
-        key = (self.policy.duration, self.contact)
+        key = (self.policy.duration, self.contact, self.policy.state_dim, self.policy.control_dim)
         hw = _RUN_DIAGRAMS.get(key)
         if hw is None:
-            hw = _RUN_DIAGRAMS[key] = build_hardware_diagram(self.policy, self.policy.duration, contact=self.contact)
-            while len(_RUN_DIAGRAMS) > 2:
-                _RUN_DIAGRAMS.pop(next(iter(_RUN_DIAGRAMS)))
+            hw = remember(_RUN_DIAGRAMS, key, build_hardware_diagram(self.policy, self.policy.duration,
+                                                                     contact=self.contact))
         else:
             hw.policy.set_policy(self.policy)
         return run_hardware(hw, self.duration, seed=int(seed))
@@ -235,8 +243,7 @@ def run_hardware_many(policy, seeds, duration: float, policy_duration: float | N
     table = FrozenPolicy(policy, 1e-3, duration if policy_duration is None else float(policy_duration))
     results = as_executor(executor).map(HardwareRuns(table, float(duration), contact), [int(s) for s in seeds],
                                         time_limit=time_limit, desc="runs")
-    return [ExecutionRecord(np.zeros((0, 6)), np.zeros((0, 3)), 0.01, 0.0, stopped=f"execution failed: {r.message}")
-            if isinstance(r, TaskFailure) else r for r in results]
+    return [ExecutionRecord.failed(r.message) if isinstance(r, TaskFailure) else r for r in results]
 
 
 def scripted_letter_policy(positions, dt: float, center, height: float, kp: float = 2000.0,

@@ -91,6 +91,9 @@ class RobustTrainer(TrainingLoop):
         """From now on the loss is −log D_q − log D_φ (eq. 8), D_φ a classifier of whole
         trajectories fed θ_f, trained a few steps per policy step; the policy's learning rate is
         scaled by config.policy_lr_scale (the paper's schedule: D_q alone first)."""
+        from dataclasses import replace
+        from ..discriminators import NeuralDiscriminatorConfig
+        config = replace(config or NeuralDiscriminatorConfig(), seed=self.config.seed)  # varies with the run's seed
         self.neural = NeuralDiscriminator(self.demo_features(), parameter_dim=2, config=config)
         for group in self.optimizer.param_groups:
             group["lr"] *= self.neural.config.policy_lr_scale

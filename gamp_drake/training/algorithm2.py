@@ -79,6 +79,9 @@ class Algorithm2Config:
         if isinstance(self.n_heldout_executions, bool) or not isinstance(self.n_heldout_executions, int) \
                 or self.n_heldout_executions < 0 or self.n_heldout_executions == 1:
             raise ValueError(f"n_heldout_executions: expected 0 or an integer ≥ 2, got {self.n_heldout_executions!r}")
+        if self.n_executions + self.n_heldout_executions > 1000:  # an iteration's seeds span 1,000
+            raise ValueError(f"n_executions + n_heldout_executions: expected ≤ 1000, got "
+                             f"{self.n_executions + self.n_heldout_executions}")
         for name in ("policy_seconds", "dynamics_seconds", "mass"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value > 0):

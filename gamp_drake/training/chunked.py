@@ -135,7 +135,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         demo = self.features(torch.as_tensor(self.demos.state), _as_tensor(self.demos.step_context()),
                              torch.as_tensor(self.demos.control))
         self.neural = NeuralDiscriminator(torch.cat(demo, -1), parameter_dim=0,
-                                          config=replace(config, use_parameters=False))
+                                          config=replace(config, use_parameters=False, seed=self.config.seed))
         for group in self.optimizer.param_groups:
             group["lr"] *= self.neural.config.policy_lr_scale
         return self.neural
