@@ -13,24 +13,10 @@ import pytest
 import torch
 
 from gamp_drake.parallel import LocalExecutor, TaskFailure
+from test_parallel import square_or_fail  # the same failing items as the local pool's tests
 
 ray = pytest.importorskip("ray")
 from gamp_drake.parallel import RayExecutor  # noqa: E402
-
-
-def square_or_fail(x):
-    if x == "raise":
-        raise ValueError("bad item")
-    if x == "exit":
-        raise SystemExit("a Drake assertion")
-    if x == "die":
-        os.kill(os.getpid(), signal.SIGKILL)
-    if x == "hang":
-        time.sleep(60)
-    if isinstance(x, float):
-        time.sleep(x)
-        return x
-    return x * x
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,9 @@ def square_or_fail(x):
         os.kill(os.getpid(), signal.SIGKILL)
     if x == "hang":
         time.sleep(60)
+    if isinstance(x, float):  # a task of x seconds
+        time.sleep(x)
+        return x
     return x * x
 
 

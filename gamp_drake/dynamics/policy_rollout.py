@@ -338,6 +338,62 @@ def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
 
 
 @numba.njit(cache=True)
+def _expert_scratch(dims):
+    """The largest expert width and per-expert scratch for _fused_product: E, Q, T, T⁻¹, P
+    (P, dmax, dmax) and the eigenvalues (P, dmax)."""
+    P = len(dims)
+    dmax = 1
+    for p in range(P):
+        dmax = max(dmax, dims[p])
+    return (dmax, np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)),
+            np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax)))
+
+
+@numba.njit(cache=True)
+def _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
+                   Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp):
+    """Sample i at step t of a product: each expert's precision P_p into Ps[p] (its
+    factorization into Es, Qs, lams or Ts, Tis, for the adjoint), Λ = Σ A_pᵀ P_p A_p + λI,
+    r = Σ A_pᵀ P_p μ_p, L = chol(Λ), mean = Λ⁻¹ r, v = L⁻ᵀ ε. False if Λ is not positive definite."""
+    du = Lam.shape[0]
+    for a in range(du):
+        r[a] = 0.0
+        for b in range(du):
+            Lam[a, b] = prior_precision if a == b else 0.0
+    for p in range(len(dims)):
+        dp = dims[p]
+        out_row = Outs[p][t, i]
+        Pp = Ps[p, :dp, :dp]
+        _expert_precision(out_row, dp, rows[p], cols[p], expm_flags[p], out_scale[p], Pp, Es[p, :dp, :dp],
+                          Qs[p, :dp, :dp], lams[p, :dp], W[:dp, :dp], Ts[p, :dp, :dp], Tis[p, :dp, :dp])
+        J = Js[p][i]
+        for a in range(dp):  # PA = P_p A_p, A_p = scale · J_p
+            for b in range(du):
+                acc = 0.0
+                for k in range(dp):
+                    acc += Pp[a, k] * J[k, b]
+                PA[a, b] = control_scale * acc
+        for a in range(du):
+            for b in range(du):
+                acc = 0.0
+                for k in range(dp):
+                    acc += control_scale * J[k, a] * PA[k, b]
+                Lam[a, b] += acc
+            acc = 0.0
+            for k in range(dp):
+                acc += PA[k, a] * out_scale[p][k] * out_row[k]
+            r[a] += acc
+    if not _cholesky(Lam, L):
+        return False
+    _solve_lower(L, r, tmp)
+    _solve_upper_t(L, tmp, mean)
+    for a in range(du):
+        tmp[a] = eps[t, i, a]
+    _solve_upper_t(L, tmp, v)
+    return True
+
+
+@numba.njit(cache=True)
 def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
                   A, B, eps, eta, sigma, X, U, Outs):
     """From the experts' head outputs at step t: U[t] (the policy's sample with ε_t) and
@@ -345,59 +401,25 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_
     T, N, du = eps.shape
     n = A.shape[0]
     P = len(dims)
-    dmax = 1
-    for p in range(P):
-        dmax = max(dmax, dims[p])
-    Pm, E, Q, W = np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Tm, Ti, K = np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    lam = np.empty(dmax)
+    dmax, Es, Qs, Ts, Tis, Ps, lams = _expert_scratch(dims)
+    W, K = np.empty((dmax, dmax)), np.empty((dmax, dmax))
     Lam, L = np.empty((du, du)), np.empty((du, du))
     r, mean, v, tmp = np.empty(du), np.empty(du), np.empty(du), np.empty(du)
     PA = np.empty((dmax, du))
     for i in range(N):
         if kind == 0:
             out_row = Outs[0][t, i]
-            _mlp_factor(out_row, du, rows[0], cols[0], expm_flags[0], out_scale[0], L, E, Q, lam, W, K)
+            _mlp_factor(out_row, du, rows[0], cols[0], expm_flags[0], out_scale[0], L, Es[0, :du, :du],
+                        Qs[0, :du, :du], lams[0, :du], W[:du, :du], K[:du, :du])
             for a in range(du):
                 acc = out_scale[0][a] * out_row[a]
                 for b in range(a + 1):
                     acc += L[a, b] * eps[t, i, b]
                 U[t, i, a] = acc
             continue
-        for a in range(du):
-            r[a] = 0.0
-            for b in range(du):
-                Lam[a, b] = prior_precision if a == b else 0.0
-        for p in range(P):
-            dp = dims[p]
-            out_row = Outs[p][t, i]
-            Pp = Pm[:dp, :dp]
-            _expert_precision(out_row, dp, rows[p], cols[p], expm_flags[p], out_scale[p], Pp, E[:dp, :dp],
-                              Q[:dp, :dp], lam[:dp], W[:dp, :dp], Tm[:dp, :dp], Ti[:dp, :dp])
-            J = Js[p][i]
-            for a in range(dp):  # PA = P_p A_p, A_p = scale · J_p
-                for b in range(du):
-                    acc = 0.0
-                    for k in range(dp):
-                        acc += Pp[a, k] * J[k, b]
-                    PA[a, b] = control_scale * acc
-            for a in range(du):
-                for b in range(du):
-                    acc = 0.0
-                    for k in range(dp):
-                        acc += control_scale * J[k, a] * PA[k, b]
-                    Lam[a, b] += acc
-                acc = 0.0
-                for k in range(dp):
-                    acc += PA[k, a] * out_scale[p][k] * out_row[k]
-                r[a] += acc
-        if not _cholesky(Lam, L):
+        if not _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
+                              eps, Outs, Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp):
             return False
-        _solve_lower(L, r, tmp)
-        _solve_upper_t(L, tmp, mean)
-        for a in range(du):
-            tmp[a] = eps[t, i, a]
-        _solve_upper_t(L, tmp, v)
         for a in range(du):
             U[t, i, a] = mean[a] + v[a]
     if t + 1 < T:
@@ -421,12 +443,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
     T, N, du = eps.shape
     n = A.shape[0]
     P = len(dims)
-    dmax = 1
-    for p in range(P):
-        dmax = max(dmax, dims[p])
-    Es, Qs, Ts = np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax))
-    Tis, Ps = np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax))
-    lams = np.empty((P, dmax))
+    dmax, Es, Qs, Ts, Tis, Ps, lams = _expert_scratch(dims)
     W, V, K = np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax))
     Pbar, Ebar = np.empty((dmax, dmax)), np.empty((dmax, dmax))
     Lam, L, Lbar = np.empty((du, du)), np.empty((du, du)), np.empty((du, du))
@@ -474,39 +491,8 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     ob[du + k] = Lbar[rr, cc] * L[rr, cc] / out_scale[0][rr] if rr == cc else Lbar[rr, cc]
             continue
         # The product: each expert's precision and the fused Gaussian, recomputed.
-        for a in range(du):
-            r[a] = 0.0
-            for b in range(du):
-                Lam[a, b] = prior_precision if a == b else 0.0
-        for p in range(P):
-            dp = dims[p]
-            out_row = Outs[p][t, i]
-            _expert_precision(out_row, dp, rows[p], cols[p], expm_flags[p], out_scale[p], Ps[p, :dp, :dp],
-                              Es[p, :dp, :dp], Qs[p, :dp, :dp], lams[p, :dp], W[:dp, :dp], Ts[p, :dp, :dp],
-                              Tis[p, :dp, :dp])
-            J = Js[p][i]
-            for a in range(dp):
-                for b in range(du):
-                    acc = 0.0
-                    for k in range(dp):
-                        acc += Ps[p, a, k] * J[k, b]
-                    PA[a, b] = control_scale * acc
-            for a in range(du):
-                for b in range(du):
-                    acc = 0.0
-                    for k in range(dp):
-                        acc += control_scale * J[k, a] * PA[k, b]
-                    Lam[a, b] += acc
-                acc = 0.0
-                for k in range(dp):
-                    acc += PA[k, a] * out_scale[p][k] * out_row[k]
-                r[a] += acc
-        _cholesky(Lam, L)
-        _solve_lower(L, r, tmp)
-        _solve_upper_t(L, tmp, mean)
-        for a in range(du):
-            tmp[a] = eps[t, i, a]
-        _solve_upper_t(L, tmp, v)
+        _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
+                       Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp)
         # r̄ = Λ⁻¹ ū; Λ̄ = −sym(r̄ μᵀ) + the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ.
         _solve_lower(L, ubar, a_vec)
         _solve_upper_t(L, a_vec, rbar)
