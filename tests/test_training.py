@@ -109,7 +109,8 @@ def test_letters_cli_end_to_end(tmp_path, data_dir):
     assert (tmp_path / "plots" / "G.png").stat().st_size > 10_000
     assert (tmp_path / "checkpoints" / "S.pt").is_file()
     assert results["config"]["seconds"] == 2
-    assert set(results["summary"]) == {"gamp", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc"}
+    assert set(results["summary"]) == {"gamp", "gamp_nn", "promp", "promp_pd", "gmr_lqt", "hmm_lqt", "bc"}
+    assert results["gamp_nn"]["G"]["neural_from_iteration"] < results["gamp_nn"]["G"]["iterations"]
     gains = results["promp_pd_gains"]["G"]
     assert gains["kp"] in (25.0, 100.0, 400.0, 1600.0) and gains["kv"] == pytest.approx(2 * gains["kp"] ** 0.5)
     # Tracking its own samples keeps the ProMP stable where its closed-form controller is not.
