@@ -338,7 +338,8 @@ def test_add_policy_noise_is_the_models_noise(model):
 def test_refine_against_a_heavier_user_system(shape):
     """gd.refine with the user's own execute (their LinearSystem, twice the model's mass, and
     add_policy): the refined policy's executions are closer to the demos than the first's."""
-    model = gd.fit(shape, iterations=300, seed=0, progress=False)
+    # The force range of the measured scenario (README): the model is overdamped for the heavier system.
+    model = gd.fit(shape, iterations=300, seed=0, progress=False, force_noise_std=(0.0, 14.0))
 
     def execute(m, n, seed):
         rng = np.random.default_rng(seed)
@@ -374,3 +375,22 @@ def test_refine_reports_the_model_on_held_out_executions(model):
     assert it["heldout_model_vs_real_bd_after"] != it["model_vs_real_bd_after"]  # other executions
     with pytest.raises(ValueError, match="n_heldout_executions"):
         gd.Algorithm2Config(n_heldout_executions=1)
+
+
+def test_force_noise_follows_the_demonstrations_forces(shape):
+    """force_noise_std="auto": p(θ_f)'s force noise reaches 2.5 control stds of the demos, so a
+    data set with forces twice as large gets twice the noise; the model records the range."""
+    from gamp_drake.primitives.fit import FORCE_NOISE_PER_CONTROL_STD
+    cfg = gd.FitConfig(iterations=1)
+    assert cfg.force_noise_std == "auto"
+    low, high = cfg.resolved_for(shape).force_noise_std
+    assert low == 0.0 and high == pytest.approx(FORCE_NOISE_PER_CONTROL_STD * shape.control.std(axis=(0, 1)).mean())
+    heavier = shape.with_mass(2.0)
+    assert cfg.resolved_for(heavier).force_noise_std[1] == pytest.approx(2 * high)
+    model = gd.fit(shape, iterations=5, seed=0, progress=False)
+    assert tuple(model.config["force_noise_std"]) == pytest.approx((0.0, high))
+    assert gd.FitConfig(iterations=1, force_noise_std=(0.0, 3.0)).resolved_for(shape).force_noise_std == (0.0, 3.0)
+    with pytest.raises(ValueError, match="force_noise_std"):
+        gd.FitConfig(iterations=1, force_noise_std="big")
+    with pytest.raises(ValueError, match="resolved"):
+        cfg.parameter_distribution()

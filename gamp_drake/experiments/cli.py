@@ -124,6 +124,10 @@ def _numbers(text: str, kind, option: str) -> list:
         raise ValueError(f"{option}: expected comma-separated {kind.__name__} values, got {text!r}") from None
 
 
+def _range_or_auto(text: str):
+    return "auto" if text == "auto" else _range(text)
+
+
 def _range(text: str) -> tuple[float, float]:
     """`LOW,HIGH` (or one value: 0 to it) as a (low, high) range for argparse."""
     try:
@@ -261,8 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", default="time_feedback", choices=["time_feedback", "mlp", "product"])
     p.add_argument("--mass", type=float, default=1.0, help="the model's point mass (kg)")
-    p.add_argument("--force-noise-std", type=_range, default=(0.0, 14.0), metavar="LOW,HIGH",
-                   help="p(θ_f): force noise std range (N), uniform in variance")
+    p.add_argument("--force-noise-std", type=_range_or_auto, default="auto", metavar="LOW,HIGH",
+                   help="p(θ_f): force noise std range (N), uniform in variance; auto: up to 2.5 × the demos' "
+                   "control std")
     p.add_argument("--init-position-noise-std", type=_range, default=(0.0, 0.035), metavar="LOW,HIGH",
                    help="p(θ_f): extra initial-position noise std range (m), uniform in variance")
     p.add_argument("--out", required=True, help="output folder (model.gamp, summary.json, samples.png, loss.png)")

@@ -61,7 +61,7 @@ class LettersConfig:
     # the noise adds to the spread (see UniformParameterDistribution). Measured on the 14 letters
     # (seeds 0 and 1), against U[0, 10] in std: BD theta2 0.52 → 0.45, theta2/theta1 ratios
     # ≤ 1.46 (MSE) and ≤ 1.27 (BD) instead of 1.44–1.55 and 1.42–1.48.
-    force_noise_range: tuple[float, float] = (0.0, 14.0)
+    force_noise_range: tuple[float, float] | str = "auto"   # "auto": 2.5 control stds (FitConfig)
     init_position_noise_range: tuple[float, float] = (0.0, 0.035)
     noise_uniform_in: str = "variance"   # "std" or "variance" (see UniformParameterDistribution)
     # Algorithm 1. The letters use state features: with white policy noise, matching the per-step

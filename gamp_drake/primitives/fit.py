@@ -27,13 +27,22 @@ POLICY_KINDS = ("time_feedback", "mlp", "product")
 IMITATION_SHARE = 0.25
 
 
+#: force_noise_std="auto": p(θ_f)'s force-noise std reaches this many control stds of the demos
+#: (the letters: 14 N over a mean control std of 5.5 N).
+FORCE_NOISE_PER_CONTROL_STD = 2.5
+
+
 @dataclass
 class FitConfig:
     """What `fit` does; every field is validated before any work.
 
     Robustness p(θ_f): force noise std and extra initial-position noise std, each uniform in
-    variance over its (low, high) range (letters' units: metres, newtons on unit mass; measured
-    on the 14 letters: BD θ2 0.52 → 0.45 against ranges uniform in std). Time-independent kinds
+    variance over its (low, high) range (metres, newtons; measured on the 14 letters: BD θ2 0.52
+    → 0.45 against ranges uniform in std). force_noise_std="auto" (the default): up to
+    FORCE_NOISE_PER_CONTROL_STD × the demos' control std, the letters' 14 N for their mean control
+    std of 5.5 N, so that the noise follows a dataset's forces (measured on five LASA shapes, whose
+    controls are 2–3× smaller: BD θ1 / θ2 / θ3 0.66 / 0.51 / 0.62 with 14 N, 0.36 / 0.51 / 0.36
+    with 7 N). Time-independent kinds
     train on chunks whose starts are perturbed instead (chunk_position_noise_std,
     chunk_velocity_noise_std: the moving-object experiment's "GAMP + noise").
     Gain bounds of eq.-15 policies: kp_max = kp_max_factor · m / dt², kv_max = kv_max_factor · m /
@@ -51,7 +60,7 @@ class FitConfig:
     iterations: int | None = None
     seed: int = 0
     mass: float = 1.0
-    force_noise_std: tuple[float, float] = (0.0, 14.0)
+    force_noise_std: tuple[float, float] | str = "auto"
     init_position_noise_std: tuple[float, float] = (0.0, 0.035)
     noise_uniform_in: str = "variance"
     # Eq.-15 policy.
@@ -106,6 +115,8 @@ class FitConfig:
             _check_number(getattr(self, name), name, low=0.0, open_low=True)
         for name in ("force_noise_std", "init_position_noise_std"):
             value = getattr(self, name)
+            if name == "force_noise_std" and isinstance(value, str) and value == "auto":
+                continue
             try:
                 if np.ndim(value) == 0:
                     value = (0.0, value)
@@ -136,8 +147,18 @@ class FitConfig:
         if self.covariance not in ("expm", "cholesky"):
             raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {self.covariance!r}")
 
+    def resolved_for(self, demos) -> "FitConfig":
+        """This config with force_noise_std "auto" made a range for the demos (their commands'
+        std, averaged over axes, × FORCE_NOISE_PER_CONTROL_STD)."""
+        if not (isinstance(self.force_noise_std, str) and self.force_noise_std == "auto"):
+            return self
+        high = FORCE_NOISE_PER_CONTROL_STD * float(np.asarray(demos.control).std(axis=(0, 1)).mean())
+        return replace(self, force_noise_std=(0.0, high))
+
     def parameter_distribution(self) -> UniformParameterDistribution:
-        """p(θ_f) of these ranges."""
+        """p(θ_f) of these ranges (resolve "auto" first: resolved_for)."""
+        if isinstance(self.force_noise_std, str):
+            raise ValueError("force_noise_std: 'auto' is resolved against the demonstrations (resolved_for) first")
         return UniformParameterDistribution(self.noise_uniform_in, force_noise_std=self.force_noise_std,
                                             init_position_noise_std=self.init_position_noise_std)
 
@@ -177,6 +198,7 @@ def fit(demos: Demonstrations, seconds: float | None = None, iterations: int | N
 def _fit(demos: Demonstrations, cfg: FitConfig) -> GampModel:
     # The model's commands are forces on its mass: controls recorded for another mass are rescaled.
     demos = demos.with_mass(cfg.mass)
+    cfg = cfg.resolved_for(demos)  # the model records the range it was trained with
     check_trainable(demos)
     if demos.state_dim != 2 * demos.control_dim:
         raise ValueError(f"demos: expected ξ = [x, ẋ] with a command per coordinate (state_dim = 2 · "
@@ -250,6 +272,7 @@ def _train(trainer, cfg: FitConfig, seconds) -> None:
 def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_state=None) -> RobustTrainer:
     """Algorithm 1 for an eq.-15 policy initialized from the demos (what `fit` trains)."""
     check_trainable(demos)
+    cfg = cfg.resolved_for(demos)
     dynamics = dynamics or DoubleIntegrator(demos.control_dim, demos.dt, cfg.mass)
     kp_max, kv_max = cfg.gain_bounds(demos.dt)
     kp_init = cfg.kp_init * cfg.mass
