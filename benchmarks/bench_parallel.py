@@ -30,11 +30,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    from gamp_drake.experiments.workflow import import_demonstrations
+    import gamp_drake as gd
+    from gamp_drake.data import letters_in_plane
     from gamp_drake.parallel import LocalExecutor, RayExecutor
     from gamp_drake.policies import TimeFeedbackPolicy
-    from gamp_drake.systems.executions import ExecutionSetup, execute_many
-    demos = import_demonstrations(lasa="GShape", plane="panda")
+    from gamp_drake.systems import ExecutionSetup, execute_many, reference_tip_position
+    # GShape in the Panda's drawing plane, 5 cm above the table at half scale (gamp-drake import --plane panda).
+    demos = letters_in_plane(gd.load_lasa(["GShape"])["GShape"], reference_tip_position() + np.array([0.0, 0.0, 0.05]),
+                             scale=0.5, mass=3.0)
     torch.manual_seed(0)
     policy = TimeFeedbackPolicy.from_demonstrations(demos, kp_init=300.0)
     setup = ExecutionSetup(duration=2.0)

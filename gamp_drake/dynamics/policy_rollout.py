@@ -169,21 +169,11 @@ def _cholesky_adjoint(L, Lbar, Abar, W, V):
             for k in range(i, d):
                 acc += L[k, i] * Lbar[k, j]
             W[i, j] = 0.5 * acc if i == j else acc
-    # V = L⁻ᵀ W  (columns), then Ā = V L⁻¹ = (L⁻ᵀ Vᵀ)ᵀ.
-    col = np.empty(d)
-    out = np.empty(d)
+    # V = L⁻ᵀ W (column by column), then Ā' = V L⁻¹ = (L⁻ᵀ Vᵀ)ᵀ (row by row) into W.
     for j in range(d):
-        for i in range(d):
-            col[i] = W[i, j]
-        _solve_upper_t(L, col, out)
-        for i in range(d):
-            V[i, j] = out[i]
+        _solve_upper_t(L, W[:, j], V[:, j])
     for i in range(d):
-        for j in range(d):
-            col[j] = V[i, j]
-        _solve_upper_t(L, col, out)
-        for j in range(d):
-            W[i, j] = out[j]
+        _solve_upper_t(L, V[i, :], W[i, :])
     for i in range(d):
         for j in range(d):
             Abar[i, j] = 0.5 * (W[i, j] + W[j, i])
@@ -236,8 +226,8 @@ def _expert_precision(out_row, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, 
 
 
 @numba.njit(cache=True)
-def _expert_precision_adjoint(Pbar, d, expm, oscale, E, Q, lam, W, T, Tinv, Ebar, out_bar_row, rows, cols, V):
-    """dL/d(head entries) of one expert from P̄ (written into out_bar_row[d:])."""
+def _expert_precision_adjoint(Pbar, d, expm, oscale, E, Q, lam, W, T, P, Ebar, out_bar_row, rows, cols, V):
+    """dL/d(head entries) of one expert from P̄ (written into out_bar_row[d:]); P its precision."""
     if expm:
         for i in range(d):
             for j in range(d):
@@ -252,23 +242,17 @@ def _expert_precision_adjoint(Pbar, d, expm, oscale, E, Q, lam, W, T, Tinv, Ebar
         for i in range(d):
             for j in range(d):
                 V[i, j] = 0.5 * (Pbar[i, j] + Pbar[j, i]) / (oscale[i] * oscale[j])
-        for i in range(d):  # W = M V
+        for i in range(d):  # W = M V, with M = D P D
             for j in range(d):
                 acc = 0.0
                 for k in range(d):
-                    m_ik = 0.0
-                    for a in range(d):
-                        m_ik += Tinv[a, i] * Tinv[a, k]
-                    acc += m_ik * V[k, j]
+                    acc += P[i, k] * oscale[i] * oscale[k] * V[k, j]
                 W[i, j] = acc
         for i in range(d):  # Ebar = −W M  (the Σ̄ of Σ = T Tᵀ)
             for j in range(d):
                 acc = 0.0
                 for k in range(d):
-                    m_kj = 0.0
-                    for a in range(d):
-                        m_kj += Tinv[a, k] * Tinv[a, j]
-                    acc += W[i, k] * m_kj
+                    acc += W[i, k] * P[k, j] * oscale[k] * oscale[j]
                 Ebar[i, j] = -acc
         for k in range(rows.shape[0]):
             r, c = rows[k], cols[k]
@@ -530,7 +514,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     Pbar[a, b] = control_scale * control_scale * acc + 0.5 * (Ar[a] * mu_b + mu_a * Ar[b])
             _expert_precision_adjoint(Pbar[:dp, :dp], dp, expm_flags[p], out_scale[p], Es[p, :dp, :dp],
                                       Qs[p, :dp, :dp], lams[p, :dp], W[:dp, :dp], Ts[p, :dp, :dp],
-                                      Tis[p, :dp, :dp], Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
+                                      Ps[p, :dp, :dp], Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
 
 
 @numba.njit(cache=True)

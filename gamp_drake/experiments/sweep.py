@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import re
 import tomllib
@@ -25,14 +26,23 @@ def _failed(results: dict) -> None:
         raise RuntimeError(f"{name}: {message}")
 
 
-class _Letters:
+class _Experiment:
+    """How a sweep runs one experiment: its config class (module, config_name, imported when
+    needed), the axis of items it sweeps (None: none), defaults for sweep units, run → metrics."""
+
+    item = None
+    defaults: dict = {}
+    module = config_name = ""
+
+    @classmethod
+    def config_class(cls):
+        return getattr(importlib.import_module(f"{__package__}.{cls.module}"), cls.config_name)
+
+
+class _Letters(_Experiment):
+    module, config_name = "letters", "LettersConfig"
     item = "letter"
     iteration_fields = ("iterations",)
-
-    @staticmethod
-    def config_class():
-        from .letters import LettersConfig
-        return LettersConfig
 
     @staticmethod
     def items(base: dict, chosen):
@@ -58,14 +68,9 @@ class _Letters:
         return metrics
 
 
-class _MovingObject:
-    item = None
+class _MovingObject(_Experiment):
+    module, config_name = "moving_object", "MovingObjectConfig"
     iteration_fields = ("imitation_iterations", "adversarial_iterations")
-
-    @staticmethod
-    def config_class():
-        from .moving_object import MovingObjectConfig
-        return MovingObjectConfig
 
     @staticmethod
     def run(config, unit_dir, item) -> dict:
@@ -84,14 +89,9 @@ class _MovingObject:
         return metrics
 
 
-class _HighDim:
-    item = None
+class _HighDim(_Experiment):
+    module, config_name = "high_dim", "HighDimConfig"
     iteration_fields = ("imitation_iterations", "iterations_per_eval")
-
-    @staticmethod
-    def config_class():
-        from .high_dim import HighDimConfig
-        return HighDimConfig
 
     @staticmethod
     def run(config, unit_dir, item) -> dict:
@@ -102,15 +102,11 @@ class _HighDim:
                 for dim, r in results["dims"].items() for key in ("log_final_dist", "log_final_std", "diverged")}
 
 
-class _PandaDraw:
+class _PandaDraw(_Experiment):
+    module, config_name = "panda_draw", "PandaDrawConfig"
     item = "letter"
     iteration_fields = ("policy_iterations", "dynamics_iterations")
     defaults = {"record_html": False}  # a sweep's workers open no Meshcat servers
-
-    @staticmethod
-    def config_class():
-        from .panda_draw import PandaDrawConfig
-        return PandaDrawConfig
 
     @staticmethod
     def items(base: dict, chosen):
@@ -136,15 +132,10 @@ class _PandaDraw:
         return metrics
 
 
-class _Painting:
-    item = None
+class _Painting(_Experiment):
+    module, config_name = "painting", "PaintingConfig"
     iteration_fields = ("gamp_iterations",)
     defaults = {"record_html": False}
-
-    @staticmethod
-    def config_class():
-        from .painting import PaintingConfig
-        return PaintingConfig
 
     @staticmethod
     def run(config, unit_dir, item) -> dict:
@@ -239,7 +230,7 @@ class SweepUnit:
 
     def config(self, params: dict):
         adapter = EXPERIMENTS[self.experiment]
-        fields = {**getattr(adapter, "defaults", {}), **dict(self.base)}
+        fields = {**adapter.defaults, **dict(self.base)}
         fields.update({k: v for k, v in params.items() if k != adapter.item})
         if adapter.item is not None:
             fields = adapter.place(fields, params[adapter.item])

@@ -112,6 +112,7 @@ class ExecutionSetup:
             raise ValueError(f"configuration_spread: expected a finite number ≥ 0, got {self.configuration_spread!r}")
 
 
+POLICY_PERIOD = 1e-3  # the policy's feedback period on the hardware diagram (s)
 PUSH_SEED_OFFSET = 7919  # the pushes' seed: the execution's seed + this (apart from the noise's)
 
 #: This process's hardware diagrams, one per execution setting: executions in a worker (or in a
@@ -176,9 +177,6 @@ def _ik_plant():
     panda = add_panda(plant)
     plant.Finalize()
     return plant, panda
-
-
-POLICY_PERIOD = 1e-3  # the policy's feedback period on the hardware diagram (s)
 
 
 @dataclass(frozen=True)

@@ -95,8 +95,7 @@ class RobustTrainer(TrainingLoop):
         from ..discriminators import NeuralDiscriminatorConfig
         config = replace(config or NeuralDiscriminatorConfig(), seed=self.config.seed)  # varies with the run's seed
         self.neural = NeuralDiscriminator(self.demo_features(), parameter_dim=2, config=config)
-        for group in self.optimizer.param_groups:
-            group["lr"] *= self.neural.config.policy_lr_scale
+        self.scale_learning_rate(config.policy_lr_scale)
         return self.neural
 
     @property

@@ -136,8 +136,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
                              torch.as_tensor(self.demos.control))
         self.neural = NeuralDiscriminator(torch.cat(demo, -1), parameter_dim=0,
                                           config=replace(config, use_parameters=False, seed=self.config.seed))
-        for group in self.optimizer.param_groups:
-            group["lr"] *= self.neural.config.policy_lr_scale
+        self.scale_learning_rate(config.policy_lr_scale)
         return self.neural
 
     def features(self, state, context=None, commands=None) -> list[torch.Tensor]:

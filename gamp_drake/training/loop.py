@@ -73,6 +73,11 @@ class TrainingLoop:
         self.history["seconds"].append(time.perf_counter() - start)
         return self.history
 
+    def scale_learning_rate(self, factor: float) -> None:
+        """Multiply the optimizer's learning rate (the schedule's smaller rate once D_φ joins)."""
+        for group in self.optimizer.param_groups:
+            group["lr"] *= factor
+
     def train_with_learned_discriminator(self, iterations: int | None = None, seconds: float | None = None,
                                          config=None, progress: bool = True) -> dict:
         """The paper's schedule (§2.2) within one budget: D_q alone for config.start_fraction of
