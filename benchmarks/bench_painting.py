@@ -1,8 +1,11 @@
 """Timed figures of the painting task (`gamp-drake painting`); prints one JSON object.
 
 bc_seconds: the CLI's behaviour cloning (300 steps of the three-expert product on the 7 demos,
-1,575 states); gamp_iteration_ms: one adversarial iteration (28 rollouts of T = 225 through
-the product, the block-diagonal discriminator, backward); rollout_ms / backward_ms: its parts;
+1,575 states); gamp_iteration_ms: median of one adversarial iteration (28 rollouts of T = 225
+through the product, the block-diagonal discriminator, backward) with the compiled rollout and
+adjoint, gamp_iteration_ms_torch the same through the per-step torch graph, both with
+alg1_iteration_ms (the letters core, benchmarks/bench_gmm.py) measured in the same run and their
+ratios to it; rollout_ms / backward_ms: the compiled iteration's parts;
 execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
 plant; the diagram reused across executions, as the evaluation does) and promp_execution_s the
 same for a ProMP tracker; train_seconds_estimate_90s_budget: bc_seconds + the 90 s adversarial
@@ -12,10 +15,16 @@ budget, what the CLI spends (budgeted at ≤ 120 s). Torch keeps its default thr
 from __future__ import annotations
 
 import json
+import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_gmm import alg1_iteration_ms, median_ms  # noqa: E402  (the same reference in every benchmark)
 
 
 def main() -> None:
@@ -30,10 +39,13 @@ def main() -> None:
     trainer, _ = build_time_product_trainer(demos, painting_task_maps(), cfg)
     policy, generator = trainer.policy, trainer.generator
     figures = {"bc_seconds": round(time.perf_counter() - start, 2)}
-    trainer.train(iterations=1, progress=False)
-    start = time.perf_counter()
-    trainer.train(iterations=5, progress=False)
-    figures["gamp_iteration_ms"] = round((time.perf_counter() - start) / 5 * 1e3, 1)
+    figures["gamp_iteration_ms"] = median_ms(trainer.step, 15, warmup=2)
+    reference, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, compiled=False,
+                                                                                bc_iterations=0))
+    figures["gamp_iteration_ms_torch"] = median_ms(reference.step, 3, warmup=1)
+    figures["alg1_iteration_ms"] = alg1_iteration_ms()
+    for key in ("gamp_iteration_ms", "gamp_iteration_ms_torch"):
+        figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / figures["alg1_iteration_ms"], 1)
     noise = generator.noise(1, cfg.n_samples, torch.Generator().manual_seed(0))
     start = time.perf_counter()
     trajectory = generator.rollout_time_major([DynamicsParameters()], noise)

@@ -61,6 +61,7 @@ class PaintingConfig:
     learning_rate: float = TimeProductConfig.learning_rate
     q_reg: float = TimeProductConfig.q_reg
     q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
+    compiled: bool = TimeProductConfig.compiled  # False: the per-step torch graph (the reference)
     # ProMP baseline.
     promp_basis: int = 20
     # Ridge on the context covariance (7 poses, 12-D context): "loo" chooses it among

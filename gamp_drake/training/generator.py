@@ -152,12 +152,18 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
     The discriminator's features are the states in the task spaces of `discriminator_maps`
     (default: the policy's), concatenated, with `feature_blocks` their widths: a TimeGaussian
     with these blocks is the product of per-space densities of eq. (6).
-    The policy's product is nonlinear in the state, so the rollout is a torch step loop.
+    The policy's product is nonlinear in the state: the rollout is one compiled pass with a
+    hand-written adjoint (dynamics.rollout_kinematic_product) for products of affine and pose maps
+    on a double integrator (`compiled`, the default), else a torch step loop (compiled=False: the
+    reference); the compiled pass also returns the features of the policy's own maps.
     """
 
     def __init__(self, policy, dynamics, initial_state, n_steps: int, contexts,
-                 discriminator_maps=None):
+                 discriminator_maps=None, compiled: bool = True):
+        from ..dynamics import kinematic_rollout_supports
         super().__init__(policy, dynamics, initial_state, n_steps)
+        self.compiled = bool(compiled) and kinematic_rollout_supports(policy, dynamics)
+        self._last_features = None
         self.contexts = torch.as_tensor(np.asarray(contexts, float))
         if self.contexts.ndim != 2 or self.contexts.shape[1] != policy.context_dim:
             raise ValueError(f"contexts: expected (n, {policy.context_dim}), got {tuple(self.contexts.shape)}")
@@ -179,6 +185,16 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
         self._last_contexts = contexts
         terms = self.policy.terms(self.phase)
         sigma = torch.as_tensor(np.repeat(batch["force_noise_std"], M))
+        self._last_features = None
+        if self.compiled:
+            from ..dynamics import rollout_kinematic_product
+            states, controls, features = rollout_kinematic_product(
+                self.policy, self.dynamics, xi0, noise.policy.permute(0, 2, 1).double(), sigma,
+                noise.force.permute(0, 2, 1).double(), contexts, terms)
+            trajectory = torch.cat([states, controls], -1).permute(0, 2, 1)  # (T, n + d_u, N)
+            if self.discriminator_maps == self.policy.task_maps:
+                self._last_features = (trajectory, features)
+            return trajectory
         states, controls = rollout_policy(
             lambda t, x, e: self.policy.sample(x, e, self.policy.at(terms, t), contexts),
             self.dynamics, xi0, noise.policy.permute(0, 2, 1).double(), sigma,
@@ -193,6 +209,8 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
     def features(self, trajectory):
         """(T, D, N) task-space features of the last rollout (T, n + d_u, N) (its contexts)."""
         T, _, N = trajectory.shape
+        if self._last_features is not None and self._last_features[0] is trajectory:
+            return self._last_features[1].permute(0, 2, 1)  # computed by the compiled rollout
         if self._last_contexts is None or len(self._last_contexts) != N:
             raise ValueError("trajectory: features need the contexts of the rollout that made it")
         states = trajectory[:, :self.dynamics.state_dim].permute(0, 2, 1)  # (T, N, n)

@@ -31,6 +31,7 @@ class TimeProductConfig:
     learning_rate: float = 0.001
     q_reg: float = 0.01
     q_data_shrinkage: float = 0.3
+    compiled: bool = True             # the compiled rollout and adjoint (False: the torch graph)
     seed: int = 0
 
     def __post_init__(self):
@@ -57,7 +58,8 @@ def build_time_product_trainer(demos, task_maps, config: TimeProductConfig | Non
     nll = fit_behaviour_cloning(policy, demos, iterations=cfg.bc_iterations, learning_rate=cfg.bc_learning_rate)
     dynamics = DoubleIntegrator(demos.control_dim, demos.dt)
     initial = GaussianInitialState.fit(demos)
-    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context)
+    generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context,
+                                           compiled=cfg.compiled)
     trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
                             Algorithm1Config(n_dynamics=1, n_samples=cfg.n_samples, learning_rate=cfg.learning_rate,
                                              q_reg=cfg.q_reg, q_data_shrinkage=cfg.q_data_shrinkage, seed=cfg.seed),
