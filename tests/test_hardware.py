@@ -324,3 +324,23 @@ def test_simulation_in_the_loop_tutorial_runs_top_to_bottom(monkeypatch, tmp_pat
     ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "notebooks" / "03_simulation_in_the_loop.py"))
     assert ns["figures"]["n_used"] == 3 and ns["drake_samples"].shape == (3, 200, 6)
     assert (tmp_path / "loop.png").stat().st_size > 10_000
+
+
+def test_panda_draw_commands_in_the_discriminator_on_the_paper(tmp_path, data_dir):
+    """features="state_control": the policy update and the executions' monitor score [ξ, u] (the
+    monitor follows the models' width) and every iteration reports the mean command per axis
+    beside the demos' (on the paper the demos press with 8 N)."""
+    import json
+    from gamp_drake.experiments.cli import main
+    out = tmp_path / "pd"
+    assert main(["panda-draw", "--out", str(out), "--data-dir", str(data_dir), "--env", "paper",
+                 "--iterations", "1", "--ensemble", "2", "--executions", "3", "--heldout-executions", "0",
+                 "--policy-iterations", "3", "--dynamics-iterations", "3", "--single-inits", "0", "--no-html",
+                 "--no-progress", "--features", "state_control"]) == 0
+    it = json.loads((out / "results.json").read_text())["iterations"][0]
+    assert len(it["mean_command"]) == 3 and len(it["demo_mean_command"]) == 3
+    assert abs(it["demo_mean_command"][2] + 8.0) < 0.5  # the press, added to the demos' commands
+    assert len(it["log_dq"]) == 3 and all(np.isfinite(it["log_dq"]))
+    from gamp_drake.experiments.panda_draw import PandaDrawConfig
+    with pytest.raises(ValueError, match="features"):
+        PandaDrawConfig(features="commands")

@@ -290,6 +290,11 @@ class TimeGaussian:
     def n_steps(self) -> int:
         return self._mean.shape[0]
 
+    @property
+    def dim(self) -> int:
+        """The width D of the features it models."""
+        return self._mean.shape[2]
+
     def state_dict(self) -> dict:
         return {"mean": self.mean.copy(), "cov": self.cov.copy(), "reg": self.reg.copy(),
                 "blocks": None if self.blocks is None else np.array(self.blocks)}

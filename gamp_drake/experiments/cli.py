@@ -87,7 +87,7 @@ def _panda_draw(args) -> int:
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
                              record_html=not args.no_html, model_inputs=args.model_inputs,
-                             learn_mass=not args.fixed_mass, push_force=args.push_force,
+                             features=args.features, learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     with _executor(args) as executor:
         run = lambda cfg, out: run_panda_draw(cfg, out, progress=not args.no_progress, resume=args.resume,
@@ -385,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--model-inputs", default="state", choices=["state", "state_command"],
                    help="the learned perturbation's inputs (state: the paper's model)")
+    p.add_argument("--features", default="state", choices=["state", "state_control"],
+                   help="the policy update's discriminator features: states, or states and commands (eq. 5)")
     p.add_argument("--fixed-mass", action="store_true",
                    help="keep the models' 3 kg mass (default: each member learns an apparent mass per axis)")
     p.add_argument("--push-force", type=float, default=10.0, help="push: each push's magnitude (N)")

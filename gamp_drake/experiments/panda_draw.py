@@ -53,6 +53,9 @@ class PandaDrawConfig:
     policy_iterations: int | None = None
     dynamics_iterations: int | None = None
     model_inputs: str = "state"     # the perturbation's inputs: "state" or "state_command"
+    # The policy update's discriminator features: "state" ξ_t, or "state_control" [ξ_t, u_t]
+    # (eq. 5: the commands too, e.g. the press force on the paper, which no state shows).
+    features: str = "state"
     learn_mass: bool = True         # each member learns its apparent mass per axis (the arm's
     mass_spread: float = 0.3        # task-space inertia), prior std of the log mass ratios
     single_model_inits: int = 3
@@ -88,6 +91,7 @@ class PandaDrawConfig:
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
+                                policy=replace(Algorithm2Config().policy, features=self.features),
                                 learn_mass=self.learn_mass, mass_spread=self.mass_spread if self.learn_mass else 0.0,
                                 n_executions=self.n_executions, n_heldout_executions=self.heldout_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,
@@ -152,7 +156,8 @@ def run_loop(demos, setup, algorithm_config, iterations: int, executor, progress
             f"{_fmt(figures, 'model_vs_real_bd_before')} → {_fmt(figures, 'model_vs_real_bd_after')} (held out "
             f"{_fmt(figures, 'heldout_model_vs_real_bd_before')} → {_fmt(figures, 'heldout_model_vs_real_bd_after')}) | "
             f"kp {figures['gains']['kp_mean']:.0f} kv {figures['gains']['kv_mean']:.0f} | log D_q "
-            f"{figures['log_dq_mean']:.3g} | stopped {len(figures['stopped'])} | {figures['seconds']:.1f} s")
+            f"{figures['log_dq_mean']:.3g} | mean command z {_fmt_z(figures)} | stopped {len(figures['stopped'])} | "
+            f"{figures['seconds']:.1f} s")
     refine(initial_model(demos, algorithm_config), panda_executor(setup, executor), iterations=iterations,
            executions=algorithm_config.n_executions, seed=algorithm_config.seed, config=algorithm_config,
            progress=progress, callback=after_iteration, final_update=final_update, evaluate_final=False)
@@ -302,6 +307,13 @@ def run_push_control(config: PandaDrawConfig, demos, setup, surface, log=print, 
     log(f"  next policy kp {with_['next']['kp_mean']:.0f} with pushes vs {without['next']['kp_mean']:.0f} "
         f"without ({figures['next_kp_mean_ratio']:.2f}×); first policy kp {with_['first']['kp_mean']:.0f}")
     return figures, (profiles["without_pushes"], profiles["with_pushes"])
+
+
+def _fmt_z(figures) -> str:
+    """The executions' mean vertical force command against the demos' (on the paper: −8 N)."""
+    if figures.get("mean_command") is None:
+        return "–"
+    return f"{figures['mean_command'][2]:.2f} N (demos {figures['demo_mean_command'][2]:.2f})"
 
 
 def _axis_gains(profiles: dict) -> dict:

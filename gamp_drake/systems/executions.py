@@ -121,10 +121,10 @@ _DIAGRAMS: dict = {}
 
 
 def _diagram_key(policy, setup: ExecutionSetup, discriminator) -> str:
-    """What a built diagram fixes: the setup, the policy's sizes, the monitor's horizon."""
+    """What a built diagram fixes: the setup, the policy's sizes, the monitor's horizon and width."""
     sizes = (getattr(policy, "state_dim", None), getattr(policy, "control_dim", None),
              getattr(policy, "context_dim", 0))
-    horizon = None if discriminator is None else discriminator[0].n_steps
+    horizon = None if discriminator is None else (discriminator[0].n_steps, discriminator[0].dim)
     return repr((sorted(asdict(setup).items()), sizes, horizon))
 
 

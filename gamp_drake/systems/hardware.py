@@ -131,8 +131,10 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     monitor = None
     if discriminator is not None:
         from .discriminator_system import DiscriminatorSystem
+        # The models say what they score: states [p, ṗ], or states and force commands (eq. 5).
+        features = "state_control" if discriminator[0].dim == 6 + 3 else "state"
         monitor = builder.AddNamedSystem("discriminator", DiscriminatorSystem(
-            *discriminator, state_dim=6, control_dim=3, period=record_period, features="state"))
+            *discriminator, state_dim=6, control_dim=3, period=record_period, features=features))
         builder.Connect(task_state.GetOutputPort("state"), monitor.GetInputPort("state"))
         builder.Connect(pol.GetOutputPort("command"), monitor.GetInputPort("command"))
     push = None

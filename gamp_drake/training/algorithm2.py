@@ -12,7 +12,7 @@ import torch
 
 from ..data import Demonstrations, as_execution_records
 from ..data.demonstrations import MAX_MAGNITUDE
-from ..discriminators import TimeGaussian
+from ..discriminators import TimeGaussian, trajectory_features
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
 from ..policies import TimeFeedbackPolicy
@@ -157,9 +157,12 @@ class Algorithm2:
     def discriminator_models(self):
         """(q_data, q_samples) for the DiscriminatorSystem that monitors the executions:
         q_samples fitted on the current model's samples (all members pooled)."""
-        z = self.model_samples(seed=self.config.seed + 17)
+        gen = EnsembleTrajectoryGenerator(self.policy, self.ensemble, self.initial_state, self.demos.n_steps)
+        states, controls = gen.sample(self.parameter_sets.sets, self.config.n_model_samples, seed=self.config.seed + 17)
+        z = states if self.config.policy.features == "state" else trajectory_features(states, controls)
         # q_data is the policy trainer's (fitted once on the demos, same features and floor).
-        return self.policy_trainer.q_data, TimeGaussian.fit(z, reg=self.policy_trainer.q_reg)
+        return self.policy_trainer.q_data, TimeGaussian.fit(z.reshape((-1,) + z.shape[2:]),
+                                                            reg=self.policy_trainer.q_reg)
 
     def update_policy(self, progress: bool = False) -> dict:
         """(a): Algorithm 1 over the current ensemble (its budget or step cap); returns the
@@ -221,6 +224,9 @@ class Algorithm2:
                                     name=f"executions_{self.iteration}")
         self.executions.append(executions)
         figures["real"] = distribution_metrics(self.demos.state, executions.state)
+        # What the policy commands on average per axis, beside the demos' (e.g. a press force).
+        figures["mean_command"] = executions.control.mean((0, 1)).tolist()
+        figures["demo_mean_command"] = self.demos.control.mean((0, 1)).tolist()
         # (c) q_θ,data on the executions, and (d) the dynamics update, policy frozen.
         exec_init = GaussianInitialState.fit(executions)
         figures["model_vs_real_bd_before"] = bhattacharyya_distance(
