@@ -42,6 +42,7 @@ def main() -> None:
     figures["gamp_iteration_ms"] = median_ms(trainer.step, 15, warmup=2)
     reference, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, compiled=False,
                                                                                 bc_iterations=0))
+    reference.policy.load_state_dict(policy.state_dict())  # the same policy on both paths
     figures["gamp_iteration_ms_torch"] = median_ms(reference.step, 3, warmup=1)
     figures["alg1_iteration_ms"] = alg1_iteration_ms()
     for key in ("gamp_iteration_ms", "gamp_iteration_ms_torch"):

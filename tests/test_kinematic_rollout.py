@@ -184,3 +184,38 @@ def test_painting_trainer_takes_the_same_steps_on_both_paths(demos, maps):
     for a, b in zip(losses[0][1], losses[1][1]):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
     assert len(losses[0][0]) == 3
+
+
+def test_rotation_log_at_the_reference_and_without_contexts(maps, demos):
+    """A start where the tool's rotation equals the map's reference (the rotation vector's
+    small-angle branch at the first step), a world-pose map only (no context): the same values
+    and gradients as the torch graph."""
+    chain = maps[1].chain
+    q0 = torch.as_tensor(demos.state[0, 0, :7])
+    with torch.no_grad():
+        R0, _ = chain.pose(q0)
+    world = PoseMap(chain, R0.numpy())
+    from gamp_drake.data import Demonstrations
+    plain = Demonstrations(state=demos.state, control=demos.control, dt=demos.dt)
+    policy = perturbed(TimeProductOfPolicies.from_demonstrations([IdentityMap(7), world], plain, n_basis=5), 5)
+    assert policy.context_dim == 0
+    xi0 = np.concatenate([np.repeat(q0.numpy()[None], N, 0), 0.2 * np.random.default_rng(3).normal(size=(N, 7))], 1)
+    reference, compiled = both_paths(policy, DoubleIntegrator(7, demos.dt), xi0, np.zeros((N, 0)))
+    assert float(reference[2][0, :, 14 + 3:14 + 6].abs().max()) < 1e-6  # at the reference: log ≈ 0
+    assert_same(reference, compiled)
+
+
+def test_inputs_are_checked_before_any_work(maps, demos):
+    policy = painting_policy(maps, demos, False)
+    dynamics = DoubleIntegrator(7, demos.dt)
+    good = dict(xi0=np.zeros((2, 14)), policy_noise=np.zeros((T, 2, 7)), force_noise_std=np.zeros(2),
+                force_noise=np.zeros((T, 2, 7)), contexts=demos.context[:2])
+    for name, bad in (("xi0", np.zeros((3, 14))), ("force_noise", np.zeros((T + 1, 2, 7))),
+                      ("force_noise_std", np.zeros(3)), ("contexts", np.zeros((2, 9))),
+                      ("policy_noise", np.zeros((T, 2, 6)))):
+        with pytest.raises(ValueError, match=name):
+            rollout_kinematic_product(policy, dynamics, **{**good, name: bad})
+    with pytest.raises(ValueError, match="force_noise_std: the compiled adjoint"):
+        rollout_kinematic_product(policy, dynamics, **{**good, "force_noise_std": torch.zeros(2, requires_grad=True)})
+    with pytest.raises(ValueError, match="terms"):
+        rollout_kinematic_product(policy, dynamics, **good, terms=policy.terms(policy.step_phase(T + 2)))

@@ -2,7 +2,7 @@
 and end-effector pose spaces of a robot (the painting's policy, paper section 4.1), with a
 hand-written adjoint.
 
-A step of the torch path builds ~400 small ops (the chain's forward kinematics, J and J̇q̇ per
+A step of the torch path is hundreds of small ops (the chain's forward kinematics, J and J̇q̇ per
 pose map, the experts, the product's Cholesky factor); here a step is one compiled pass per
 sample: forward kinematics along the chain's joint data (world axes a_i and origins o_i), the
 geometric Jacobian and bias acceleration J̇q̇ from them, each map's [y_p, ẏ_p], J_p and J̇_p q̇
@@ -21,7 +21,7 @@ in closed form (∂a_i/∂q_k = a_k × a_i, ∂o_i/∂q_k = a_k × (o_i − o_k)
 ∂p/∂q_k = a_k × (p − o_k), ∂R/∂q_k = [a_k]× R).
 
 Layout: sample-major (T, N, ·) arrays; float64 (the product's precision spans the joint
-expert's and the pose experts' scales, and the adjoint runs through 225 steps).
+expert's and the pose experts' scales, and the adjoint runs through whole movements).
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 import torch
+from torch.autograd.function import once_differentiable
 
-from .policy_rollout import _cholesky, _cholesky_adjoint, _solve_lower, _solve_upper_t
+from .policy_rollout import _cholesky, _costate, _linear_step, _product_sample_adjoint, _solve_lower, _solve_upper_t
 
 AFFINE, POSE = 0, 1
 
@@ -291,7 +292,7 @@ def _rotation_log_adjoint(M, ybar, Mbar):
 @numba.njit(cache=True)
 def _policy_at(x, t, i, ts, eps_ti, kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, po, Ra,
                Kt, kt, St, prior, st, sc):
-    """The policy's sample sc[13] at state x (2n) and step t for sample i; the intermediates the
+    """The policy's sample sc[12] at state x (2n) and step t for sample i; the intermediates the
     adjoint needs go to the stored arrays st[·][i, ts] (_stored_arrays), the rest to the scratch
     sc (_scratch_arrays). False if Λ is not positive definite."""
     n = axes.shape[0]
@@ -299,7 +300,7 @@ def _policy_at(x, t, i, ts, eps_ti, kinds, dims, has_pose, fR, fp, axes, Kx, Kx2
     lin, lev, Om, WO, ar, e = st[4][i, ts], st[5][i, ts], st[6][i, ts], st[7][i, ts], st[8][i, ts], st[9][i, ts]
     Jp, Zp, Mrot, Wm, Rw = st[10][i, ts], st[11][i, ts], st[12][i, ts], st[13][i, ts], st[14][i, ts]
     L, mu, v = st[15][i, ts], st[16][i, ts], st[17][i, ts]
-    Jc, bc, tipv, G, T33, vs, _, Yp, Bp, Mean, Lam, h, tmp, u = sc
+    Jc, bc, tipv, G, T33, vs, Yp, Bp, Mean, Lam, h, tmp, u = sc
     q, qd = x[:n], x[n:]
     if has_pose:
         _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, Om, WO, ar, e, tipv, G, T33, vs)
@@ -396,8 +397,8 @@ def _stored_arrays(n_times, N, n, P, dmax):
 @numba.njit(cache=True)
 def _scratch_arrays(n, P, dmax):
     return (np.empty((6, n)), np.empty(6), np.empty(3), np.empty((3, 3)), np.empty((3, 3)), np.empty((16, 3)),
-            np.empty((3, 3)), np.empty((P, dmax)), np.empty((P, dmax)), np.empty((P, dmax)), np.empty((n, n)),
-            np.empty(n), np.empty(n), np.empty(n))
+            np.empty((P, dmax)), np.empty((P, dmax)), np.empty((P, dmax)), np.empty((n, n)), np.empty(n),
+            np.empty(n), np.empty(n))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -409,7 +410,7 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
     T, N, n = eps.shape
     P, dmax = kinds.shape[0], Kt.shape[2]
     sc = _scratch_arrays(n, P, dmax)
-    u, Zp_all = sc[13], st[11]
+    u, Zp_all = sc[12], st[11]
     every_step = st[0].shape[1] > 1
     ok = True
     for i in range(first, stop):
@@ -423,6 +424,10 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
                 X[t:, i] = np.nan
                 U[t:, i] = np.nan
                 Z[t:, i] = np.nan
+                if every_step:  # the adjoint of a failed sample is NaN, not stale memory
+                    st[15][i, t:] = np.nan
+                    st[16][i, t:] = np.nan
+                    st[17][i, t:] = np.nan
                 break
             col = 0
             for m in range(P):
@@ -432,13 +437,7 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
             for c in range(n):
                 U[t, i, c] = u[c]
             if t + 1 < T:
-                for j in range(2 * n):
-                    acc = 0.0
-                    for k in range(2 * n):
-                        acc += A[j, k] * X[t, i, k]
-                    for c in range(n):
-                        acc += B[j, c] * (u[c] + sigma[i] * eta[t, i, c])
-                    X[t + 1, i, j] = acc
+                _linear_step(A, B, X[t, i], u, sigma[i], eta[t, i], X[t + 1, i])
     return ok
 
 
@@ -467,28 +466,8 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
             lin, lev, Om, WO, ar, e = st[4][i, t], st[5][i, t], st[6][i, t], st[7][i, t], st[8][i, t], st[9][i, t]
             Jp, Zp, Mrot, Wm, Rw = st[10][i, t], st[11][i, t], st[12][i, t], st[13][i, t], st[14][i, t]
             L, mu, v = st[15][i, t], st[16][i, t], st[17][i, t]
-            for j in range(2 * n):
-                acc = GX[t, i, j]
-                if not last:
-                    for k in range(2 * n):
-                        acc += A[k, j] * lam_next[k]
-                lam[j] = acc
-            for c in range(n):
-                acc = GU[t, i, c]
-                if not last:
-                    for j in range(2 * n):
-                        acc += B[j, c] * lam_next[j]
-                ubar[c] = acc
-            # u = Λ⁻¹ h + L⁻ᵀ ε: h̄ = Λ⁻¹ ū; Λ̄ = Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ − sym(h̄ μᵀ).
-            _solve_lower(L, ubar, avec)
-            _solve_upper_t(L, avec, hbar)
-            for r in range(n):
-                for c in range(n):
-                    Lbar[r, c] = -v[r] * avec[c] if c <= r else 0.0
-            _cholesky_adjoint(L, Lbar, Lambar, Wu, Vu)
-            for r in range(n):
-                for c in range(n):
-                    Lambar[r, c] -= 0.5 * (hbar[r] * mu[c] + mu[r] * hbar[c])
+            _costate(A, B, GX[t, i], GU[t, i], lam_next, last, lam, ubar)
+            _product_sample_adjoint(L, v, mu, ubar, avec, hbar, Lbar, Lambar, Wu, Vu)
             for r in range(6):
                 bbar[r] = 0.0
                 for c in range(n):
@@ -614,22 +593,23 @@ def _pose_map_type():
 def kinematic_rollout_supports(policy, dynamics) -> bool:
     """True when rollout_kinematic_product runs `policy` on `dynamics`: a TimeProductOfPolicies
     over affine maps (joint space, fixed or object frames) and angular-velocity PoseMaps of one
-    chain through all the joints, on a DoubleIntegrator in the joint positions."""
+    chain through all the joints, on a DoubleIntegrator in the joint positions (exact types: a
+    subclass may compute something else)."""
     from ..policies.task_product import TimeProductOfPolicies
-    from ..taskspaces.maps import FixedFrameMap, IdentityMap, ObjectFrameMap
     from .double_integrator import DoubleIntegrator
-    if not isinstance(policy, TimeProductOfPolicies) or not isinstance(dynamics, DoubleIntegrator):
+    from .policy_rollout import _affine_map_types
+    if type(policy) is not TimeProductOfPolicies or type(dynamics) is not DoubleIntegrator:
         return False
     n = policy.control_dim
     if dynamics.dim != n:
         return False
     chains = []
     for m in policy.task_maps:
-        if isinstance(m, _pose_map_type()):
+        if type(m) is _pose_map_type():
             if m.velocity != "angular" or m.chain.n_joints != n:
                 return False
             chains.append(m.chain)
-        elif not isinstance(m, (IdentityMap, FixedFrameMap, ObjectFrameMap)) or m.dim != n:
+        elif type(m) not in _affine_map_types() or m.dim != n:
             return False
     return all(c is chains[0] or c.config() == chains[0].config() for c in chains)
 
@@ -734,15 +714,17 @@ class _KinematicProductRollout(torch.autograd.Function):
                 np.ascontiguousarray(sigma.detach().numpy(), dtype=np.float64), X, U, Z, st)
         _run_on_threads(lambda first, stop: _rollout_forward(*args, first, stop), _sample_ranges(N))
         ctx.maps, ctx.prior, ctx.A, ctx.B = maps, prior, A, B
-        ctx.arrays = (Kt, kt, St, eps_np, X, st if adjoint else None)
-        ctx.shapes = [tuple(K.shape) for K, _, _ in terms]
+        ctx.arrays = (Kt, kt, St, eps_np, X.copy() if adjoint else None, st if adjoint else None)
         return torch.from_numpy(X), torch.from_numpy(U), torch.from_numpy(Z)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, gX, gU, gZ):
         Kt, kt, St, eps_np, X, st = ctx.arrays
+        ctx.arrays = None  # the stored intermediates go with the graph
         T, N, n = eps_np.shape
-        grad = lambda g, shape: np.zeros(shape) if g is None else np.ascontiguousarray(g.numpy(), dtype=np.float64)
+        grad = lambda g, shape: (np.zeros(shape) if g is None
+                                 else np.ascontiguousarray(g.detach().numpy(), dtype=np.float64))
         GX, GU, GZ = grad(gX, X.shape), grad(gU, (T, N, n)), grad(gZ, (T, N, int(2 * ctx.maps.dims.sum())))
         gxi0 = np.zeros((N, 2 * n))
 
@@ -770,9 +752,24 @@ def rollout_kinematic_product(policy, dynamics, xi0, policy_noise, force_noise_s
         raise ValueError("policy: expected a TimeProductOfPolicies over affine maps and angular PoseMaps of one "
                          "chain, on a DoubleIntegrator (see kinematic_rollout_supports)")
     eps = torch.as_tensor(policy_noise, dtype=torch.float64)
+    n = policy.control_dim
+    if eps.ndim != 3 or eps.shape[2] != n:
+        raise ValueError(f"policy_noise: expected (T, N, {n}), got {tuple(eps.shape)}")
     T, N, _ = eps.shape
+    shapes = {"xi0": (xi0, (N, 2 * n)), "force_noise": (force_noise, (T, N, n)),
+              "force_noise_std": (force_noise_std, (N,))}
+    if contexts is not None:
+        shapes["contexts"] = (contexts, (N, policy.context_dim))
+    for name, (value, shape) in shapes.items():
+        if tuple(torch.as_tensor(value).shape) != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got {tuple(torch.as_tensor(value).shape)}")
+        if name != "xi0" and isinstance(value, torch.Tensor) and value.requires_grad:
+            raise ValueError(f"{name}: the compiled adjoint gives no gradient in it (use the torch graph)")
     if terms is None:
         terms = policy.terms(policy.step_phase(T))
+    for j, (K, k, S) in enumerate(terms):
+        if K.shape[0] != T or k.shape[0] != T or S.shape[0] != T:
+            raise ValueError(f"terms[{j}]: expected {T} steps, as the noise, got {K.shape[0]}")
     maps = _MapArrays(policy, None if contexts is None else torch.as_tensor(contexts).detach().numpy(), N)
     flat = [x for term in terms for x in term]
     return _KinematicProductRollout.apply(maps, float(policy.prior_precision), np.asarray(dynamics.A, float),

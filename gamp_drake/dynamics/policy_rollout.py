@@ -179,6 +179,53 @@ def _cholesky_adjoint(L, Lbar, Abar, W, V):
             Abar[i, j] = 0.5 * (W[i, j] + W[j, i])
 
 
+@numba.njit(cache=True)
+def _linear_step(A, B, x, u, sigma, eta, out):
+    """out = A x + B (u + σ η): the linear dynamics' step under a command and its force noise."""
+    for j in range(A.shape[0]):
+        acc = 0.0
+        for k in range(A.shape[1]):
+            acc += A[j, k] * x[k]
+        for a in range(B.shape[1]):
+            acc += B[j, a] * (u[a] + sigma * eta[a])
+        out[j] = acc
+
+
+@numba.njit(cache=True)
+def _costate(A, B, gx, gu, lam_next, last, lam, ubar):
+    """λ_t = ∂L/∂ξ_t + Aᵀ λ_{t+1} and ū_t = ∂L/∂u_t + Bᵀ λ_{t+1} (no λ_{t+1} at the last step),
+    before the policy's own part of λ_t."""
+    n, du = B.shape
+    for j in range(n):
+        acc = gx[j]
+        if not last:
+            for k in range(n):
+                acc += A[k, j] * lam_next[k]
+        lam[j] = acc
+    for a in range(du):
+        acc = gu[a]
+        if not last:
+            for j in range(n):
+                acc += B[j, a] * lam_next[j]
+        ubar[a] = acc
+
+
+@numba.njit(cache=True)
+def _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu):
+    """For u = Λ⁻¹ r + L⁻ᵀ ε (Λ = L Lᵀ, mean = Λ⁻¹ r, v = L⁻ᵀ ε): r̄ = Λ⁻¹ ū and Λ̄ = −sym(r̄ μᵀ) +
+    the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ, into rbar and Lambar (a_vec, Lbar, Wu, Vu scratch)."""
+    du = L.shape[0]
+    _solve_lower(L, ubar, a_vec)
+    _solve_upper_t(L, a_vec, rbar)
+    for a in range(du):
+        for b in range(du):
+            Lbar[a, b] = -v[a] * a_vec[b] if b <= a else 0.0
+    _cholesky_adjoint(L, Lbar, Lambar, Wu, Vu)
+    for a in range(du):
+        for b in range(du):
+            Lambar[a, b] -= 0.5 * (rbar[a] * mean[b] + mean[a] * rbar[b])
+
+
 # ---------------------------------------------------------------------------------------------
 # Per-sample Gaussian algebra.
 
@@ -408,13 +455,7 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_
             U[t, i, a] = mean[a] + v[a]
     if t + 1 < T:
         for i in range(N):
-            for j in range(n):
-                acc = 0.0
-                for k in range(n):
-                    acc += A[j, k] * X[t, i, k]
-                for a in range(du):
-                    acc += B[j, a] * (U[t, i, a] + sigma[i] * eta[t, i, a])
-                X[t + 1, i, j] = acc
+            _linear_step(A, B, X[t, i], U[t, i], sigma[i], eta[t, i], X[t + 1, i])
     return True
 
 
@@ -438,18 +479,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
     Ar, PAr = np.empty(dmax), np.empty(dmax)
     last = t + 1 >= T
     for i in range(N):
-        for j in range(n):
-            acc = GX[t, i, j]
-            if not last:
-                for k in range(n):
-                    acc += A[k, j] * lam_next[i, k]
-            lam_t[i, j] = acc
-        for a in range(du):
-            acc = GU[t, i, a]
-            if not last:
-                for j in range(n):
-                    acc += B[j, a] * lam_next[i, j]
-            ubar[a] = acc
+        _costate(A, B, GX[t, i], GU[t, i], lam_next[i], last, lam_t[i], ubar)
         if kind == 0:
             out_row = Outs[0][t, i]
             ob = out_bars[0][i]
@@ -477,16 +507,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
         # The product: each expert's precision and the fused Gaussian, recomputed.
         _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
                        Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp)
-        # r̄ = Λ⁻¹ ū; Λ̄ = −sym(r̄ μᵀ) + the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ.
-        _solve_lower(L, ubar, a_vec)
-        _solve_upper_t(L, a_vec, rbar)
-        for a in range(du):
-            for b in range(du):
-                Lbar[a, b] = -v[a] * a_vec[b] if b <= a else 0.0
-        _cholesky_adjoint(L, Lbar, Lambar, Wu, Vu)
-        for a in range(du):
-            for b in range(du):
-                Lambar[a, b] -= 0.5 * (rbar[a] * mean[b] + mean[a] * rbar[b])
+        _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
         for p in range(P):
             dp = dims[p]
             out_row = Outs[p][t, i]

@@ -131,8 +131,10 @@ def build_hardware_diagram(policy, duration: float, table_height: float | None =
     monitor = None
     if discriminator is not None:
         from .discriminator_system import DiscriminatorSystem
-        # The models say what they score: states [p, ṗ], or states and force commands (eq. 5).
-        features = "state_control" if discriminator[0].dim == 6 + 3 else "state"
+        # The models say what they score: states [p, ṗ] (6), or states and force commands (9, eq. 5).
+        features = {6: "state", 9: "state_control"}.get(discriminator[0].dim)
+        if features is None:
+            raise ValueError(f"discriminator: expected models of [p, ṗ] (6) or [p, ṗ, f] (9), got {discriminator[0].dim}")
         monitor = builder.AddNamedSystem("discriminator", DiscriminatorSystem(
             *discriminator, state_dim=6, control_dim=3, period=record_period, features=features))
         builder.Connect(task_state.GetOutputPort("state"), monitor.GetInputPort("state"))

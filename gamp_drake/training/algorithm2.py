@@ -147,22 +147,21 @@ class Algorithm2:
         var = demos.state[..., dim:].reshape(-1, dim).var(0)
         return tuple(bool(v) for v in var > 1e-6 * var.max())
 
-    def model_samples(self, initial_state=None, seed: int = 0) -> np.ndarray:
-        """States (L·m, T, n) of the policy through every member (no gradients)."""
+    def model_samples(self, initial_state=None, seed: int = 0, with_controls: bool = False) -> np.ndarray:
+        """States (L·m, T, n) of the policy through every member (no gradients); with_controls:
+        [ξ_t, u_t] (L·m, T, n + d_u)."""
         gen = EnsembleTrajectoryGenerator(self.policy, self.ensemble, initial_state or self.initial_state,
                                           self.demos.n_steps)
-        states, _ = gen.sample(self.parameter_sets.sets, self.config.n_model_samples, seed=seed)
-        return states.reshape((-1,) + states.shape[2:])
+        states, controls = gen.sample(self.parameter_sets.sets, self.config.n_model_samples, seed=seed)
+        z = trajectory_features(states, controls) if with_controls else states
+        return z.reshape((-1,) + z.shape[2:])
 
     def discriminator_models(self):
         """(q_data, q_samples) for the DiscriminatorSystem that monitors the executions:
         q_samples fitted on the current model's samples (all members pooled)."""
-        gen = EnsembleTrajectoryGenerator(self.policy, self.ensemble, self.initial_state, self.demos.n_steps)
-        states, controls = gen.sample(self.parameter_sets.sets, self.config.n_model_samples, seed=self.config.seed + 17)
-        z = states if self.config.policy.features == "state" else trajectory_features(states, controls)
+        z = self.model_samples(seed=self.config.seed + 17, with_controls=self.config.policy.features != "state")
         # q_data is the policy trainer's (fitted once on the demos, same features and floor).
-        return self.policy_trainer.q_data, TimeGaussian.fit(z.reshape((-1,) + z.shape[2:]),
-                                                            reg=self.policy_trainer.q_reg)
+        return self.policy_trainer.q_data, TimeGaussian.fit(z, reg=self.policy_trainer.q_reg)
 
     def update_policy(self, progress: bool = False) -> dict:
         """(a): Algorithm 1 over the current ensemble (its budget or step cap); returns the

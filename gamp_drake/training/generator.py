@@ -193,7 +193,7 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
                 noise.force.permute(0, 2, 1).double(), contexts, terms)
             trajectory = torch.cat([states, controls], -1).permute(0, 2, 1)  # (T, n + d_u, N)
             if self.discriminator_maps == self.policy.task_maps:
-                self._last_features = (trajectory, features)
+                self._last_features = (trajectory, trajectory._version, features)
             return trajectory
         states, controls = rollout_policy(
             lambda t, x, e: self.policy.sample(x, e, self.policy.at(terms, t), contexts),
@@ -209,8 +209,9 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
     def features(self, trajectory):
         """(T, D, N) task-space features of the last rollout (T, n + d_u, N) (its contexts)."""
         T, _, N = trajectory.shape
-        if self._last_features is not None and self._last_features[0] is trajectory:
-            return self._last_features[1].permute(0, 2, 1)  # computed by the compiled rollout
+        cached = self._last_features
+        if cached is not None and cached[0] is trajectory and cached[1] == trajectory._version:
+            return cached[2].permute(0, 2, 1)  # computed by the compiled rollout, unchanged since
         if self._last_contexts is None or len(self._last_contexts) != N:
             raise ValueError("trajectory: features need the contexts of the rollout that made it")
         states = trajectory[:, :self.dynamics.state_dim].permute(0, 2, 1)  # (T, N, n)
