@@ -178,7 +178,8 @@ def test_painting_trainer_takes_the_same_steps_on_both_paths(demos, maps):
         cfg = TimeProductConfig(n_basis=6, bc_iterations=5, n_samples=4, compiled=compiled, seed=2)
         trainer, _ = build_time_product_trainer(demos, maps, cfg)
         assert trainer.generator.compiled == compiled
-        trainer.train(iterations=3, progress=False)
+        trainer.train(iterations=2, progress=False)
+        trainer.train(iterations=1, progress=False)  # a second call copies the trainer to warm up
         losses.append((trainer.history["loss"], [p.detach().clone() for p in trainer.policy.parameters()]))
     np.testing.assert_allclose(losses[0][0], losses[1][0], rtol=1e-9)
     for a, b in zip(losses[0][1], losses[1][1]):

@@ -185,7 +185,22 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     assert seen["resume"] is True and seen["executor"].workers == 3
     cfg = seen["config"]
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
-            cfg.evaluate_imitation) == (3, 5, 4, 12.0, False, False)
+            cfg.evaluate_imitation, cfg.neural_discriminator) == (3, 5, 4, 12.0, False, False, False)
+    assert main(["painting", "--out", str(tmp_path), "--neural-discriminator", "--no-progress"]) == 0
+    assert seen["config"].neural_discriminator is True
+
+
+def test_painting_gamp_with_the_neural_discriminator_follows_the_schedule():
+    """D_q alone for the first 60 % of the iterations, then D_q · D_φ over the task-space features."""
+    from gamp_drake.experiments.painting import train_gamp
+    demos = build_painting_dataset(3, seed=1)
+    cfg = PaintingConfig(n_demos=3, n_basis=6, bc_iterations=3, gamp_iterations=5, n_samples=3,
+                         neural_discriminator=True)
+    policy, imitation, figures = train_gamp(demos, cfg, progress=False, log=lambda *_: None)
+    assert figures["gamp_iterations"] == 5 and figures["neural_from_iteration"] == 3
+    assert all(np.isfinite(figures["gamp_loss"]))
+    changed = [not torch.equal(a, b) for a, b in zip(policy.parameters(), imitation.parameters())]
+    assert any(changed)
 
 
 @pytest.mark.slow

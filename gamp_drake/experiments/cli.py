@@ -191,7 +191,7 @@ def _painting(args) -> int:
     from .painting import PaintingConfig, run_painting
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
-                            bc_iterations=args.bc_iterations,
+                            bc_iterations=args.bc_iterations, neural_discriminator=args.neural_discriminator,
                             record_html=not args.no_html, evaluate_imitation=not args.no_imitation)
     with _executor(args) as executor:
         run = lambda cfg, out: run_painting(cfg, out, progress=not args.no_progress, resume=args.resume,
@@ -410,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamp-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--bc-iterations", type=int, default=300)
     p.add_argument("--no-imitation", action="store_true", help="skip executing the BC initialization")
+    p.add_argument("--neural-discriminator", action="store_true",
+                   help="GAMP with D_q · D_φ (eq. 8): D_q alone first, then the classifier too, in the same budget")
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--resume", action="store_true", help="keep the units (training, each method's evaluation) "
                    "an earlier run of the same settings finished in --out")

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from ..data import atomic_write
 from ..data.painting import box_context, build_painting_dataset
+from ..discriminators import NeuralDiscriminatorConfig
 from ..training import TimeProductConfig, build_time_product_trainer
 from ..baselines import promp_tracker  # noqa: F401 (re-exported)
 from ..systems.painting import (TOOL_DOWN, final_box_poses, final_pose_bd,  # noqa: F401 (re-exported)
@@ -62,6 +63,8 @@ class PaintingConfig:
     q_reg: float = TimeProductConfig.q_reg
     q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
     compiled: bool = TimeProductConfig.compiled  # False: the per-step torch graph (the reference)
+    neural_discriminator: bool = False  # D_q · D_φ (eq. 8) on the paper's schedule within the budget
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
     # ProMP baseline.
     promp_basis: int = 20
     # Ridge on the context covariance (7 poses, 12-D context): "loo" chooses it among
@@ -78,6 +81,8 @@ class PaintingConfig:
         return TimeProductConfig(**{f.name: getattr(self, f.name) for f in fields(TimeProductConfig)})
 
     def __post_init__(self):
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
         if self.promp_context_reg != "loo" and (isinstance(self.promp_context_reg, bool) or not (
                 isinstance(self.promp_context_reg, (int, float))
                                                     and np.isfinite(self.promp_context_reg)
@@ -123,13 +128,18 @@ def train_gamp(demos, config: PaintingConfig, progress: bool = True, log=print):
     bc_seconds = time.perf_counter() - start
     imitation = copy.deepcopy(trainer.policy)
     trainer.progress_label = "GAMP (painting)"
-    trainer.train(iterations=config.gamp_iterations, seconds=config.gamp_seconds, progress=progress)
+    if config.neural_discriminator:
+        trainer.train_with_learned_discriminator(iterations=config.gamp_iterations, seconds=config.gamp_seconds,
+                                                 config=config.neural, progress=progress)
+    else:
+        trainer.train(iterations=config.gamp_iterations, seconds=config.gamp_seconds, progress=progress)
     seconds = time.perf_counter() - start
     log(f"painting: GAMP trained in {seconds:.1f} s (BC {bc_seconds:.1f} s, NLL {nll[0]:.1f} → {nll[-1]:.2f}; "
         f"{trainer.iteration} adversarial iterations, loss {trainer.history['loss'][0]:.2f} → "
         f"{trainer.history['loss'][-1]:.2f})")
     return trainer.policy, imitation, {"train_seconds": seconds, "bc_seconds": bc_seconds,
                                        "bc_nll": [nll[0], nll[-1]], "gamp_iterations": trainer.iteration,
+                                       "neural_from_iteration": trainer.history.get("neural_from_iteration"),
                                        "gamp_loss": trainer.history["loss"]}
 
 

@@ -171,6 +171,10 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
         self.feature_blocks = tuple(2 * m.dim for m in self.discriminator_maps)
         self._last_contexts = None
 
+    def __getstate__(self) -> dict:
+        # The last rollout's features belong to its autograd graph, not to the generator.
+        return dict(self.__dict__, _last_features=None)
+
     def rollout_contexts(self, n: int) -> torch.Tensor:
         return self.contexts[torch.arange(n) % len(self.contexts)]
 
