@@ -44,3 +44,17 @@ def synthetic_demos():
                               0.2 * np.cos(2 * np.pi * t) + 0.01 * rng.standard_normal()], -1)
                     for _ in range(8)])
     return Demonstrations.from_positions(pos, 0.01, name="synthetic")
+
+
+@pytest.fixture(scope="session")
+def painting_demos():
+    """Three painting demonstrations (seed 0) and the painting's task maps, shared by the tests
+    of the painting and of its compiled rollout."""
+    from gamp_drake.data.painting import build_painting_dataset
+    return build_painting_dataset(3, seed=0)
+
+
+@pytest.fixture(scope="session")
+def painting_maps():
+    from gamp_drake.systems.painting import painting_task_maps
+    return painting_task_maps()

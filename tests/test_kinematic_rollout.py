@@ -8,12 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from gamp_drake.data.painting import build_painting_dataset
 from gamp_drake.dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState, kinematic_rollout_supports,
                                  rollout_kinematic_product)
 from gamp_drake.dynamics.rollout import rollout_policy
 from gamp_drake.policies import TimeProductOfPolicies
-from gamp_drake.systems.painting import painting_task_maps
 from gamp_drake.taskspaces import FixedFrameMap, IdentityMap, ObjectFrameMap, PoseMap
 from gamp_drake.training import ProductTrajectoryGenerator, TimeProductConfig, build_time_product_trainer
 
@@ -21,13 +19,13 @@ T, N = 14, 3
 
 
 @pytest.fixture(scope="module")
-def demos():
-    return build_painting_dataset(3, seed=0)
+def demos(painting_demos):
+    return painting_demos
 
 
 @pytest.fixture(scope="module")
-def maps():
-    return painting_task_maps()
+def maps(painting_maps):
+    return painting_maps
 
 
 def perturbed(policy, seed):

@@ -20,13 +20,13 @@ from gamp_drake.training import ProductTrajectoryGenerator, fit_behaviour_clonin
 
 
 @pytest.fixture(scope="module")
-def demos():
-    return build_painting_dataset(3, seed=0)
+def demos(painting_demos):
+    return painting_demos
 
 
 @pytest.fixture(scope="module")
-def maps():
-    return painting_task_maps()
+def maps(painting_maps):
+    return painting_maps
 
 
 @pytest.fixture(scope="module")

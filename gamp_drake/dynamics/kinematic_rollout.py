@@ -60,12 +60,7 @@ def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, O
             for c in range(3):
                 acc += R[r, c] * fp[i, c]
             p[r] += acc
-        for r in range(3):
-            for c in range(3):
-                acc = 0.0
-                for k in range(3):
-                    acc += R[r, k] * fR[i, k, c]
-                tmp[r, c] = acc
+        _mat3(R, fR[i], tmp)
         for r in range(3):
             for c in range(3):
                 R[r, c] = tmp[r, c]
@@ -81,12 +76,7 @@ def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, O
         for r in range(3):  # Rodrigues: R ← R + R (sin K + (1 − cos) K²)
             for c in range(3):
                 G[r, c] = s * Kx[i, r, c] + (1.0 - co) * Kx2[i, r, c]
-        for r in range(3):
-            for c in range(3):
-                acc = 0.0
-                for k in range(3):
-                    acc += R[r, k] * G[k, c]
-                tmp[r, c] = acc
+        _mat3(R, G, tmp)
         for r in range(3):
             for c in range(3):
                 R[r, c] += tmp[r, c]
@@ -126,6 +116,14 @@ def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, O
         for r in range(3):
             om[r] += w[r]
             wo[r] += l1[r]
+
+
+@numba.njit(cache=True, inline="always")
+def _mat3(A, B, out):
+    """out = A B for 3 × 3 matrices."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
 
 
 @numba.njit(cache=True, inline="always")
