@@ -45,10 +45,10 @@ AFFINE, POSE = 0, 1
 
 
 @numba.njit(cache=True)
-def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, Om, WO, ar, e, tipv, G, tmp, vs):
+def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, Om, ar, e, tipv, G, tmp, vs):
     """Tool rotation R, position p, world axes a (n, 3) and origins o (n, 3); the geometric
     Jacobian Jc (6, n) (rows [ω; v]) and the bias acceleration bc = J̇q̇ (6) ([α; a]); the
-    recursion's intermediates (lin, lev, Om, WO, ar, e, tipv) for the adjoint; vs: scratch (6, 3)."""
+    recursion's intermediates (lin, lev, Om, ar, e, tipv) for the adjoint; vs: scratch (6, 3)."""
     n = axes.shape[0]
     for r in range(3):
         p[r] = 0.0
@@ -99,7 +99,6 @@ def _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, O
     for i in range(n):
         for r in range(3):
             Om[i, r] = om[r]
-            WO[i, r] = wo[r]
         _cross(om, o[i], ov)  # ȯ_i = Ω_i × o_i − Σ_{j<i} w_j × o_j
         for r in range(3):
             ov[r] -= wo[r]
@@ -142,7 +141,7 @@ def _cross_acc(x, y, out, scale):
 
 
 @numba.njit(cache=True)
-def _chain_adjoint(qd, R, p, a, o, lin, lev, Om, WO, ar, e, Jbar, bbar, Rbar, pbar, qbar, qdbar,
+def _chain_adjoint(qd, R, p, a, o, lin, lev, Om, ar, e, Jbar, bbar, Rbar, pbar, qbar, qdbar,
                    abar, obar, levbar, vs, X):
     """q̄ and q̇̄ (accumulated) from the adjoints of R, p (Rbar, pbar: modified), Jc (Jbar)
     and bc (bbar), by _chain_forward's recursion in reverse; vs (16, 3), X (3, 3): scratch."""
@@ -295,13 +294,13 @@ def _policy_at(x, t, i, ts, eps_ti, kinds, dims, has_pose, fR, fp, axes, Kx, Kx2
     sc (_scratch_arrays). False if Λ is not positive definite."""
     n = axes.shape[0]
     R, p, a, o = st[0][i, ts], st[1][i, ts], st[2][i, ts], st[3][i, ts]
-    lin, lev, Om, WO, ar, e = st[4][i, ts], st[5][i, ts], st[6][i, ts], st[7][i, ts], st[8][i, ts], st[9][i, ts]
-    Jp, Zp, Mrot, Wm, Rw = st[10][i, ts], st[11][i, ts], st[12][i, ts], st[13][i, ts], st[14][i, ts]
-    L, mu, v = st[15][i, ts], st[16][i, ts], st[17][i, ts]
+    lin, lev, Om, ar, e = st[4][i, ts], st[5][i, ts], st[6][i, ts], st[7][i, ts], st[8][i, ts]
+    Jp, Zp, Mrot, Wm, Rw = st[9][i, ts], st[10][i, ts], st[11][i, ts], st[12][i, ts], st[13][i, ts]
+    L, mu, v = st[14][i, ts], st[15][i, ts], st[16][i, ts]
     Jc, bc, tipv, G, T33, vs, Yp, Bp, Mean, Lam, h, tmp, u = sc
     q, qd = x[:n], x[n:]
     if has_pose:
-        _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, Om, WO, ar, e, tipv, G, T33, vs)
+        _chain_forward(q, qd, fR, fp, axes, Kx, Kx2, R, p, a, o, Jc, bc, lin, lev, Om, ar, e, tipv, G, T33, vs)
     for ii in range(n):
         h[ii] = 0.0
         for jj in range(n):
@@ -388,7 +387,7 @@ def _stored_arrays(n_times, N, n, P, dmax):
     recursion terms; per map J_p, z_p, the rotation of its log, W_p = S_p⁻¹ J_p, r_p; the product's
     L, μ, v. n_times = 1 (no adjoint to come): one slot per sample, reused at every step."""
     e = lambda *shape: np.empty((N, n_times) + shape)  # a sample's steps contiguous
-    return (e(3, 3), e(3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3),
+    return (e(3, 3), e(3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3), e(n, 3),
             e(P, dmax, n), e(P, 2 * dmax), e(P, 3, 3), e(P, dmax, n), e(P, dmax), e(n, n), e(n), e(n))
 
 
@@ -408,7 +407,7 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
     T, N, n = eps.shape
     P, dmax = kinds.shape[0], Kt.shape[2]
     sc = _scratch_arrays(n, P, dmax)
-    u, Zp_all = sc[12], st[11]
+    u, Zp_all = sc[12], st[10]
     every_step = st[0].shape[1] > 1
     ok = True
     for i in range(first, stop):
@@ -423,9 +422,9 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
                 U[t:, i] = np.nan
                 Z[t:, i] = np.nan
                 if every_step:  # the adjoint of a failed sample is NaN, not stale memory
+                    st[14][i, t:] = np.nan
                     st[15][i, t:] = np.nan
                     st[16][i, t:] = np.nan
-                    st[17][i, t:] = np.nan
                 break
             col = 0
             for m in range(P):
@@ -461,9 +460,9 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
         for t in range(T - 1, -1, -1):
             last = t + 1 >= T
             R, p, a, o = st[0][i, t], st[1][i, t], st[2][i, t], st[3][i, t]
-            lin, lev, Om, WO, ar, e = st[4][i, t], st[5][i, t], st[6][i, t], st[7][i, t], st[8][i, t], st[9][i, t]
-            Jp, Zp, Mrot, Wm, Rw = st[10][i, t], st[11][i, t], st[12][i, t], st[13][i, t], st[14][i, t]
-            L, mu, v = st[15][i, t], st[16][i, t], st[17][i, t]
+            lin, lev, Om, ar, e = st[4][i, t], st[5][i, t], st[6][i, t], st[7][i, t], st[8][i, t]
+            Jp, Zp, Mrot, Wm, Rw = st[9][i, t], st[10][i, t], st[11][i, t], st[12][i, t], st[13][i, t]
+            L, mu, v = st[14][i, t], st[15][i, t], st[16][i, t]
             _costate(A, B, GX[t, i], GU[t, i], lam_next, last, lam, ubar)
             _product_sample_adjoint(L, v, mu, ubar, avec, hbar, Lbar, Lambar, Wu, Vu)
             for r in range(6):
@@ -550,7 +549,7 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
                     bbar[3 + r] += acc_l
                     bbar[r] += acc_a
             if has_pose:
-                _chain_adjoint(X[t, i, n:], R, p, a, o, lin, lev, Om, WO, ar, e, Jbar, bbar, Rbar, pbar,
+                _chain_adjoint(X[t, i, n:], R, p, a, o, lin, lev, Om, ar, e, Jbar, bbar, Rbar, pbar,
                                lam[:n], lam[n:], abar, obar, levbar, vs, X33)
             for j in range(2 * n):
                 lam_next[j] = lam[j]
