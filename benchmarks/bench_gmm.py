@@ -8,8 +8,9 @@ pogp_iteration_ms: median time of one adversarial iteration of the moving-object
 product of policies (two task spaces, fixed and object frame; one MLP expert of 2 × 150 tanh
 units per space; one GMM with K = 10 per space for q_data and q_samples): 64 chunks of 25 steps
 (1,600 states) rolled out (the compiled rollout and adjoint), q_samples updated by stochastic EM,
-one Adam step through the rollout; pogp_iteration_ms_torch: the same through the per-step torch
-graph. pogp_paper_iteration_ms: the paper's discriminator setting (K = 20 per space, 10 EM steps
+one Adam step through the rollout, the experts' layers in float32 (the default);
+pogp_iteration_ms_float64: the same with float64 layers; pogp_iteration_ms_torch: the same
+through the per-step torch graph. pogp_paper_iteration_ms: the paper's discriminator setting (K = 20 per space, 10 EM steps
 on 1,000 of the samples' states before every policy step). Needs the letters data
 ($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
 """
@@ -52,7 +53,8 @@ def main() -> None:
     figures = {"em10_ms": median_ms(em10, 30), "alg1_iteration_ms": alg1_iteration_ms()}
     figures.update(pogp_figures())
     alg1 = figures["alg1_iteration_ms"]
-    for key in ("em10_ms", "pogp_iteration_ms", "pogp_iteration_ms_torch", "pogp_paper_iteration_ms"):
+    for key in ("em10_ms", "pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch",
+                "pogp_paper_iteration_ms"):
         if figures.get(key) is not None:
             figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / alg1, 2)
     figures.update({"em10": {"points": 1000, "K": 20, "D": 2},
@@ -78,7 +80,8 @@ def alg1_iteration_ms(iterations: int = 200) -> float:
 
 def pogp_figures(iterations: int = 20) -> dict:
     if data_dir() is None:
-        return {"pogp_iteration_ms": None, "pogp_iteration_ms_torch": None, "pogp_paper_iteration_ms": None}
+        return {key: None for key in ("pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch",
+                                      "pogp_paper_iteration_ms")}
     import gamp_drake as gd
     from gamp_drake.data import build_moving_object_dataset, load_letters
     from gamp_drake.primitives.fit import chunk_config, discriminator_maps, time_independent_policy
@@ -88,6 +91,7 @@ def pogp_figures(iterations: int = 20) -> dict:
     # What gd.fit(policy="product") trains: MLP experts 2 × 150 (expm), 64 chunks × 25 steps, K = 10.
     config = gd.FitConfig(policy="product", iterations=1)
     settings = {"pogp_iteration_ms": {},
+                "pogp_iteration_ms_float64": {"network_precision": "float64"},
                 "pogp_iteration_ms_torch": {"compiled": False},
                 "pogp_paper_iteration_ms": {"n_components": 20, "q_samples_em_steps": 10,
                                             "q_samples_points": 1000, "memory": 0.0}}

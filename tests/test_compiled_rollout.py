@@ -152,13 +152,63 @@ def test_the_chunked_trainer_takes_the_same_steps_compiled_and_in_torch(data_dir
     train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
     config = gd.FitConfig(policy="product", iterations=1, hidden=(16, 16))
     losses, weights = [], []
-    for compiled in (True, False):
+    for compiled, precision in ((False, "float64"), (True, "float64"), (True, "float32")):
         torch.manual_seed(0)
         trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
                                             train, discriminator_maps(train),
-                                            replace(chunk_config(config), compiled=compiled))
+                                            replace(chunk_config(config), compiled=compiled,
+                                                    network_precision=precision))
         trainer.train(iterations=4, progress=False)
         losses.append(trainer.history["loss"])
         weights.append(torch.cat([p.detach().reshape(-1) for p in trainer.policy.parameters()]))
-    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-9)
-    assert float((weights[0] - weights[1]).abs().max()) < 1e-8
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-9)
+    assert float((weights[1] - weights[0]).abs().max()) < 1e-8
+    # float32 layers (the default): the same steps to float32's rounding.
+    np.testing.assert_allclose(losses[2], losses[0], rtol=1e-6)
+    assert 0 < float((weights[2] - weights[0]).abs().max()) < 1e-6
+
+
+@pytest.mark.parametrize("name, policy, dynamics, context", list(cases()), ids=[c[0] for c in cases()])
+def test_float32_layers_err_far_below_the_gradients_sampling_noise(name, policy, dynamics, context):
+    """float32 layers against the float64 torch graph: states and commands within 1e-5
+    relative, the gradient within 1e-5 relative, and its float32 error under 1e-3 of the
+    difference one other noise draw makes to the gradient (the Monte-Carlo error an optimizer
+    step carries anyway)."""
+    perturbed(policy, 1)
+    g = torch.Generator().manual_seed(2)
+    n, du = dynamics.state_dim, dynamics.control_dim
+    xi0 = torch.randn((N, n), generator=g, dtype=torch.float64)
+    sigma = torch.linspace(0.0, 0.7, N, dtype=torch.float64)
+    ctx = None if context is None else torch.as_tensor(context)
+    params = list(policy.parameters())
+
+    def gradient(X, U):
+        loss = (X ** 2).sum() + torch.sin(U).sum()
+        return torch.cat([p.reshape(-1) for p in torch.autograd.grad(loss, params)])
+    draws = []
+    for _ in range(2):
+        eps = torch.randn((T, N, du), generator=g, dtype=torch.float64)
+        eta = torch.randn((T, N, du), generator=g, dtype=torch.float64)
+        draws.append((eps, eta))
+    (eps, eta), (eps_other, eta_other) = draws
+    X_ref, U_ref = rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics, xi0, eps, sigma, eta)
+    X, U = rollout_compiled(policy, dynamics, xi0, eps, sigma, eta, context, network_precision="float32")
+    assert X.dtype == torch.float64
+    for a, b in ((X, X_ref), (U, U_ref)):
+        error = float((a - b).detach().abs().max() / b.detach().abs().max())
+        assert 0 < error <= 1e-5  # float32 rounding, not float64's
+    reference, single = gradient(X_ref, U_ref), gradient(X, U)
+    other = gradient(*rollout_compiled(policy, dynamics, xi0, eps_other, sigma, eta_other, context))
+    error = float((single - reference).norm())
+    assert error <= 1e-5 * float(reference.norm())
+    assert error <= 1e-3 * float((other - reference).norm())
+
+
+def test_network_precision_is_checked():
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(4,))
+    with pytest.raises(ValueError, match="network_precision"):
+        rollout_compiled(policy, DoubleIntegrator(2, 0.05), np.zeros((3, 4)), torch.randn(4, 3, 2),
+                         torch.zeros(3), torch.randn(4, 3, 2), network_precision="float16")
+    from gamp_drake.training import ChunkedConfig
+    with pytest.raises(ValueError, match="network_precision"):
+        ChunkedConfig(network_precision="half")

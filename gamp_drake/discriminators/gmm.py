@@ -75,37 +75,62 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     return ll
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
     """log q(x) = logsumexp_k [log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x] into out (B, N), and its
-    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D)."""
+    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D). Loops run
+    over points innermost (vectorized), as in _statistics_kernel."""
     B, N, D = x.shape
     K = log_w.shape[1]
-    logp = np.empty(K)
-    Px = np.empty((K, D))
+    logp = np.empty((K, N))
+    top = np.empty(N)
+    total = np.empty(N)
+    g = np.empty((D, N))
+    Px = np.empty(N)
     for b in range(B):
-        for n in range(N):
-            top = -np.inf
-            for k in range(K):
-                acc = log_w[b, k] + const[b, k]
-                for i in range(D):
-                    pxi = 0.0
-                    for j in range(D):
-                        pxi += precision[b, k, i, j] * x[b, n, j]
-                    Px[k, i] = pxi
-                    acc += x[b, n, i] * (precision_mean[b, k, i] - 0.5 * pxi)
-                logp[k] = acc
-                top = max(top, acc)
-            total = 0.0
-            for k in range(K):
-                logp[k] = np.exp(logp[k] - top)
-                total += logp[k]
-            out[b, n] = top + np.log(total)
+        xb = x[b].T.copy()  # (D, N): points innermost
+        for k in range(K):
+            c = log_w[b, k] + const[b, k]
+            for n in range(N):
+                logp[k, n] = c
             for i in range(D):
-                acc = 0.0
-                for k in range(K):
-                    acc += logp[k] * (precision_mean[b, k, i] - Px[k, i])
-                grad[b, n, i] = acc / total
+                pm = precision_mean[b, k, i]
+                h = 0.5 * precision[b, k, i, i]
+                for n in range(N):
+                    logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
+                for j in range(i):
+                    h = precision[b, k, i, j] + precision[b, k, j, i]
+                    for n in range(N):
+                        logp[k, n] -= 0.5 * h * xb[i, n] * xb[j, n]
+        top[:] = -np.inf
+        for k in range(K):
+            for n in range(N):
+                top[n] = max(top[n], logp[k, n])
+        total[:] = 0.0
+        for k in range(K):
+            for n in range(N):
+                gap = logp[k, n] - top[n]  # components 36 nats below the best: < 3e-16 of the mass
+                r = np.exp(gap) if gap > -36.0 else 0.0
+                logp[k, n] = r
+                total[n] += r
+        for n in range(N):
+            out[b, n] = top[n] + np.log(total[n])
+            total[n] = 1.0 / total[n]
+        g[:] = 0.0
+        for k in range(K):
+            for i in range(D):
+                pm = precision_mean[b, k, i]
+                for n in range(N):
+                    Px[n] = pm
+                for j in range(D):
+                    pij = precision[b, k, i, j]
+                    for n in range(N):
+                        Px[n] -= pij * xb[j, n]
+                for n in range(N):
+                    g[i, n] += logp[k, n] * Px[n]
+        for n in range(N):
+            for i in range(D):
+                grad[b, n, i] = g[i, n] * total[n]
 
 
 class _CompiledLogProb(torch.autograd.Function):

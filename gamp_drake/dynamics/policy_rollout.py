@@ -74,12 +74,16 @@ def _expm_from_eigh(Q, lam, scale, out):
     """out = Q diag(exp(scale · λ)) Qᵀ."""
     d = Q.shape[0]
     for i in range(d):
-        for j in range(i + 1):
-            acc = 0.0
-            for k in range(d):
-                acc += Q[i, k] * math.exp(scale * lam[k]) * Q[j, k]
-            out[i, j] = acc
-            out[j, i] = acc
+        for j in range(d):
+            out[i, j] = 0.0
+    for k in range(d):  # Σ_k e^{s λ_k} q_k q_kᵀ: one exponential per eigenvalue
+        e = math.exp(scale * lam[k])
+        for i in range(d):
+            for j in range(i + 1):
+                out[i, j] += Q[i, k] * e * Q[j, k]
+    for i in range(d):
+        for j in range(i):
+            out[j, i] = out[i, j]
 
 
 @numba.njit(cache=True)
@@ -94,8 +98,8 @@ def _expm_adjoint(Q, lam, scale, Kbar, Fbar, W):
                 for b in range(d):
                     acc += Q[a, i] * 0.5 * (Kbar[a, b] + Kbar[b, a]) * Q[b, j]
             W[i, j] = acc
-    for i in range(d):
-        for j in range(d):
+    for i in range(d):  # G is symmetric: each pair once
+        for j in range(i + 1):
             li, lj = scale * lam[i], scale * lam[j]
             delta = li - lj
             if delta == 0.0:
@@ -103,6 +107,8 @@ def _expm_adjoint(Q, lam, scale, Kbar, Fbar, W):
             else:
                 g = math.exp(lj) * math.expm1(delta) / delta
             W[i, j] *= g
+            if j < i:
+                W[j, i] *= g
     for a in range(d):
         for b in range(d):
             acc = 0.0
@@ -380,6 +386,15 @@ def _expert_scratch(dims):
             np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax)))
 
 
+def _product_factors(T, N, dims, du):
+    """Storage of each product sample's factorization, per step: the experts' precisions P_p,
+    eigenvectors and eigenvalues of expm's E_p (or cholesky's T_p), L = chol(Λ), the mean and
+    v = L⁻ᵀ ε: what the adjoint reads instead of refactorizing."""
+    P, dmax = len(dims), max(1, int(max(dims)))
+    return (np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax)),
+            np.empty((T, N, P, dmax, dmax)), np.empty((T, N, du, du)), np.empty((T, N, du)), np.empty((T, N, du)))
+
+
 @numba.njit(cache=True)
 def _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
                    Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp):
@@ -426,9 +441,10 @@ def _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_sc
 
 @numba.njit(cache=True)
 def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
-                  A, B, eps, eta, sigma, X, U, Outs):
+                  A, B, eps, eta, sigma, X, U, Outs, factors):
     """From the experts' head outputs at step t: U[t] (the policy's sample with ε_t) and
-    X[t+1] = A X[t] + B (U[t] + σ η_t). False if a precision is not positive definite."""
+    X[t+1] = A X[t] + B (U[t] + σ η_t). A product keeps each sample's factorization in factors
+    (_product_factors) for the adjoint. False if a precision is not positive definite."""
     T, N, du = eps.shape
     n = A.shape[0]
     P = len(dims)
@@ -448,11 +464,13 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_
                     acc += L[a, b] * eps[t, i, b]
                 U[t, i, a] = acc
             continue
+        FP, FQ, Flam, FT, FL, Fmean, Fv = factors
         if not _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
-                              eps, Outs, Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp):
+                              eps, Outs, FP[t, i], Es, FQ[t, i], Flam[t, i], FT[t, i], Tis, W, PA, Lam, FL[t, i],
+                              r, Fmean[t, i], Fv[t, i], tmp):
             return False
         for a in range(du):
-            U[t, i, a] = mean[a] + v[a]
+            U[t, i, a] = Fmean[t, i, a] + Fv[t, i, a]
     if t + 1 < T:
         for i in range(N):
             _linear_step(A, B, X[t, i], U[t, i], sigma[i], eta[t, i], X[t + 1, i])
@@ -461,7 +479,7 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_
 
 @numba.njit(cache=True)
 def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
-                   A, B, eps, GX, GU, lam_next, Outs, out_bars, lam_t):
+                   A, B, eps, GX, GU, lam_next, Outs, factors, out_bars, lam_t):
     """The adjoint of step t's algebra: dL/d(head outputs) of each expert into out_bars (N, m_p),
     from ū_t = dL/dU[t] + Bᵀ λ_{t+1}; lam_t = dL/dX[t] + Aᵀ λ_{t+1} (the networks' part is added
     by _add_input_adjoint)."""
@@ -504,10 +522,10 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     rr, cc = rows[0][k], cols[0][k]
                     ob[du + k] = Lbar[rr, cc] * L[rr, cc] / out_scale[0][rr] if rr == cc else Lbar[rr, cc]
             continue
-        # The product: each expert's precision and the fused Gaussian, recomputed.
-        _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
-                       Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp)
-        _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
+        # The product: each expert's precision and the fused Gaussian, as the forward left them.
+        FP, FQ, Flam, FT, FL, Fmean, Fv = factors
+        Ps_i, Qs_i, lams_i, Ts_i = FP[t, i], FQ[t, i], Flam[t, i], FT[t, i]
+        _product_sample_adjoint(FL[t, i], Fv[t, i], Fmean[t, i], ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
         for p in range(P):
             dp = dims[p]
             out_row = Outs[p][t, i]
@@ -521,7 +539,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
             for a in range(dp):
                 acc = 0.0
                 for k in range(dp):
-                    acc += Ps[p, a, k] * Ar[k]
+                    acc += Ps_i[p, a, k] * Ar[k]
                 PAr[a] = acc
                 ob[a] = out_scale[p][a] * PAr[a]
             for a in range(dp):  # P̄ = A Λ̄ Aᵀ + sym((A r̄) μ_pᵀ)
@@ -534,8 +552,8 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     mu_b = out_scale[p][b] * out_row[b]
                     Pbar[a, b] = control_scale * control_scale * acc + 0.5 * (Ar[a] * mu_b + mu_a * Ar[b])
             _expert_precision_adjoint(Pbar[:dp, :dp], dp, expm_flags[p], out_scale[p], Es[p, :dp, :dp],
-                                      Qs[p, :dp, :dp], lams[p, :dp], W[:dp, :dp], Ts[p, :dp, :dp],
-                                      Ps[p, :dp, :dp], Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
+                                      Qs_i[p, :dp, :dp], lams_i[p, :dp], W[:dp, :dp], Ts_i[p, :dp, :dp],
+                                      Ps_i[p, :dp, :dp], Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
 
 
 @numba.njit(cache=True)
@@ -601,8 +619,9 @@ class _PolicyArrays:
     """The policy's layers, normalizations and covariance layout as numpy (views of the live
     parameters: no copy), and its parameters in a fixed order for the gradients."""
 
-    def __init__(self, policy):
+    def __init__(self, policy, network_precision: str = "float64"):
         self.kind, experts = _experts_of(policy)
+        self.network_dtype = np.dtype(network_precision)
         self.parameters, self._linears = [], []
         for expert in experts:
             linears = [m for m in expert.body if isinstance(m, torch.nn.Linear)] + [expert.head]
@@ -626,15 +645,15 @@ class _PolicyArrays:
             self.maps, self.control_scale, self.prior_precision = None, 1.0, 0.0
         self.context_dim = policy.context_dim
 
-    def layers(self):
-        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as numpy (W and b share the
-        parameters' memory)."""
+    def layers(self, dtype=np.float64):
+        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as numpy arrays of dtype (in float64,
+        W and b share the parameters' memory)."""
         out = []
         for linears in self._linears:
             entries = []
             for layer in linears:
-                W = layer.weight.detach().numpy()
-                entries.append((W, np.ascontiguousarray(W.T), layer.bias.detach().numpy()))
+                W = layer.weight.detach().numpy().astype(dtype, copy=False)
+                entries.append((W, np.ascontiguousarray(W.T), layer.bias.detach().numpy().astype(dtype, copy=False)))
             out.append(entries)
         return out
 
@@ -674,15 +693,18 @@ class _CompiledRollout(torch.autograd.Function):
         T, N, du = eps.shape
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
-        layers = arrays.layers()  # per expert: [(W, Wᵀ, b)]
+        dtype = arrays.network_dtype
+        layers = arrays.layers(dtype)  # per expert: [(W, Wᵀ, b)]
         Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
-        H = [[np.empty((T, N, h)) for h in hidden] for hidden in arrays.hidden]
-        Outs = tuple(np.empty((T, N, m)) for _, m in arrays.widths)
-        Zins = tuple(np.empty((T, N, w)) for w, _ in arrays.widths)
+        H = [[np.empty((T, N, h), dtype) for h in hidden] for hidden in arrays.hidden]
+        Outs = tuple(np.empty((T, N, m)) for _, m in arrays.widths)  # the heads' outputs, float64 for the algebra
+        heads = [np.empty((N, m), dtype) for _, m in arrays.widths]
+        Zins = tuple(np.empty((T, N, w), dtype) for w, _ in arrays.widths)
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
+        factors = _product_factors(T if arrays.kind else 0, N, arrays.dims, du)
         ok = True
         for t in range(T):
             for p, expert in enumerate(layers):
@@ -695,34 +717,35 @@ class _CompiledRollout(torch.autograd.Function):
                     np.tanh(out, out=out)
                     h = out
                 _, WT, bias = expert[-1]
-                _matmul(h, WT, Outs[p][t])
-                Outs[p][t] += bias
+                np.add(_matmul(h, WT, heads[p]), bias, out=Outs[p][t])
             if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
-                                 Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs):
+                                 Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
+                                 factors):
                 ok = False
                 break
         if not ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
-        ctx.saved = (arrays, layers, A, B, Js, eps, H, Outs, Zins)
+        ctx.saved = (arrays, layers, A, B, Js, eps, H, Outs, Zins, factors)
         return torch.from_numpy(X), torch.from_numpy(U)
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
-        arrays, layers, A, B, Js, eps, H, Outs, Zins = ctx.saved
+        arrays, layers, A, B, Js, eps, H, Outs, Zins, factors = ctx.saved
         T, N, du = eps.shape
         n = A.shape[0]
         GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
         GU = np.ascontiguousarray(grad_commands.numpy()) if grad_commands is not None else np.zeros((T, N, du))
         # dL/d(pre-activation) of every layer at every step, kept for one weight-gradient product
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
-        deltas = [[np.empty((T, N, W.shape[0])) for W, _, _ in expert] for expert in layers]
+        dtype = arrays.network_dtype
+        deltas = [[np.empty((T, N, W.shape[0]), dtype) for W, _, _ in expert] for expert in layers]
         out_bars = tuple(np.empty((N, m)) for _, m in arrays.widths)
-        zbars = tuple(np.empty((N, w)) for w, _ in arrays.widths)
+        zbars = tuple(np.empty((N, w), dtype) for w, _ in arrays.widths)
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
                            arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
-                           out_bars, lam_t)
+                           factors, out_bars, lam_t)
             for p, expert in enumerate(layers):
                 deltas[p][-1][t] = out_bars[p]
                 for l in range(len(expert) - 1, 0, -1):  # into the layer below, times tanh' there
@@ -738,15 +761,24 @@ class _CompiledRollout(torch.autograd.Function):
                 below = Zins[p] if l == 0 else H[p][l - 1]
                 delta = deltas[p][l].reshape(T * N, -1)
                 grad_W = torch.from_numpy(delta).T @ torch.from_numpy(below.reshape(T * N, -1))
-                flat += [grad_W, torch.from_numpy(delta.sum(0))]
+                flat += [grad_W.to(torch.float64), torch.from_numpy(delta.sum(0, dtype=np.float64))]
         return (None,) * 7 + tuple(flat)
 
 
-def rollout_compiled(policy, dynamics, xi0, policy_noise, force_noise_std, force_noise, context=None):
+NETWORK_PRECISIONS = ("float64", "float32")
+
+
+def rollout_compiled(policy, dynamics, xi0, policy_noise, force_noise_std, force_noise, context=None,
+                     network_precision: str = "float64"):
     """The compiled twin of rollout_policy for the policies compiled_rollout_supports: states
     (T, N, n) and commands (T, N, d_u) from xi0 (N, n), noise (T, N, d_u), force_noise_std
-    (N,), context (N, c), (c,) or None; differentiable in the policy's weights and biases."""
-    arrays = _PolicyArrays(policy)
+    (N,), context (N, c), (c,) or None; differentiable in the policy's weights and biases.
+    network_precision: the floating-point type of the experts' layers, forwards and backwards
+    ("float32" halves the cost of their matrix products and tanh; the Gaussian algebra, the
+    dynamics and the sums of the weights' gradients stay float64)."""
+    if network_precision not in NETWORK_PRECISIONS:
+        raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {network_precision!r}")
+    arrays = _PolicyArrays(policy, network_precision)
     to_numpy = lambda x: np.ascontiguousarray(torch.as_tensor(x, dtype=torch.float64).detach().numpy())
     ctx = None if context is None else to_numpy(context)
     return _CompiledRollout.apply(arrays, dynamics, to_numpy(xi0), to_numpy(policy_noise), to_numpy(force_noise),

@@ -17,7 +17,7 @@ import torch
 
 from ..data.chunks import sample_chunks
 from ..discriminators import BatchedGMM, NeuralDiscriminator, NeuralDiscriminatorConfig, generator_loss
-from ..dynamics.policy_rollout import compiled_rollout_supports, rollout_compiled
+from ..dynamics.policy_rollout import NETWORK_PRECISIONS, compiled_rollout_supports, rollout_compiled
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.maps import IdentityMap, task_space_states
 from .loop import TrainingLoop
@@ -43,6 +43,9 @@ class ChunkedConfig:
     grad_clip: float = 10.0
     seed: int = 0
     compiled: bool = True            # the compiled rollout and adjoint where the policy allows it
+    # The compiled rollout's layers: float32 errs ~1e-7 relative in the gradient, far below its
+    # sampling noise, at ~3/4 of float64's iteration time; "float64" matches the torch graph to rounding.
+    network_precision: str = "float32"
 
     def __post_init__(self):
         if self.q_samples_points is not None and self.q_samples_points < self.n_components:
@@ -61,6 +64,8 @@ class ChunkedConfig:
         for name in ("learning_rate", "q_reg"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {getattr(self, name)}")
+        if self.network_precision not in NETWORK_PRECISIONS:
+            raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {self.network_precision!r}")
         if self.n_chunks * self.chunk_length < self.n_components:
             raise ValueError("n_chunks · chunk_length: fewer sample points than n_components")
 
@@ -74,12 +79,14 @@ def _as_tensor(x):
 
 def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, context=None,
                              noise_scale: float = 1.0, generator: torch.Generator | None = None,
-                             force_noise_std: float = 0.0, compiled: bool = True):
+                             force_noise_std: float = 0.0, compiled: bool = True,
+                             network_precision: str = "float64"):
     """Reparametrized rollout of a time-independent policy: states (T, N, n) and commands
     (T, N, d_u) from initial_state (N, n), context (N, c) or None; noise_scale 0 rolls out the
     policy's mean. Differentiable (wrap in torch.no_grad() to evaluate). compiled: the compiled
     rollout and adjoint (dynamics.policy_rollout) for the policies it supports (the same values
-    and gradients as the per-step torch graph, to rounding), else the torch graph."""
+    and gradients as the per-step torch graph, to rounding), else the torch graph;
+    network_precision: the compiled rollout's layers (rollout_compiled)."""
     N = np.shape(initial_state)[0]
     du = dynamics.control_dim
     eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
@@ -88,7 +95,7 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     # A copy: contexts often arrive as read-only broadcast views.
     ctx = _as_tensor(context)
     if compiled and compiled_rollout_supports(policy, dynamics):
-        return rollout_compiled(policy, dynamics, initial_state, eps, sigma, eta, ctx)
+        return rollout_compiled(policy, dynamics, initial_state, eps, sigma, eta, ctx, network_precision)
     return rollout_policy(lambda t, x, e: policy.sample(x, e, ctx), dynamics,
                           torch.as_tensor(initial_state, dtype=torch.float64), eps, sigma, eta)
 
@@ -172,7 +179,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
     def rollout(self, initial_state, n_steps: int, context=None, noise_scale: float = 1.0):
         return rollout_time_independent(self.policy, self.dynamics, initial_state, n_steps, context,
                                         noise_scale, self.noise_rng, self.config.force_noise_std,
-                                        self.config.compiled)
+                                        self.config.compiled, self.config.network_precision)
 
     def train_discriminator(self, z_samples) -> list[BatchedGMM]:
         """Stochastic EM of each q_samples on the new samples' features (detached); k-means
