@@ -181,13 +181,14 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
         config=config, out=out, resume=resume, executor=executor) or {"failed": {}})
     assert main(["painting", "--out", str(tmp_path), "--seed", "3", "--test-contexts", "5", "--executions", "4",
                  "--gamp-seconds", "12", "--no-html", "--no-imitation", "--no-progress", "--resume",
-                 "--workers", "3"]) == 0
+                 "--workers", "3", "--no-promp"]) == 0
     assert seen["resume"] is True and seen["executor"].workers == 3
     cfg = seen["config"]
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
-            cfg.evaluate_imitation, cfg.neural_discriminator) == (3, 5, 4, 12.0, False, False, False)
+            cfg.evaluate_imitation, cfg.evaluate_promp, cfg.neural_discriminator) == (3, 5, 4, 12.0, False, False,
+                                                                                    False, False)
     assert main(["painting", "--out", str(tmp_path), "--neural-discriminator", "--no-progress"]) == 0
-    assert seen["config"].neural_discriminator is True
+    assert seen["config"].neural_discriminator is True and seen["config"].evaluate_promp is True
 
 
 def test_painting_gamp_with_the_neural_discriminator_follows_the_schedule():

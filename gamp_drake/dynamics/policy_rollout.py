@@ -760,8 +760,10 @@ class _CompiledRollout(torch.autograd.Function):
             for l in range(len(expert)):
                 below = Zins[p] if l == 0 else H[p][l - 1]
                 delta = deltas[p][l].reshape(T * N, -1)
-                grad_W = torch.from_numpy(delta).T @ torch.from_numpy(below.reshape(T * N, -1))
-                flat += [grad_W.to(torch.float64), torch.from_numpy(delta.sum(0, dtype=np.float64))]
+                delta_t = torch.from_numpy(delta).T
+                grad_W = delta_t @ torch.from_numpy(below.reshape(T * N, -1))
+                grad_b = torch.mv(delta_t, torch.ones(T * N, dtype=delta_t.dtype))  # one BLAS pass, like grad_W
+                flat += [grad_W.to(torch.float64), grad_b.to(torch.float64)]
         return (None,) * 7 + tuple(flat)
 
 

@@ -76,6 +76,7 @@ class PaintingConfig:
     bd_reg: tuple = (4e-6, 1e-4)
     record_html: bool = True
     evaluate_imitation: bool = True   # also execute the BC initialization (the "imitation" row)
+    evaluate_promp: bool = True       # the ProMP row (independent of GAMP's settings: off for GAMP ablations)
 
     def gamp(self) -> TimeProductConfig:
         return TimeProductConfig(**{f.name: getattr(self, f.name) for f in fields(TimeProductConfig)})
@@ -247,7 +248,8 @@ def run_painting(config: PaintingConfig, out, progress: bool = True, log=print, 
         results["units"][method] = {"rows": rows, "failures": failures,
                                     "finals": {c: [f.tolist(), n] for c, (f, n) in finals.items()}}
 
-    methods = ["promp", "gamp"] + (["imitation"] if config.evaluate_imitation else [])
+    methods = (["promp"] if config.evaluate_promp else []) + ["gamp"] + (["imitation"] if config.evaluate_imitation
+                                                                          else [])
     units = {"train": train_unit, **{m: (lambda m=m: method_unit(m)) for m in methods}}
     run_units(units, results, "units", out / "painting.json", log, after_each=_summarize)
     _summarize(results)
