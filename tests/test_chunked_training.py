@@ -88,6 +88,31 @@ def test_per_space_discriminator_is_the_sum_of_log_densities():
     assert len(trainer.q_samples) == 2
 
 
+def test_state_control_features_add_the_command_in_each_task_space():
+    """features="state_control" (eqs. 5–7 under acceleration or force control): [y_p, ẏ_p, J_p u];
+    the object-frame space sees the command in the object's axes; q_data is fitted on 6-D points."""
+    demos = attractor_demos(n=6, T=30)
+    ctx = planar_pose_context(torch.tensor(np.random.default_rng(1).uniform(-1, 1, (6, 2))),
+                              torch.tensor(np.random.default_rng(2).uniform(-1, 1, 6))).numpy()
+    demos = Demonstrations(state=demos.state, control=demos.control, dt=demos.dt, context=ctx)
+    maps = [FixedFrameMap(np.eye(2), np.zeros(2)), ObjectFrameMap(2)]
+    policy = ProductOfPolicies.with_mlp_experts(maps, 2, context_dim=6, hidden=(8,), control="force", mass=2.0)
+    config = ChunkedConfig(n_chunks=8, chunk_length=10, n_components=2, features="state_control")
+    trainer = ChunkedAdversarialTrainer(policy.normalize_to_demonstrations(demos), DoubleIntegrator(2, demos.dt, mass=2.0),
+                                        demos, maps, config)
+    assert [m.means.shape[-1] for m in trainer.q_data] == [6, 6]
+    z = trainer.features(torch.as_tensor(demos.state[:1, :1]), torch.as_tensor(ctx[None, :1]),
+                         torch.as_tensor(demos.control[:1, :1]))
+    R = ctx[0, 2:].reshape(2, 2)
+    np.testing.assert_allclose(z[1][0, 0, 2:4].numpy(), R.T @ demos.state[0, 0, 2:], atol=1e-12)
+    np.testing.assert_allclose(z[1][0, 0, 4:].numpy(), R.T @ demos.control[0, 0], atol=1e-12)
+    np.testing.assert_allclose(z[0][0, 0, 4:].numpy(), demos.control[0, 0], atol=1e-12)
+    trainer.train(iterations=3, progress=False)
+    assert np.isfinite(trainer.history["loss"]).all() and len(trainer.q_samples) == 2
+    with pytest.raises(ValueError, match="features"):
+        ChunkedConfig(features="commands")
+
+
 def test_behaviour_cloning_minibatches_fit_a_product_policy():
     demos = attractor_demos()
     torch.manual_seed(0)

@@ -23,6 +23,9 @@ from ..taskspaces.maps import IdentityMap, task_space_states
 from .loop import TrainingLoop
 
 
+FEATURES = ("state", "state_control")
+
+
 @dataclass
 class ChunkedConfig:
     """Settings of ChunkedAdversarialTrainer."""
@@ -46,6 +49,9 @@ class ChunkedConfig:
     # The compiled rollout's layers: float32 errs ~1e-7 relative in the gradient, far below its
     # sampling noise, at ~3/4 of float64's iteration time; "float64" matches the torch graph to rounding.
     network_precision: str = "float32"
+    # Each task space's discriminator features (eqs. 5–7): "state" [y_p, ẏ_p]; "state_control" adds
+    # the command in that space, J_p u. Under velocity control they are [y_p, J_p u] either way.
+    features: str = "state"
 
     def __post_init__(self):
         if self.q_samples_points is not None and self.q_samples_points < self.n_components:
@@ -64,6 +70,8 @@ class ChunkedConfig:
         for name in ("learning_rate", "q_reg"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {getattr(self, name)}")
+        if self.features not in FEATURES:
+            raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
         if self.network_precision not in NETWORK_PRECISIONS:
             raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {self.network_precision!r}")
         if self.n_chunks * self.chunk_length < self.n_components:
@@ -147,13 +155,17 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         return self.neural
 
     def features(self, state, context=None, commands=None) -> list[torch.Tensor]:
-        """[y_p, ẏ_p] (..., D_p) for each discriminator space; [y_p, J_p u] under velocity
-        control."""
+        """[y_p, ẏ_p] (..., D_p) for each discriminator space, with J_p u appended for
+        config.features = "state_control"; [y_p, J_p u] under velocity control."""
         if self.velocity_control:
             x, u = torch.as_tensor(state, dtype=torch.float64), torch.as_tensor(commands, dtype=torch.float64)
             return [torch.cat([m(x, context), (m.jacobian(x, context) @ u.unsqueeze(-1)).squeeze(-1)], -1)
                     for m in self.maps]
-        return [z for z, _ in task_space_states(self.maps, state, context)]
+        spaces = task_space_states(self.maps, state, context)
+        if self.config.features == "state":
+            return [z for z, _ in spaces]
+        u = torch.as_tensor(commands, dtype=torch.float64).unsqueeze(-1)
+        return [torch.cat([z, (J @ u).squeeze(-1)], -1) for z, J in spaces]
 
     def fit_q_data(self) -> list[BatchedGMM]:
         cfg = self.config
