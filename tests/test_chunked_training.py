@@ -228,3 +228,16 @@ def test_high_dim_end_to_end(tmp_path, data_dir):
         assert r["times_s"] == [0.0, 0.3, 0.6]
         assert len(r["log_final_dist"]) == len(r["log_final_std"]) == 3 and isinstance(r["diverged"], int)
     assert (tmp_path / "high_dim.png").exists()
+
+
+def test_high_dim_with_the_neural_discriminator_follows_the_schedule(tmp_path, data_dir):
+    """D_φ joins at the first evaluation time at or after 60 % of the last (here the third of
+    three segments of 3 iterations: from iteration 6), and the evaluations stay finite."""
+    from gamp_drake.experiments.cli import main
+    out = tmp_path / "hd.json"
+    assert main(["high-dim", "--data-dir", str(data_dir), "--out", str(out), "--dims", "2", "--concatenations", "1",
+                 "--imitation-seconds", "30", "--imitation-iterations", "20", "--eval-times", "100,200,300",
+                 "--iterations-per-eval", "3", "--neural-discriminator", "--no-progress"]) == 0
+    run = json.loads(out.read_text())["dims"]["2"]["runs"][0]
+    assert run["iterations"] == 9 and run["neural_from_iteration"] == 6
+    assert all(np.isfinite(f["log_final_dist"]) for f in run["figures"])

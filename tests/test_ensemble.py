@@ -167,6 +167,28 @@ def test_algorithm2_loop_learns_the_real_system():
     assert second["iteration"] == 1 and len(loop.executions) == 2
 
 
+def test_algorithm2_policy_updates_with_the_neural_discriminator_restart_its_schedule():
+    """Each policy update: D_q alone for 60 % of its steps, then a fresh classifier at the scaled
+    learning rate; the next update starts again at the policy's own rate."""
+    from gamp_drake.training import Algorithm2, Algorithm2Config
+    demos = demos_3d()
+    cfg = Algorithm2Config(n_members=2, n_executions=6, policy_iterations=10, dynamics_iterations=5, n_basis=8,
+                           neural_discriminator=True)
+    loop = Algorithm2(demos, FakeRobot(demos), cfg)
+    trainer = loop.policy_trainer
+    rates, classifiers = [], []
+    for _ in range(2):
+        loop.iterate()
+        rates.append(trainer.optimizer.param_groups[0]["lr"])
+        classifiers.append(trainer.neural)
+        assert trainer.history["neural_from_iteration"] == trainer.iteration - 4
+    assert rates == [cfg.policy.learning_rate * cfg.neural.policy_lr_scale] * 2
+    assert classifiers[0] is not classifiers[1] and len(classifiers[1].history) == 4
+    assert np.isfinite(trainer.history["loss"]).all()
+    with pytest.raises(ValueError, match="neural_discriminator"):
+        Algorithm2Config(neural_discriminator="yes")
+
+
 def test_surface_spring_damper_holds_a_pressing_point_mass():
     """The model's table: a point mass pressed down with 8 N settles 8/k below the surface; the
     compiled rollout (and its adjoint) with the surface equals the torch loop."""

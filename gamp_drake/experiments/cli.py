@@ -68,7 +68,8 @@ def _high_dim(args) -> int:
                            n_concatenations=args.concatenations, imitation_seconds=args.imitation_seconds,
                            imitation_iterations=args.imitation_iterations,
                            iterations_per_eval=args.iterations_per_eval,
-                           eval_times_s=tuple(_numbers(args.eval_times, float, "--eval-times")))
+                           eval_times_s=tuple(_numbers(args.eval_times, float, "--eval-times")),
+                           neural_discriminator=args.neural_discriminator)
     with _executor(args, local_workers=1) as executor:
         run = lambda cfg, out, plots: run_high_dim(cfg, out=out, plots=plots, progress=not args.no_progress,
                                                    resume=args.resume, executor=executor)
@@ -87,7 +88,8 @@ def _panda_draw(args) -> int:
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
                              record_html=not args.no_html, model_inputs=args.model_inputs,
-                             features=args.features, learn_mass=not args.fixed_mass, push_force=args.push_force,
+                             features=args.features, neural_discriminator=args.neural_discriminator,
+                             learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     with _executor(args) as executor:
         run = lambda cfg, out: run_panda_draw(cfg, out, progress=not args.no_progress, resume=args.resume,
@@ -360,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imitation-iterations", type=int, default=None, help="optional cap (with the seconds)")
     p.add_argument("--iterations-per-eval", type=int, default=None,
                    help="optional cap on the adversarial iterations between evaluations")
+    p.add_argument("--neural-discriminator", action="store_true",
+                   help="GAMP with D_q · D_φ (eq. 8): D_φ joins at the first evaluation time at or after 60 %% of "
+                        "the last")
     p.add_argument("--resume", action="store_true", help="keep the dimensions an earlier run of the same "
                    "settings finished in --out")
     p.add_argument("--seed", type=int, default=0)
@@ -388,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the learned perturbation's inputs (state: the paper's model)")
     p.add_argument("--features", default="state", choices=["state", "state_control"],
                    help="the policy update's discriminator features: states, or states and commands (eq. 5)")
+    p.add_argument("--neural-discriminator", action="store_true",
+                   help="policy updates with D_q · D_φ (eq. 8): D_q alone first, then the classifier too, in "
+                        "each update's budget")
     p.add_argument("--fixed-mass", action="store_true",
                    help="keep the models' 3 kg mass (default: each member learns an apparent mass per axis)")
     p.add_argument("--push-force", type=float, default=10.0, help="push: each push's magnitude (N)")

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ..data import Demonstrations, default_data_dir, load_letters
+from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator
 from ..metrics import diverged
 from ..policies import MLPGaussianPolicy
@@ -54,10 +55,18 @@ class HighDimConfig:
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=32, chunk_length=25, n_components=5, learning_rate=1e-3,
         position_noise_std=0.02, velocity_noise_std=0.05, q_reg=1e-2))
+    # D_q · D_φ (eq. 8) on the paper's schedule: D_φ joins at the first evaluation time at or
+    # after neural.start_fraction of the last one (the policy's learning rate scaled then).
+    neural_discriminator: bool = False
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
 
     def __post_init__(self):
         if isinstance(self.chunks, dict):
             self.chunks = ChunkedConfig(**self.chunks)
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
+        if not isinstance(self.neural_discriminator, bool):
+            raise ValueError(f"neural_discriminator: expected True or False, got {self.neural_discriminator!r}")
         self.dims, self.eval_times_s, self.hidden = tuple(self.dims), tuple(self.eval_times_s), tuple(self.hidden)
         if not self.dims or any(d < 2 or d % 2 for d in self.dims):
             raise ValueError(f"dims: expected even dimensions ≥ 2 (concatenated 2-D letters), got {self.dims}")
@@ -166,12 +175,17 @@ def _run_dim(dim: int, draws, config: HighDimConfig, progress, log) -> dict:
         generator = torch.Generator().manual_seed(seed + 1)
         figures = [final_state_figures(policy, dynamics, demos, config, generator)]
         trained, train_start = 0.0, time.perf_counter()
-        for t in config.eval_times_s:
+        neural_from = None
+        for start, t in zip(times[:-1], config.eval_times_s):
+            if (config.neural_discriminator and neural_from is None
+                    and start >= config.neural.start_fraction * config.eval_times_s[-1]):
+                neural_from = trainer.iteration
+                trainer.enable_neural_discriminator(config.neural)
             trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
             trained += trainer.history["seconds"][-1]  # training time, the warm-up excluded
             figures.append(final_state_figures(policy, dynamics, demos, config, generator))
         per_run.append({"letters": demos.metadata["letters"], "figures": figures,
-                        "iterations": trainer.iteration,
+                        "iterations": trainer.iteration, "neural_from_iteration": neural_from,
                         "wall_seconds": time.perf_counter() - train_start})
         last = figures[-1]
         log(f"d={dim:2d} run {c}: {'+'.join(demos.metadata['letters'])} | after imitation: log dist "

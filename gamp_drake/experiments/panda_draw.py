@@ -56,6 +56,7 @@ class PandaDrawConfig:
     # The policy update's discriminator features: "state" ξ_t, or "state_control" [ξ_t, u_t]
     # (eq. 5: the commands too, e.g. the press force on the paper, which no state shows).
     features: str = "state"
+    neural_discriminator: bool = False  # the policy updates with D_q · D_φ (eq. 8, the paper's schedule)
     learn_mass: bool = True         # each member learns its apparent mass per axis (the arm's
     mass_spread: float = 0.3        # task-space inertia), prior std of the log mass ratios
     single_model_inits: int = 3
@@ -92,6 +93,7 @@ class PandaDrawConfig:
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
                                 policy=replace(Algorithm2Config().policy, features=self.features),
+                                neural_discriminator=self.neural_discriminator,
                                 learn_mass=self.learn_mass, mass_spread=self.mass_spread if self.learn_mass else 0.0,
                                 n_executions=self.n_executions, n_heldout_executions=self.heldout_executions,
                                 policy_seconds=self.policy_seconds, dynamics_seconds=self.dynamics_seconds,

@@ -12,7 +12,7 @@ import torch
 
 from ..data import Demonstrations, as_execution_records
 from ..data.demonstrations import MAX_MAGNITUDE
-from ..discriminators import TimeGaussian, trajectory_features
+from ..discriminators import NeuralDiscriminatorConfig, TimeGaussian, trajectory_features
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
 from ..policies import TimeFeedbackPolicy
@@ -65,12 +65,20 @@ class Algorithm2Config:
     # (lr 0.15) 0.93, 1.08.
     dynamics: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
         n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.15))
+    # (a) with D_q · D_φ (eq. 8) on the paper's schedule within each policy update: D_q alone
+    # for neural.start_fraction of its budget, then a fresh classifier at a smaller learning rate.
+    neural_discriminator: bool = False
+    neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
     seed: int = 0
 
     def __post_init__(self):
         for name in ("policy", "dynamics"):
             if isinstance(getattr(self, name), dict):
                 setattr(self, name, Algorithm1Config(**getattr(self, name)))
+        if isinstance(self.neural, dict):
+            self.neural = NeuralDiscriminatorConfig(**self.neural)
+        if not isinstance(self.neural_discriminator, bool):
+            raise ValueError(f"neural_discriminator: expected True or False, got {self.neural_discriminator!r}")
         self.hidden = tuple(self.hidden)
         if self.select_every < 1:
             raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
@@ -167,9 +175,15 @@ class Algorithm2:
         """(a): Algorithm 1 over the current ensemble (its budget or step cap); returns the
         policy's gains summary."""
         cfg = self.config
-        self.policy_trainer.q_samples = None  # restarts: the models changed
-        self.policy_trainer.train(iterations=cfg.policy_iterations, seconds=cfg.policy_seconds,
-                                  progress=progress)
+        trainer = self.policy_trainer
+        trainer.q_samples = None  # restarts: the models changed
+        if cfg.neural_discriminator:  # each update starts on D_q alone, at the policy's own learning rate
+            trainer.neural = None
+            for group in trainer.optimizer.param_groups:
+                group["lr"] = cfg.policy.learning_rate
+            trainer.train_with_learned_discriminator(cfg.policy_iterations, cfg.policy_seconds, cfg.neural, progress)
+        else:
+            trainer.train(iterations=cfg.policy_iterations, seconds=cfg.policy_seconds, progress=progress)
         return self.policy.gains_summary(self.demos.n_steps)
 
     def iterate(self, progress: bool = False) -> dict:
