@@ -28,12 +28,13 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
             c = log_w[b, k] + const[b, k]
             for n in range(N):
                 logp[k, n] = c
-            for i in range(D):
+            for i in range(D):  # xᵀ P μ − ½ xᵀ P x over the lower triangle (P symmetric)
                 pm = precision_mean[b, k, i]
+                h = 0.5 * precision[b, k, i, i]
                 for n in range(N):
-                    logp[k, n] += pm * xb[i, n]
-                for j in range(D):
-                    h = 0.5 * precision[b, k, i, j]
+                    logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
+                for j in range(i):
+                    h = 0.5 * (precision[b, k, i, j] + precision[b, k, j, i])
                     for n in range(N):
                         logp[k, n] -= h * xb[i, n] * xb[j, n]
         top[:] = -np.inf
