@@ -12,10 +12,45 @@ from .time_gaussian import _precision_kernel
 
 
 @numba.njit(cache=True, fastmath=True)
+def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, logp, top, total):
+    """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
+    exp(log p_k(x) − top), top (N) the best component's log-density, total (N) = Σ_k of logp."""
+    D, N = xb.shape
+    K = log_w.shape[0]
+    for k in range(K):
+        c = log_w[k] + const[k]
+        for n in range(N):
+            logp[k, n] = c
+        for i in range(D):  # xᵀ P μ − ½ xᵀ P x over the lower triangle (P symmetric)
+            pm = precision_mean[k, i]
+            h = 0.5 * precision[k, i, i]
+            for n in range(N):
+                logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
+            for j in range(i):
+                h = 0.5 * (precision[k, i, j] + precision[k, j, i])
+                for n in range(N):
+                    logp[k, n] -= h * xb[i, n] * xb[j, n]
+    top[:] = -np.inf
+    for k in range(K):
+        for n in range(N):
+            top[n] = max(top[n], logp[k, n])
+    total[:] = 0.0
+    for k in range(K):
+        for n in range(N):
+            # Components 36 nats below the best carry < 3e-16 of the mass: skipping their exp
+            # (most of the K per point once EM has separated the components) saves about half
+            # of the E-step.
+            gap = logp[k, n] - top[n]
+            r = np.exp(gap) if gap > -36.0 else 0.0
+            logp[k, n] = r
+            total[n] += r
+
+
+@numba.njit(cache=True, fastmath=True)
 def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     """E-step and sufficient statistics over x (B, N, D): responsibilities in log space
     (max-shifted), s0 = Σ r / N, s1 = Σ r x / N, s2 = Σ r x xᵀ / N; returns the mean
-    log-likelihood of each batch (B,). Loops run over points innermost (vectorized)."""
+    log-likelihood of each batch (B,)."""
     B, N, D = x.shape
     K = log_w.shape[1]
     ll = np.zeros(B)
@@ -24,33 +59,7 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     total = np.empty(N)
     for b in range(B):
         xb = x[b].T.copy()  # (D, N): points innermost
-        for k in range(K):
-            c = log_w[b, k] + const[b, k]
-            for n in range(N):
-                logp[k, n] = c
-            for i in range(D):  # xᵀ P μ − ½ xᵀ P x over the lower triangle (P symmetric)
-                pm = precision_mean[b, k, i]
-                h = 0.5 * precision[b, k, i, i]
-                for n in range(N):
-                    logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
-                for j in range(i):
-                    h = 0.5 * (precision[b, k, i, j] + precision[b, k, j, i])
-                    for n in range(N):
-                        logp[k, n] -= h * xb[i, n] * xb[j, n]
-        top[:] = -np.inf
-        for k in range(K):
-            for n in range(N):
-                top[n] = max(top[n], logp[k, n])
-        total[:] = 0.0
-        for k in range(K):
-            for n in range(N):
-                # Components 36 nats below the best carry < 3e-16 of the mass: skipping their
-                # exp (most of the K per point once EM has separated the components) saves
-                # about half of the E-step.
-                gap = logp[k, n] - top[n]
-                r = np.exp(gap) if gap > -36.0 else 0.0
-                logp[k, n] = r
-                total[n] += r
+        _unnormalized_responsibilities(xb, log_w[b], precision[b], precision_mean[b], const[b], logp, top, total)
         acc = 0.0
         for n in range(N):
             acc += top[n] + np.log(total[n])
@@ -79,8 +88,7 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
 @numba.njit(cache=True, fastmath=True)
 def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
     """log q(x) = logsumexp_k [log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x] into out (B, N), and its
-    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D). Loops run
-    over points innermost (vectorized), as in _statistics_kernel."""
+    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D)."""
     B, N, D = x.shape
     K = log_w.shape[1]
     logp = np.empty((K, N))
@@ -90,30 +98,7 @@ def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
     Px = np.empty(N)
     for b in range(B):
         xb = x[b].T.copy()  # (D, N): points innermost
-        for k in range(K):
-            c = log_w[b, k] + const[b, k]
-            for n in range(N):
-                logp[k, n] = c
-            for i in range(D):
-                pm = precision_mean[b, k, i]
-                h = 0.5 * precision[b, k, i, i]
-                for n in range(N):
-                    logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
-                for j in range(i):
-                    h = precision[b, k, i, j] + precision[b, k, j, i]
-                    for n in range(N):
-                        logp[k, n] -= 0.5 * h * xb[i, n] * xb[j, n]
-        top[:] = -np.inf
-        for k in range(K):
-            for n in range(N):
-                top[n] = max(top[n], logp[k, n])
-        total[:] = 0.0
-        for k in range(K):
-            for n in range(N):
-                gap = logp[k, n] - top[n]  # components 36 nats below the best: < 3e-16 of the mass
-                r = np.exp(gap) if gap > -36.0 else 0.0
-                logp[k, n] = r
-                total[n] += r
+        _unnormalized_responsibilities(xb, log_w[b], precision[b], precision_mean[b], const[b], logp, top, total)
         for n in range(N):
             out[b, n] = top[n] + np.log(total[n])
             total[n] = 1.0 / total[n]
