@@ -64,9 +64,11 @@ class MovingObjectConfig:
     hidden: tuple[int, ...] = (150, 150)
     covariance: str = "expm"             # the paper's Σ = expm(A); "cholesky" trains unstably (README)
     init_log_std: float = -1.0
+    # features: under the double integrator each space's [y_p, ẏ_p, J_p u] (eq. 7's commands; the
+    # simple integrator's are [y_p, J_p u] anyway): measured test MAE about a third lower (docs/).
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=20, q_samples_em_steps=10, q_samples_points=1000,
-        memory=0.0, reinit_every=50, learning_rate=1e-3))
+        memory=0.0, reinit_every=50, learning_rate=1e-3, features="state_control"))
     neural_discriminator: bool = False   # D_q · D_φ (eq. 8) on the paper's schedule within each budget
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
     position_noise_std: float = 0.03     # "GAMP + noise": chunk start perturbation (m) ...
