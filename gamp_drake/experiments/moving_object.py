@@ -65,7 +65,7 @@ class MovingObjectConfig:
     covariance: str = "expm"             # the paper's Σ = expm(A); "cholesky" trains unstably (README)
     init_log_std: float = -1.0
     # features: under the double integrator each space's [y_p, ẏ_p, J_p u] (eq. 7's commands; the
-    # simple integrator's are [y_p, J_p u] anyway): measured test MAE about a third lower (docs/).
+    # simple integrator's are [y_p, J_p u] anyway), chosen by the measurement in docs/experiments.md.
     chunks: ChunkedConfig = field(default_factory=lambda: ChunkedConfig(
         n_chunks=64, chunk_length=25, n_components=20, q_samples_em_steps=10, q_samples_points=1000,
         memory=0.0, reinit_every=50, learning_rate=1e-3, features="state_control"))
