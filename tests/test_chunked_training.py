@@ -239,5 +239,8 @@ def test_high_dim_with_the_neural_discriminator_follows_the_schedule(tmp_path, d
                  "--imitation-seconds", "30", "--imitation-iterations", "20", "--eval-times", "100,200,300",
                  "--iterations-per-eval", "3", "--neural-discriminator", "--no-progress"]) == 0
     run = json.loads(out.read_text())["dims"]["2"]["runs"][0]
-    assert run["iterations"] == 9 and run["neural_from_iteration"] == 6
+    assert run["iterations"] == 9 and run["neural_from_iteration"] == 6 and run["classifier_steps"] == 3
+    from gamp_drake.experiments.high_dim import HighDimConfig
+    with pytest.raises(ValueError, match="eval_times_s"):  # no evaluation time where D_φ could join
+        HighDimConfig(neural_discriminator=True, eval_times_s=(100.0, 1000.0))
     assert all(np.isfinite(f["log_final_dist"]) for f in run["figures"])

@@ -33,6 +33,22 @@ def test_log_prob_against_scipy_and_gradient():
     assert torch.autograd.gradcheck(gmm.log_prob, (xt,))
 
 
+def test_overflowing_or_nan_points_give_non_finite_densities_not_an_error():
+    """The trainers reject a step on a non-finite loss or a degenerate fit: an overflowing
+    quadratic form or a NaN state must come out non-finite in the log-density (not a
+    ZeroDivisionError, not a finite value), and the E-step must fail as a degenerate fit."""
+    x, _ = clusters(1, 50)
+    gmm = BatchedGMM.fit(x, 3, iterations=5, generator=torch.Generator().manual_seed(0))
+    y = torch.tensor([[1e200, 1e200], [0.0, 0.0], [float("nan"), 0.0]], requires_grad=True)
+    out = gmm.log_prob(y)
+    values = out.detach().numpy()
+    assert not np.isfinite(values[0]) and np.isfinite(values[1]) and np.isnan(values[2])
+    out.sum().backward()
+    assert not torch.isfinite(y.grad[[0, 2]]).all() and torch.isfinite(y.grad[1]).all()
+    with pytest.raises(np.linalg.LinAlgError):  # what the trainers catch to reject the step
+        gmm.em_step(np.r_[x, [[1e200, 1e200]]])
+
+
 def test_batched_models_are_independent():
     a, _ = clusters(2, 100)
     b = a[::-1] * 2.0 + 1.0

@@ -223,3 +223,16 @@ def test_promp_context_ridge_by_leave_one_out(demos):
         ContextualProMP.choose_context_reg(demos.subset([0, 1]), (1e-3,), n_basis=6)
     with pytest.raises(ValueError, match="promp_context_reg"):
         PaintingConfig(promp_context_reg="cv")
+
+
+def test_painting_without_promp_runs_no_promp_unit(monkeypatch, tmp_path):
+    import gamp_drake.experiments.painting as painting
+    seen = {}
+    monkeypatch.setattr(painting, "run_units", lambda units, results, key, path, log, after_each: seen.update(
+        units=list(units)))
+    for promp, imitation, expected in ((False, True, ["train", "gamp", "imitation"]),
+                                       (True, False, ["train", "promp", "gamp"])):
+        cfg = PaintingConfig(n_demos=3, n_test_contexts=1, sigma_scales=(2.0,), evaluate_promp=promp,
+                             evaluate_imitation=imitation, record_html=False)
+        painting.run_painting(cfg, tmp_path, progress=False, log=lambda *_: None)
+        assert seen["units"] == expected

@@ -11,7 +11,12 @@ from ..gaussian import LOG_2PI
 from .time_gaussian import _precision_kernel
 
 
-@numba.njit(cache=True, fastmath=True)
+# Reassociation (vectorized sums) but not the no-NaN/no-inf assumptions, and numpy's division (1/0 is
+# inf): an overflowing quadratic form must come out non-finite, for the trainers to reject the step.
+_FAST = {"contract", "reassoc", "arcp", "nsz"}
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, logp, top, total):
     """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
     exp(log p_k(x) − top), top (N) the best component's log-density, total (N) = Σ_k of logp."""
@@ -30,8 +35,8 @@ def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, 
                 h = 0.5 * (precision[k, i, j] + precision[k, j, i])
                 for n in range(N):
                     logp[k, n] -= h * xb[i, n] * xb[j, n]
-    top[:] = -np.inf
-    for k in range(K):
+    top[:] = logp[0]
+    for k in range(1, K):
         for n in range(N):
             top[n] = max(top[n], logp[k, n])
     total[:] = 0.0
@@ -46,7 +51,7 @@ def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, 
             total[n] += r
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     """E-step and sufficient statistics over x (B, N, D): responsibilities in log space
     (max-shifted), s0 = Σ r / N, s1 = Σ r x / N, s2 = Σ r x xᵀ / N; returns the mean
@@ -85,7 +90,7 @@ def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
     return ll
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
     """log q(x) = logsumexp_k [log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x] into out (B, N), and its
     gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D)."""

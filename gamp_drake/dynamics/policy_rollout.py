@@ -776,8 +776,9 @@ def rollout_compiled(policy, dynamics, xi0, policy_noise, force_noise_std, force
     (T, N, n) and commands (T, N, d_u) from xi0 (N, n), noise (T, N, d_u), force_noise_std
     (N,), context (N, c), (c,) or None; differentiable in the policy's weights and biases.
     network_precision: the floating-point type of the experts' layers, forwards and backwards
-    ("float32" halves the cost of their matrix products and tanh; the Gaussian algebra, the
-    dynamics and the sums of the weights' gradients stay float64)."""
+    ("float32" halves the cost of their matrix products and tanh, the weights' and biases'
+    gradients included, which are cast to float64 at the end; the Gaussian algebra, the dynamics
+    and the costates stay float64)."""
     if network_precision not in NETWORK_PRECISIONS:
         raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {network_precision!r}")
     arrays = _PolicyArrays(policy, network_precision)

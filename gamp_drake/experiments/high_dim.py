@@ -82,6 +82,12 @@ class HighDimConfig:
             raise ValueError(f"covariance: expected 'auto', 'expm' or 'cholesky', got {self.covariance!r}")
         if self.n_concatenations < 1 or self.n_rollouts < 2:
             raise ValueError("n_concatenations ≥ 1 and n_rollouts ≥ 2 expected")
+        starts = (0.0,) + tuple(self.eval_times_s[:-1])
+        if self.neural_discriminator and not any(t >= self.neural.start_fraction * self.eval_times_s[-1]
+                                                 for t in starts):
+            raise ValueError(f"eval_times_s: with neural_discriminator, some evaluation time before the last must "
+                             f"be ≥ neural.start_fraction ({self.neural.start_fraction}) × the last, where the "
+                             f"classifier joins; got {self.eval_times_s}")
 
 
 def concatenate_letters(letters: dict, dim: int, rng: np.random.Generator) -> Demonstrations:
@@ -186,6 +192,7 @@ def _run_dim(dim: int, draws, config: HighDimConfig, progress, log) -> dict:
             figures.append(final_state_figures(policy, dynamics, demos, config, generator))
         per_run.append({"letters": demos.metadata["letters"], "figures": figures,
                         "iterations": trainer.iteration, "neural_from_iteration": neural_from,
+                        "classifier_steps": len(trainer.neural.history) if trainer.neural is not None else 0,
                         "wall_seconds": time.perf_counter() - train_start})
         last = figures[-1]
         log(f"d={dim:2d} run {c}: {'+'.join(demos.metadata['letters'])} | after imitation: log dist "

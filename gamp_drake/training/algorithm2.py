@@ -66,7 +66,8 @@ class Algorithm2Config:
     dynamics: Algorithm1Config = field(default_factory=lambda: Algorithm1Config(
         n_samples=16, features="state", q_data_shrinkage=0.3, learning_rate=0.15))
     # (a) with D_q · D_φ (eq. 8) on the paper's schedule within each policy update: D_q alone
-    # for neural.start_fraction of its budget, then a fresh classifier at a smaller learning rate.
+    # for neural.start_fraction of its budget, then a classifier re-initialized (the run's seed)
+    # at a smaller learning rate.
     neural_discriminator: bool = False
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
     seed: int = 0
