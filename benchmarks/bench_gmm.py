@@ -10,8 +10,8 @@ units per space; one GMM with K = 10 per space for q_data and q_samples): 64 chu
 (1,600 states) rolled out (the compiled rollout and adjoint), q_samples updated by stochastic EM,
 one Adam step through the rollout, the experts' layers in float32 (the default);
 pogp_iteration_ms_float64: the same with float64 layers; pogp_iteration_ms_torch: the same
-through the per-step torch graph. pogp_paper_iteration_ms: the paper's discriminator setting (K = 20 per space, 10 EM steps
-on 1,000 of the samples' states before every policy step). Needs the letters data
+through the per-step torch graph. pogp_paper_iteration_ms: the paper's discriminator setting
+(K = 20 per space, 10 EM steps on 1,000 of the samples' states before every policy step). Needs the letters data
 ($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
 """
 

@@ -279,7 +279,7 @@ def _expert_precision(out_row, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, 
 
 
 @numba.njit(cache=True)
-def _expert_precision_adjoint(Pbar, d, expm, oscale, E, Q, lam, W, T, P, Ebar, out_bar_row, rows, cols, V):
+def _expert_precision_adjoint(Pbar, d, expm, oscale, Q, lam, W, T, P, Ebar, out_bar_row, rows, cols, V):
     """dL/d(head entries) of one expert from P̄ (written into out_bar_row[d:]); P its precision."""
     if expm:
         for i in range(d):
@@ -376,20 +376,20 @@ def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
 
 @numba.njit(cache=True)
 def _expert_scratch(dims):
-    """The largest expert width and per-expert scratch for _fused_product: E, Q, T, T⁻¹, P
-    (P, dmax, dmax) and the eigenvalues (P, dmax)."""
+    """The largest expert width and the per-expert scratch of a factorization that the adjoint
+    does not read (_sample_factors keeps the rest): E and T⁻¹, (P, dmax, dmax)."""
     P = len(dims)
     dmax = 1
     for p in range(P):
         dmax = max(dmax, dims[p])
-    return (dmax, np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)),
-            np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax)), np.empty((P, dmax)))
+    return dmax, np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax))
 
 
-def _product_factors(T, N, dims, du):
-    """Storage of each product sample's factorization, per step: the experts' precisions P_p,
-    eigenvectors and eigenvalues of expm's E_p (or cholesky's T_p), L = chol(Λ), the mean and
-    v = L⁻ᵀ ε: what the adjoint reads instead of refactorizing."""
+def _sample_factors(T, N, dims, du):
+    """Storage of each sample's factorization, per step, that the forward leaves for the adjoint
+    (which would otherwise refactorize): the experts' precisions P_p, eigenvectors and eigenvalues
+    of expm's E_p (or cholesky's T_p), L (a product's chol(Λ); one MLP's noise factor S), and a
+    product's mean and v = L⁻ᵀ ε."""
     P, dmax = len(dims), max(1, int(max(dims)))
     return (np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax)),
             np.empty((T, N, P, dmax, dmax)), np.empty((T, N, du, du)), np.empty((T, N, du)), np.empty((T, N, du)))
@@ -443,28 +443,27 @@ def _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_sc
 def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
                   A, B, eps, eta, sigma, X, U, Outs, factors):
     """From the experts' head outputs at step t: U[t] (the policy's sample with ε_t) and
-    X[t+1] = A X[t] + B (U[t] + σ η_t). A product keeps each sample's factorization in factors
-    (_product_factors) for the adjoint. False if a precision is not positive definite."""
+    X[t+1] = A X[t] + B (U[t] + σ η_t). Each sample's factorization goes into factors
+    (_sample_factors) for the adjoint. False if a precision is not positive definite."""
     T, N, du = eps.shape
-    n = A.shape[0]
-    P = len(dims)
-    dmax, Es, Qs, Ts, Tis, Ps, lams = _expert_scratch(dims)
+    dmax, Es, Tis = _expert_scratch(dims)
     W, K = np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Lam, L = np.empty((du, du)), np.empty((du, du))
-    r, mean, v, tmp = np.empty(du), np.empty(du), np.empty(du), np.empty(du)
+    Lam = np.empty((du, du))
+    r, tmp = np.empty(du), np.empty(du)
     PA = np.empty((dmax, du))
+    FP, FQ, Flam, FT, FL, Fmean, Fv = factors
     for i in range(N):
         if kind == 0:
             out_row = Outs[0][t, i]
+            L = FL[t, i]
             _mlp_factor(out_row, du, rows[0], cols[0], expm_flags[0], out_scale[0], L, Es[0, :du, :du],
-                        Qs[0, :du, :du], lams[0, :du], W[:du, :du], K[:du, :du])
+                        FQ[t, i, 0, :du, :du], Flam[t, i, 0, :du], W[:du, :du], K[:du, :du])
             for a in range(du):
                 acc = out_scale[0][a] * out_row[a]
                 for b in range(a + 1):
                     acc += L[a, b] * eps[t, i, b]
                 U[t, i, a] = acc
             continue
-        FP, FQ, Flam, FT, FL, Fmean, Fv = factors
         if not _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
                               eps, Outs, FP[t, i], Es, FQ[t, i], Flam[t, i], FT[t, i], Tis, W, PA, Lam, FL[t, i],
                               r, Fmean[t, i], Fv[t, i], tmp):
@@ -484,26 +483,22 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
     from ū_t = dL/dU[t] + Bᵀ λ_{t+1}; lam_t = dL/dX[t] + Aᵀ λ_{t+1} (the networks' part is added
     by _add_input_adjoint)."""
     T, N, du = eps.shape
-    n = A.shape[0]
     P = len(dims)
-    dmax, Es, Qs, Ts, Tis, Ps, lams = _expert_scratch(dims)
+    dmax = factors[0].shape[-1]
     W, V, K = np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax))
     Pbar, Ebar = np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Lam, L, Lbar = np.empty((du, du)), np.empty((du, du)), np.empty((du, du))
+    Lbar = np.empty((du, du))
     Lambar, Wu, Vu = np.empty((du, du)), np.empty((du, du)), np.empty((du, du))
-    r, mean, v, tmp = np.empty(du), np.empty(du), np.empty(du), np.empty(du)
     rbar, a_vec, ubar = np.empty(du), np.empty(du), np.empty(du)
-    PA = np.empty((dmax, du))
     Ar, PAr = np.empty(dmax), np.empty(dmax)
+    FP, FQ, Flam, FT, FL, Fmean, Fv = factors
     last = t + 1 >= T
     for i in range(N):
         _costate(A, B, GX[t, i], GU[t, i], lam_next[i], last, lam_t[i], ubar)
-        if kind == 0:
+        if kind == 0:  # the factor S = L of Σ and expm's eigendecomposition, as the forward left them
             out_row = Outs[0][t, i]
             ob = out_bars[0][i]
-            E, Q, lam_ = Es[0, :du, :du], Qs[0, :du, :du], lams[0, :du]
-            _mlp_factor(out_row, du, rows[0], cols[0], expm_flags[0], out_scale[0], L, E, Q, lam_, W[:du, :du],
-                        K[:du, :du])
+            L, Q, lam_ = FL[t, i], FQ[t, i, 0, :du, :du], Flam[t, i, 0, :du]
             for a in range(du):
                 ob[a] = out_scale[0][a] * ubar[a]
                 for b in range(du):  # C̄ = D S̄ with S̄ = ū εᵀ (lower)
@@ -523,8 +518,6 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     ob[du + k] = Lbar[rr, cc] * L[rr, cc] / out_scale[0][rr] if rr == cc else Lbar[rr, cc]
             continue
         # The product: each expert's precision and the fused Gaussian, as the forward left them.
-        FP, FQ, Flam, FT, FL, Fmean, Fv = factors
-        Ps_i, Qs_i, lams_i, Ts_i = FP[t, i], FQ[t, i], Flam[t, i], FT[t, i]
         _product_sample_adjoint(FL[t, i], Fv[t, i], Fmean[t, i], ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
         for p in range(P):
             dp = dims[p]
@@ -539,7 +532,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
             for a in range(dp):
                 acc = 0.0
                 for k in range(dp):
-                    acc += Ps_i[p, a, k] * Ar[k]
+                    acc += FP[t, i, p, a, k] * Ar[k]
                 PAr[a] = acc
                 ob[a] = out_scale[p][a] * PAr[a]
             for a in range(dp):  # P̄ = A Λ̄ Aᵀ + sym((A r̄) μ_pᵀ)
@@ -551,9 +544,9 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
                     mu_a = out_scale[p][a] * out_row[a]
                     mu_b = out_scale[p][b] * out_row[b]
                     Pbar[a, b] = control_scale * control_scale * acc + 0.5 * (Ar[a] * mu_b + mu_a * Ar[b])
-            _expert_precision_adjoint(Pbar[:dp, :dp], dp, expm_flags[p], out_scale[p], Es[p, :dp, :dp],
-                                      Qs_i[p, :dp, :dp], lams_i[p, :dp], W[:dp, :dp], Ts_i[p, :dp, :dp],
-                                      Ps_i[p, :dp, :dp], Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
+            _expert_precision_adjoint(Pbar[:dp, :dp], dp, expm_flags[p], out_scale[p], FQ[t, i, p, :dp, :dp],
+                                      Flam[t, i, p, :dp], W[:dp, :dp], FT[t, i, p, :dp, :dp], FP[t, i, p, :dp, :dp],
+                                      Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
 
 
 @numba.njit(cache=True)
@@ -645,9 +638,10 @@ class _PolicyArrays:
             self.maps, self.control_scale, self.prior_precision = None, 1.0, 0.0
         self.context_dim = policy.context_dim
 
-    def layers(self, dtype=np.float64):
-        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as numpy arrays of dtype (in float64,
-        W and b share the parameters' memory)."""
+    def layers(self):
+        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as numpy arrays of network_dtype (in
+        float64, W and b share the parameters' memory)."""
+        dtype = self.network_dtype
         out = []
         for linears in self._linears:
             entries = []
@@ -694,7 +688,7 @@ class _CompiledRollout(torch.autograd.Function):
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
         dtype = arrays.network_dtype
-        layers = arrays.layers(dtype)  # per expert: [(W, Wᵀ, b)]
+        layers = arrays.layers()  # per expert: [(W, Wᵀ, b)]
         Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
@@ -704,7 +698,7 @@ class _CompiledRollout(torch.autograd.Function):
         Zins = tuple(np.empty((T, N, w), dtype) for w, _ in arrays.widths)
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
-        factors = _product_factors(T if arrays.kind else 0, N, arrays.dims, du)
+        factors = _sample_factors(T, N, arrays.dims, du)
         ok = True
         for t in range(T):
             for p, expert in enumerate(layers):

@@ -82,12 +82,16 @@ class HighDimConfig:
             raise ValueError(f"covariance: expected 'auto', 'expm' or 'cholesky', got {self.covariance!r}")
         if self.n_concatenations < 1 or self.n_rollouts < 2:
             raise ValueError("n_concatenations ≥ 1 and n_rollouts ≥ 2 expected")
-        starts = (0.0,) + tuple(self.eval_times_s[:-1])
-        if self.neural_discriminator and not any(t >= self.neural.start_fraction * self.eval_times_s[-1]
-                                                 for t in starts):
+        if self.neural_discriminator and self.neural_join_time() is None:
             raise ValueError(f"eval_times_s: with neural_discriminator, some evaluation time before the last must "
                              f"be ≥ neural.start_fraction ({self.neural.start_fraction}) × the last, where the "
                              f"classifier joins; got {self.eval_times_s}")
+
+    def neural_join_time(self) -> float | None:
+        """The training time (s) at which D_φ joins: the first segment start (0 or an evaluation
+        time before the last) at or after neural.start_fraction of the last; None if none is."""
+        starts = (0.0,) + tuple(self.eval_times_s[:-1])
+        return next((t for t in starts if t >= self.neural.start_fraction * self.eval_times_s[-1]), None)
 
 
 def concatenate_letters(letters: dict, dim: int, rng: np.random.Generator) -> Demonstrations:
@@ -183,8 +187,7 @@ def _run_dim(dim: int, draws, config: HighDimConfig, progress, log) -> dict:
         trained, train_start = 0.0, time.perf_counter()
         neural_from = None
         for start, t in zip(times[:-1], config.eval_times_s):
-            if (config.neural_discriminator and neural_from is None
-                    and start >= config.neural.start_fraction * config.eval_times_s[-1]):
+            if config.neural_discriminator and start == config.neural_join_time():
                 neural_from = trainer.iteration
                 trainer.enable_neural_discriminator(config.neural)
             trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
