@@ -37,9 +37,10 @@ def perturbed(policy, seed):
     return policy
 
 
-def both_paths(policy, dynamics, xi0, contexts, seed=1):
+def both_paths(policy, dynamics, xi0, contexts, seed=1, commands=False):
     """(states, commands, features, ∂L/∂ξ0, ∂L/∂θ) of the torch graph and of the compiled pass for
-    one random linear functional L of all three outputs."""
+    one random linear functional L of all three outputs (commands: features with each space's
+    command ÿ_p = J_p u + J̇_p q̇)."""
     g = torch.Generator().manual_seed(seed)
     n, d = dynamics.state_dim, dynamics.control_dim
     eps = torch.randn(T, N, d, generator=g, dtype=torch.float64)
@@ -54,12 +55,17 @@ def both_paths(policy, dynamics, xi0, contexts, seed=1):
         terms = policy.terms(phase)
         x0 = torch.as_tensor(xi0).clone().requires_grad_(True)
         if compiled:
-            X, U, Z = rollout_kinematic_product(policy, dynamics, x0, eps, sigma, eta, ctx, terms)
+            X, U, Z = rollout_kinematic_product(policy, dynamics, x0, eps, sigma, eta, ctx, terms,
+                                                command_features=commands)
         else:
             X, U = rollout_policy(lambda t, x, e: policy.sample(x, e, policy.at(terms, t), ctx), dynamics, x0, eps,
                                   sigma, eta)
-            from gamp_drake.taskspaces.maps import task_space_states
-            Z = torch.cat([z for z, _ in task_space_states(policy.task_maps, X, ctx.expand(T, N, -1))], -1)
+            from gamp_drake.taskspaces.maps import task_space_accelerations, task_space_states
+            if commands:
+                pairs = task_space_accelerations(policy.task_maps, X, U, ctx.expand(T, N, -1))
+                Z = torch.cat([torch.cat(pair, -1) for pair in pairs], -1)
+            else:
+                Z = torch.cat([z for z, _ in task_space_states(policy.task_maps, X, ctx.expand(T, N, -1))], -1)
         if weights is None:
             weights = [torch.randn(a.shape, generator=g, dtype=torch.float64) for a in (X, U, Z)]
         sum((a * w).sum() for a, w in zip((X, U, Z), weights)).backward()
@@ -85,14 +91,15 @@ def painting_policy(maps, demos, full_noise):
     return perturbed(policy, 3)
 
 
-@pytest.mark.parametrize("full_noise", [False, True])
-def test_painting_product_values_and_gradients_match_the_torch_graph(maps, demos, full_noise):
+@pytest.mark.parametrize("full_noise, commands", [(False, False), (True, False), (False, True)])
+def test_painting_product_values_and_gradients_match_the_torch_graph(maps, demos, full_noise, commands):
     policy = painting_policy(maps, demos, full_noise)
     dynamics = DoubleIntegrator(7, demos.dt)
     assert kinematic_rollout_supports(policy, dynamics)
     rng = np.random.default_rng(0)
     xi0 = demos.state[:N, 0] + np.concatenate([0.05 * rng.normal(size=(N, 7)), 0.3 * rng.normal(size=(N, 7))], 1)
-    reference, compiled = both_paths(policy, dynamics, xi0, demos.context[:N])
+    reference, compiled = both_paths(policy, dynamics, xi0, demos.context[:N], commands=commands)
+    assert reference[2].shape[-1] == (3 if commands else 2) * sum(m.dim for m in maps)
     assert_same(reference, compiled)
 
 
@@ -116,8 +123,9 @@ def test_affine_maps_and_an_object_frame_on_a_point(demos):
                                                                  n_basis=5), 4)
     dynamics = DoubleIntegrator(3, point.dt)
     assert kinematic_rollout_supports(policy, dynamics)
-    reference, compiled = both_paths(policy, dynamics, point.state[:, 0], contexts)
-    assert_same(reference, compiled)
+    for commands in (False, True):
+        reference, compiled = both_paths(policy, dynamics, point.state[:, 0], contexts, commands=commands)
+        assert_same(reference, compiled)
 
 
 def test_supports_only_what_it_computes(maps, demos):
@@ -170,11 +178,14 @@ def test_non_finite_terms_give_non_finite_rollouts_not_a_crash(maps, demos):
     assert not torch.isfinite(U[5:]).any() and not torch.isfinite(X[6:]).any()
 
 
-def test_painting_trainer_takes_the_same_steps_on_both_paths(demos, maps):
+@pytest.mark.parametrize("features", ["state", "state_control"])
+def test_painting_trainer_takes_the_same_steps_on_both_paths(demos, maps, features):
     losses = []
     for compiled in (False, True):
-        cfg = TimeProductConfig(n_basis=6, bc_iterations=5, n_samples=4, compiled=compiled, seed=2)
+        cfg = TimeProductConfig(n_basis=6, bc_iterations=5, n_samples=4, compiled=compiled, seed=2, features=features)
         trainer, _ = build_time_product_trainer(demos, maps, cfg)
+        widths = [(3 if features == "state_control" else 2) * m.dim for m in maps]
+        assert trainer.generator.feature_blocks == tuple(widths)
         assert trainer.generator.compiled == compiled
         trainer.train(iterations=2, progress=False)
         trainer.train(iterations=1, progress=False)  # a second call copies the trainer to warm up
@@ -218,3 +229,26 @@ def test_inputs_are_checked_before_any_work(maps, demos):
         rollout_kinematic_product(policy, dynamics, **{**good, "force_noise_std": torch.zeros(2, requires_grad=True)})
     with pytest.raises(ValueError, match="terms"):
         rollout_kinematic_product(policy, dynamics, **good, terms=policy.terms(policy.step_phase(T + 2)))
+
+
+def test_command_features_of_the_demos_are_their_task_space_accelerations(demos, maps):
+    """[y_p, ẏ_p, ÿ_p] per space: in joint space ÿ is the demos' q̈ itself; in a pose space the
+    finite difference of ẏ_p along the demo (J q̈ + J̇ q̇ to O(dt))."""
+    policy = painting_policy(maps, demos, False)
+    generator = ProductTrajectoryGenerator(policy, DoubleIntegrator(7, demos.dt), GaussianInitialState.fit(demos),
+                                           demos.n_steps, demos.context, features="state_control")
+    z = generator.demo_features(demos)
+    assert z.shape == (demos.n_demos, demos.n_steps, 3 * sum(m.dim for m in maps))
+    np.testing.assert_allclose(z[..., 14:21], demos.control, atol=1e-12)
+    start = 21
+    pose_velocity, pose_acceleration = z[..., start + 6:start + 12], z[..., start + 12:start + 18]
+    difference = np.diff(pose_velocity, axis=1) / demos.dt
+    midpoint = 0.5 * (pose_acceleration[:, 1:] + pose_acceleration[:, :-1])
+    scale = np.abs(midpoint).max()
+    assert scale > 0.1
+    assert np.abs(difference - midpoint).max() <= 0.02 * scale
+    with pytest.raises(ValueError, match="features"):
+        ProductTrajectoryGenerator(policy, DoubleIntegrator(7, demos.dt), GaussianInitialState.fit(demos),
+                                   demos.n_steps, demos.context, features="commands")
+    with pytest.raises(ValueError, match="features"):
+        TimeProductConfig(features="control")

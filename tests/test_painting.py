@@ -223,6 +223,10 @@ def test_promp_context_ridge_by_leave_one_out(demos):
         ContextualProMP.choose_context_reg(demos.subset([0, 1]), (1e-3,), n_basis=6)
     with pytest.raises(ValueError, match="promp_context_reg"):
         PaintingConfig(promp_context_reg="cv")
+    with pytest.raises(ValueError, match="features"):  # GAMP's settings checked with the experiment's
+        PaintingConfig(features="commands")
+    with pytest.raises(ValueError, match="kp_max"):
+        PaintingConfig(kp_max=0.0)
 
 
 def test_painting_without_promp_runs_no_promp_unit(monkeypatch, tmp_path):

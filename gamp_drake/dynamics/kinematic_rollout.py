@@ -9,8 +9,9 @@ geometric Jacobian and bias acceleration J̇q̇ from them, each map's [y_p, ẏ_
 (pose maps: positions and the rotation vector of R_refᵀ R in the world or an object's frame;
 affine maps: joint space, fixed or object frames), the experts' means k_p(t) − K_p(t) z_p, the
 closed-form product (eqs. 3–4) and u = μ + L⁻ᵀ ε, then the double integrator's step. The rollout
-also returns the task-space features z_t = [z_1, …, z_P] (the discriminator's, eq. 6), so that the
-kinematics run once per step.
+also returns the task-space features z_t = [z_1, …, z_P] (the discriminator's, eq. 6), optionally
+with each space's command ÿ_p = J_p u + J̇_p q̇ (eq. 7's T_u), so that the kinematics run once per
+step.
 
 The adjoint runs each sample's steps backwards, recomputing a step's forward quantities from the
 stored state: the product's algebra (Murray's Cholesky adjoint), the experts' terms (the
@@ -400,14 +401,15 @@ def _scratch_arrays(n, P, dmax):
 
 @numba.njit(cache=True, nogil=True)
 def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, po, Ra, Kt, kt, St, prior,
-                     A, B, xi0, eps, eta, sigma, X, U, Z, st, first, stop):
+                     A, B, xi0, eps, eta, sigma, X, U, Z, st, with_commands, first, stop):
     """X (T, N, 2n), U (T, N, n), Z (T, N, D) filled for the samples first … stop − 1, the
-    adjoint's intermediates into st (_stored_arrays); False if a precision is not positive definite
-    (X, U, Z then hold NaN from that sample's step on)."""
+    adjoint's intermediates into st (_stored_arrays); Z per space [y_p, ẏ_p] or, with_commands,
+    [y_p, ẏ_p, J_p u + J̇_p q̇]. False if a precision is not positive definite (X, U, Z then hold
+    NaN from that sample's step on)."""
     T, N, n = eps.shape
     P, dmax = kinds.shape[0], Kt.shape[2]
     sc = _scratch_arrays(n, P, dmax)
-    u, Zp_all = sc[12], st[10]
+    u, Bp, Zp_all, Jp_all = sc[12], sc[7], st[10], st[9]
     every_step = st[0].shape[1] > 1
     ok = True
     for i in range(first, stop):
@@ -431,6 +433,13 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
                 for r in range(2 * dims[m]):
                     Z[t, i, col] = Zp_all[i, ts, m, r]
                     col += 1
+                if with_commands:
+                    for r in range(dims[m]):
+                        acc = Bp[m, r]
+                        for c in range(n):
+                            acc += Jp_all[i, ts, m, r, c] * u[c]
+                        Z[t, i, col] = acc
+                        col += 1
             for c in range(n):
                 U[t, i, c] = u[c]
             if t + 1 < T:
@@ -440,7 +449,7 @@ def _rollout_forward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, 
 
 @numba.njit(cache=True, nogil=True)
 def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl, po, Ra, Kt, kt, St, prior,
-                      A, B, eps, X, GX, GU, GZ, st, gK, gk, gS, gxi0, first, stop):
+                      A, B, eps, X, GX, GU, GZ, st, with_commands, gK, gk, gS, gxi0, first, stop):
     """Gradients of the experts' terms gK (P, T, dmax, 2dmax), gk, gS (lower parts; accumulated
     over the samples first … stop − 1) and of their initial states gxi0 (N, 2n) from the loss's
     gradients GX, GU, GZ of the outputs and the forward pass's intermediates st."""
@@ -452,7 +461,8 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
     Lbar, Lambar, Wu, Vu = np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
     Wbar, rbar, Gm, zbar = np.empty((dmax, n)), np.empty(dmax), np.empty((dmax, n + 1)), np.empty(2 * dmax)
     Jbar, bbar, Rbar, pbar = np.empty((6, n)), np.empty(6), np.empty((3, 3)), np.empty(3)
-    Mbar = np.empty((3, 3))
+    Mbar, u = np.empty((3, 3)), np.empty(n)
+    width = 3 if with_commands else 2  # features per task dimension: y, ẏ (and ÿ)
     abar, obar, levbar = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     for i in range(first, stop):
         for j in range(2 * n):
@@ -464,6 +474,18 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
             Jp, Zp, Mrot, Wm, Rw = st[9][i, t], st[10][i, t], st[11][i, t], st[12][i, t], st[13][i, t]
             L, mu, v = st[14][i, t], st[15][i, t], st[16][i, t]
             _costate(A, B, GX[t, i], GU[t, i], lam_next, last, lam, ubar)
+            if with_commands:  # ÿ_p = J_p u + b_p: ū += J_pᵀ ÿ̄_p
+                for c in range(n):
+                    u[c] = mu[c] + v[c]
+                col = 0
+                for m in range(P):
+                    d = dims[m]
+                    for c in range(n):
+                        acc = 0.0
+                        for r in range(d):
+                            acc += Jp[m, r, c] * GZ[t, i, col + 2 * d + r]
+                        ubar[c] += acc
+                    col += 3 * d
             _product_sample_adjoint(L, v, mu, ubar, avec, hbar, Lbar, Lambar, Wu, Vu)
             for r in range(6):
                 bbar[r] = 0.0
@@ -506,18 +528,25 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
                     for r in range(d):
                         acc -= Kt[m, t, r, c] * Gm[r, n]
                     zbar[c] = acc
-                col += 2 * d
                 for r in range(d):
                     gk[m, t, r] += Gm[r, n]
                     for c in range(2 * d):
                         gK[m, t, r, c] -= Gm[r, n] * Zp[m, c]
-                # z_p = [y_p, J_p q̇]: q̇̄ += J_pᵀ ẏ̄, J̄_p += ẏ̄ q̇ᵀ (into Gm's J̄ columns).
+                # z_p = [y_p, J_p q̇]: q̇̄ += J_pᵀ ẏ̄, J̄_p += ẏ̄ q̇ᵀ (into Gm's J̄ columns);
+                # ÿ_p = J_p u + b_p: J̄_p += ÿ̄ uᵀ, b̄_p += ÿ̄ (below, as −(μ − b)̄).
                 for c in range(n):
                     acc = 0.0
                     for r in range(d):
                         acc += Jp[m, r, c] * zbar[d + r]
                         Gm[r, c] += zbar[d + r] * X[t, i, n + c]
                     lam[n + c] += acc
+                if with_commands:
+                    for r in range(d):
+                        abar_r = GZ[t, i, col + 2 * d + r]
+                        Gm[r, n] -= abar_r
+                        for c in range(n):
+                            Gm[r, c] += abar_r * u[c]
+                col += width * d
                 if kinds[m] == AFFINE:  # y = J q + offset, J constant
                     for c in range(n):
                         acc = 0.0
@@ -697,21 +726,22 @@ def _run_on_threads(fn, ranges):
 
 class _KinematicProductRollout(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, maps, prior, A, B, xi0, eps, eta, sigma, *flat_terms):
+    def forward(ctx, maps, prior, A, B, with_commands, xi0, eps, eta, sigma, *flat_terms):
         terms = [flat_terms[3 * j:3 * j + 3] for j in range(len(flat_terms) // 3)]
         Kt, kt, St = _padded_terms(terms, maps.dims, maps.dmax)
         eps_np = np.ascontiguousarray(eps.detach().numpy(), dtype=np.float64)
         T, N, n = eps_np.shape
         X, U = np.empty((T, N, 2 * n)), np.empty((T, N, n))
-        Z = np.empty((T, N, int(2 * maps.dims.sum())))
+        Z = np.empty((T, N, int((3 if with_commands else 2) * maps.dims.sum())))
         adjoint = any(ctx.needs_input_grad)
         st = _stored_arrays(T if adjoint else 1, N, n, len(maps.dims), maps.dmax)
         args = (*maps.args(), Kt, kt, St, prior, A, B, np.ascontiguousarray(xi0.detach().numpy()), eps_np,
                 np.ascontiguousarray(eta.detach().numpy(), dtype=np.float64),
-                np.ascontiguousarray(sigma.detach().numpy(), dtype=np.float64), X, U, Z, st)
+                np.ascontiguousarray(sigma.detach().numpy(), dtype=np.float64), X, U, Z, st, with_commands)
         _run_on_threads(lambda first, stop: _rollout_forward(*args, first, stop), _sample_ranges(N))
-        ctx.maps, ctx.prior, ctx.A, ctx.B = maps, prior, A, B
+        ctx.maps, ctx.prior, ctx.A, ctx.B, ctx.with_commands = maps, prior, A, B, with_commands
         ctx.arrays = (Kt, kt, St, eps_np, X.copy() if adjoint else None, st if adjoint else None)
+        ctx.feature_dim = Z.shape[2]
         return torch.from_numpy(X), torch.from_numpy(U), torch.from_numpy(Z)
 
     @staticmethod
@@ -722,13 +752,13 @@ class _KinematicProductRollout(torch.autograd.Function):
         T, N, n = eps_np.shape
         grad = lambda g, shape: (np.zeros(shape) if g is None
                                  else np.ascontiguousarray(g.detach().numpy(), dtype=np.float64))
-        GX, GU, GZ = grad(gX, X.shape), grad(gU, (T, N, n)), grad(gZ, (T, N, int(2 * ctx.maps.dims.sum())))
+        GX, GU, GZ = grad(gX, X.shape), grad(gU, (T, N, n)), grad(gZ, (T, N, ctx.feature_dim))
         gxi0 = np.zeros((N, 2 * n))
 
         def run(first, stop):  # each range sums its own samples' gradients
             gK, gk, gS = np.zeros_like(Kt), np.zeros_like(kt), np.zeros_like(St)
-            _rollout_backward(*ctx.maps.args(), Kt, kt, St, ctx.prior, ctx.A, ctx.B, eps_np, X, GX, GU, GZ, st, gK,
-                              gk, gS, gxi0, first, stop)
+            _rollout_backward(*ctx.maps.args(), Kt, kt, St, ctx.prior, ctx.A, ctx.B, eps_np, X, GX, GU, GZ, st,
+                              ctx.with_commands, gK, gk, gS, gxi0, first, stop)
             return gK, gk, gS
         parts = _run_on_threads(run, _sample_ranges(N))
         gK, gk, gS = (sum(part[j] for part in parts) for j in range(3))
@@ -736,13 +766,14 @@ class _KinematicProductRollout(torch.autograd.Function):
         for j, d in enumerate(ctx.maps.dims):
             grads += [torch.from_numpy(gK[j, :, :d, :2 * d].copy()), torch.from_numpy(gk[j, :, :d].copy()),
                       torch.from_numpy(gS[j, :, :d, :d].copy())]
-        return (None, None, None, None, torch.from_numpy(gxi0), None, None, None, *grads)
+        return (None, None, None, None, None, torch.from_numpy(gxi0), None, None, None, *grads)
 
 
 def rollout_kinematic_product(policy, dynamics, xi0, policy_noise, force_noise_std, force_noise, contexts=None,
-                              terms=None):
-    """States (T, N, 2n), commands (T, N, n) and task-space features (T, N, Σ 2 d_p) of rollouts of
-    a TimeProductOfPolicies (kinematic_rollout_supports) through a DoubleIntegrator, differentiable
+                              terms=None, command_features: bool = False):
+    """States (T, N, 2n), commands (T, N, n) and task-space features (T, N, Σ 2 d_p: [y_p, ẏ_p] per
+    map; command_features: Σ 3 d_p, [y_p, ẏ_p, ÿ_p = J_p u + J̇_p q̇]) of rollouts of a
+    TimeProductOfPolicies (kinematic_rollout_supports) through a DoubleIntegrator, differentiable
     in the experts' parameters (through `terms`, default policy.terms at the rollout's phases) and
     in xi0 (N, 2n). policy_noise, force_noise (T, N, n); force_noise_std (N,); contexts (N, c)."""
     if not kinematic_rollout_supports(policy, dynamics):
@@ -770,6 +801,7 @@ def rollout_kinematic_product(policy, dynamics, xi0, policy_noise, force_noise_s
     maps = _MapArrays(policy, None if contexts is None else torch.as_tensor(contexts).detach().numpy(), N)
     flat = [x for term in terms for x in term]
     return _KinematicProductRollout.apply(maps, float(policy.prior_precision), np.asarray(dynamics.A, float),
-                                          np.asarray(dynamics.B, float), torch.as_tensor(xi0, dtype=torch.float64),
+                                          np.asarray(dynamics.B, float), bool(command_features),
+                                          torch.as_tensor(xi0, dtype=torch.float64),
                                           eps, torch.as_tensor(force_noise, dtype=torch.float64),
                                           torch.as_tensor(force_noise_std, dtype=torch.float64), *flat)

@@ -62,6 +62,7 @@ class PaintingConfig:
     learning_rate: float = TimeProductConfig.learning_rate
     q_reg: float = TimeProductConfig.q_reg
     q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
+    features: str = TimeProductConfig.features  # "state_control": each space's command in its discriminator
     compiled: bool = TimeProductConfig.compiled  # False: the per-step torch graph (the reference)
     neural_discriminator: bool = False  # D_q · D_φ (eq. 8) on the paper's schedule within the budget
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
@@ -103,6 +104,7 @@ class PaintingConfig:
             raise ValueError(f"n_test_contexts: expected ≥ 0, got {self.n_test_contexts}")
         if any(not s > 0 for s in self.sigma_scales):
             raise ValueError(f"sigma_scales: expected positive scales, got {self.sigma_scales}")
+        self.gamp()  # GAMP's own settings (TimeProductConfig) checked before any work too
 
 
 PROMP_CONTEXT_REGS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)

@@ -151,7 +151,9 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
 
     The discriminator's features are the states in the task spaces of `discriminator_maps`
     (default: the policy's), concatenated, with `feature_blocks` their widths: a TimeGaussian
-    with these blocks is the product of per-space densities of eq. (6).
+    with these blocks is the product of per-space densities of eq. (6). features="state_control"
+    appends each space's command ÿ_p = J_p u + J̇_p q̇ (eq. 7's T_u; the demos' from their joint
+    accelerations): [y_p, ẏ_p, ÿ_p] per space.
     The policy's product is nonlinear in the state: the rollout is one compiled pass with a
     hand-written adjoint (dynamics.rollout_kinematic_product) for products of affine and pose maps
     on a double integrator (`compiled`, the default), else a torch step loop (compiled=False: the
@@ -159,16 +161,20 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
     """
 
     def __init__(self, policy, dynamics, initial_state, n_steps: int, contexts,
-                 discriminator_maps=None, compiled: bool = True):
+                 discriminator_maps=None, compiled: bool = True, features: str = "state"):
         from ..dynamics import kinematic_rollout_supports
+        from .algorithm1 import FEATURES
+        if features not in FEATURES:
+            raise ValueError(f"features: expected one of {FEATURES}, got {features!r}")
         super().__init__(policy, dynamics, initial_state, n_steps)
+        self.with_commands = features == "state_control"
         self.compiled = bool(compiled) and kinematic_rollout_supports(policy, dynamics)
         self._last_features = None
         self.contexts = torch.as_tensor(np.asarray(contexts, float))
         if self.contexts.ndim != 2 or self.contexts.shape[1] != policy.context_dim:
             raise ValueError(f"contexts: expected (n, {policy.context_dim}), got {tuple(self.contexts.shape)}")
         self.discriminator_maps = list(discriminator_maps or policy.task_maps)
-        self.feature_blocks = tuple(2 * m.dim for m in self.discriminator_maps)
+        self.feature_blocks = tuple((3 if self.with_commands else 2) * m.dim for m in self.discriminator_maps)
         self._last_contexts = None
 
     def __getstate__(self) -> dict:
@@ -194,7 +200,7 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
             from ..dynamics import rollout_kinematic_product
             states, controls, features = rollout_kinematic_product(
                 self.policy, self.dynamics, xi0, noise.policy.permute(0, 2, 1).double(), sigma,
-                noise.force.permute(0, 2, 1).double(), contexts, terms)
+                noise.force.permute(0, 2, 1).double(), contexts, terms, command_features=self.with_commands)
             trajectory = torch.cat([states, controls], -1).permute(0, 2, 1)  # (T, n + d_u, N)
             if self.discriminator_maps == self.policy.task_maps:
                 self._last_features = (trajectory, trajectory._version, features)
@@ -205,10 +211,14 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
             noise.force.permute(0, 2, 1).double())
         return torch.cat([states, controls], -1).permute(0, 2, 1)  # (T, n + d_u, N)
 
-    def task_features(self, states, contexts):
-        """[z_1, …, z_P] concatenated for states (..., n) with contexts broadcastable to them."""
-        from ..taskspaces.maps import task_space_states
-        return torch.cat([z for z, _ in task_space_states(self.discriminator_maps, states, contexts)], -1)
+    def task_features(self, states, contexts, controls=None):
+        """[z_1, …, z_P] concatenated for states (..., n) with contexts broadcastable to them; with
+        commands (features="state_control"; controls (..., d_u)) [z_1, ÿ_1, …, z_P, ÿ_P]."""
+        from ..taskspaces.maps import task_space_accelerations, task_space_states
+        if not self.with_commands:
+            return torch.cat([z for z, _ in task_space_states(self.discriminator_maps, states, contexts)], -1)
+        pairs = task_space_accelerations(self.discriminator_maps, states, controls, contexts)
+        return torch.cat([torch.cat([z, ydd], -1) for z, ydd in pairs], -1)
 
     def features(self, trajectory):
         """(T, D, N) task-space features of the last rollout (T, n + d_u, N) (its contexts)."""
@@ -218,12 +228,13 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
             return cached[2].permute(0, 2, 1)  # computed by the compiled rollout, unchanged since
         if self._last_contexts is None or len(self._last_contexts) != N:
             raise ValueError("trajectory: features need the contexts of the rollout that made it")
-        states = trajectory[:, :self.dynamics.state_dim].permute(0, 2, 1)  # (T, N, n)
+        n = self.dynamics.state_dim
+        states = trajectory[:, :n].permute(0, 2, 1)  # (T, N, n)
         ctx = self._last_contexts.unsqueeze(0).expand(T, N, -1)
-        return self.task_features(states, ctx).permute(0, 2, 1)
+        return self.task_features(states, ctx, trajectory[:, n:].permute(0, 2, 1)).permute(0, 2, 1)
 
     def demo_features(self, demos) -> np.ndarray:
         """(n_demos, T, D) task-space features of the demonstrations (with their contexts)."""
         with torch.no_grad():
-            return self.task_features(torch.as_tensor(demos.state),
-                                      torch.tensor(demos.step_context())).numpy()
+            return self.task_features(torch.as_tensor(demos.state), torch.tensor(demos.step_context()),
+                                      torch.as_tensor(demos.control)).numpy()

@@ -31,6 +31,7 @@ class TimeProductConfig:
     learning_rate: float = 0.001
     q_reg: float = 0.01
     q_data_shrinkage: float = 0.3
+    features: str = "state"           # per-space [y_p, ẏ_p]; "state_control" adds ÿ_p = J_p u + J̇_p q̇ (eq. 7)
     compiled: bool = True             # the compiled rollout and adjoint (False: the torch graph)
     seed: int = 0
 
@@ -43,6 +44,9 @@ class TimeProductConfig:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if self.bc_iterations < 0:
             raise ValueError(f"bc_iterations: expected ≥ 0, got {self.bc_iterations}")
+        from .algorithm1 import FEATURES
+        if self.features not in FEATURES:
+            raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
 
 
 def build_time_product_trainer(demos, task_maps, config: TimeProductConfig | None = None):
@@ -59,7 +63,7 @@ def build_time_product_trainer(demos, task_maps, config: TimeProductConfig | Non
     dynamics = DoubleIntegrator(demos.control_dim, demos.dt)
     initial = GaussianInitialState.fit(demos)
     generator = ProductTrajectoryGenerator(policy, dynamics, initial, demos.n_steps, demos.context,
-                                           compiled=cfg.compiled)
+                                           compiled=cfg.compiled, features=cfg.features)
     trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
                             Algorithm1Config(n_dynamics=1, n_samples=cfg.n_samples, learning_rate=cfg.learning_rate,
                                              q_reg=cfg.q_reg, q_data_shrinkage=cfg.q_data_shrinkage, seed=cfg.seed),
