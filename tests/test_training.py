@@ -117,6 +117,28 @@ def test_letters_cli_end_to_end(tmp_path, data_dir):
     assert results["letters"]["G"]["promp_pd"]["theta2"]["bd"] < results["letters"]["G"]["promp"]["theta2"]["bd"]
 
 
+def test_letters_curve_pauses_without_changing_the_training(tmp_path, data_dir):
+    """GAMP evaluated after 5 and 10 of 15 iterations: the final metrics are those of a run without
+    pauses, and the 10-iteration point those of a run capped at 10."""
+    from gamp_drake.experiments.letters import LettersConfig, run_letters
+    common = dict(data_dir=str(data_dir), letters=["G"], seconds=1000.0, methods=("gamp",))
+    curved = run_letters(LettersConfig(iterations=15, curve_iterations=(5, 10, 40), **common), progress=False,
+                         log=lambda *a: None)
+    plain = run_letters(LettersConfig(iterations=15, **common), progress=False, log=lambda *a: None)
+    short = run_letters(LettersConfig(iterations=10, **common), progress=False, log=lambda *a: None)
+    assert curved["iterations"]["G"] == 15 and set(curved["gamp_curve"]["G"]) == {"5", "10"}  # 40 is past the cap
+    assert curved["letters"]["G"] == plain["letters"]["G"]
+    assert curved["gamp_curve"]["G"]["10"] == short["letters"]["G"]["gamp"]
+    assert curved["gamp_curve"]["G"]["5"] != curved["gamp_curve"]["G"]["10"]
+    row = curved["curve_summary"]["10"]["theta2"]
+    assert row["letters"] == 1 and row["bd_mean"] == short["letters"]["G"]["gamp"]["theta2"]["bd"]
+    assert "gamp_curve" not in plain
+    with pytest.raises(ValueError, match="curve_iterations"):
+        LettersConfig(curve_iterations=(10, 5))
+    with pytest.raises(ValueError, match="curve_iterations"):
+        LettersConfig(curve_iterations=(0, 5))
+
+
 def test_per_sample_controllers_see_the_same_noise_as_one_shared_controller(letter_g):
     """PerSampleControllerGenerator with n copies of one controller is TrajectoryGenerator's
     sample of it: the same p(ξ1) draws, policy and force noise, column by column."""

@@ -46,6 +46,9 @@ class LettersConfig:
     seed: int = 0
     n_eval_samples: int = 20
     methods: tuple[str, ...] = METHODS
+    # GAMP also evaluated after these iteration counts (increasing; JSON "gamp_curve" per letter and
+    # "curve_summary"), e.g. (250, 500, 1000): how many iterations a setting needs to converge.
+    curve_iterations: tuple[int, ...] = ()
     # Baselines.
     promp_basis: int = 30
     gmm_components: int = 10
@@ -93,6 +96,11 @@ class LettersConfig:
             raise ValueError(f"iterations: expected an integer ≥ 1 or None, got {self.iterations}")
         if self.n_eval_samples < 2:
             raise ValueError(f"n_eval_samples: expected ≥ 2, got {self.n_eval_samples}")
+        self.curve_iterations = tuple(self.curve_iterations)
+        counts = self.curve_iterations
+        if any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1 for k in counts) or \
+                any(b <= a for a, b in zip(counts, counts[1:])):
+            raise ValueError(f"curve_iterations: expected increasing integers ≥ 1, got {counts}")
         self.methods = tuple(self.methods)
         self.fit_config()  # the policy's and p(θ_f)'s fields, validated before any work
         unknown = [m for m in self.methods if m not in METHODS]
@@ -291,10 +299,49 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     def summary(results):
         if results["letters"]:
             results["summary"] = summarize(results["letters"])
+        if results.get("gamp_curve"):
+            results["curve_summary"] = summarize_curve(results["gamp_curve"])
     run_units(units, results, "letters", out, log, after_each=summary, executor=executor)
     if results["letters"]:
         log(format_table(results["summary"]))
     return results
+
+
+def train_with_curve(trainer, demos, config: LettersConfig, progress: bool = True) -> dict:
+    """Train within the config's budget (seconds and/or iteration cap), pausing at each of
+    config.curve_iterations the budget reaches to evaluate the policy in the paper's
+    environments (the evaluation is off the clock); {str(count): metrics per environment}."""
+    curve = {}
+
+    def left():
+        return None if config.seconds is None else max(0.0, config.seconds - sum(trainer.history["seconds"]))
+    for count in config.curve_iterations:
+        if config.iterations is not None and count > config.iterations or left() == 0.0:
+            break
+        trainer.train(iterations=count - trainer.iteration, seconds=left(), progress=progress)
+        if trainer.iteration < count:  # the clock ran out first
+            break
+        curve[str(count)] = evaluate_sampler(generator_sampler(trainer.generator), demos,
+                                             n_samples=config.n_eval_samples, seed=config.seed + 1)
+    if left() != 0.0 and (config.iterations is None or trainer.iteration < config.iterations):
+        trainer.train(iterations=None if config.iterations is None else config.iterations - trainer.iteration,
+                      seconds=left(), progress=progress)
+    return curve
+
+
+def summarize_curve(per_letter_curves: dict) -> dict:
+    """{count: {env: {bd_mean, bd_std, mse_mean, letters}}} over the letters whose training
+    reached that count."""
+    counts = sorted({int(c) for curve in per_letter_curves.values() for c in curve})
+    out = {}
+    for count in counts:
+        rows = [curve[str(count)] for curve in per_letter_curves.values() if str(count) in curve]
+        out[str(count)] = {env: {"bd_mean": float(np.mean([r[env]["bd"] for r in rows])),
+                                 "bd_std": float(np.std([r[env]["bd"] for r in rows])),
+                                 "mse_mean": float(np.mean([r[env]["mse"] for r in rows])),
+                                 "letters": len(rows)}
+                           for env in rows[0]}
+    return out
 
 
 def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress, log) -> dict:
@@ -312,7 +359,9 @@ def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress
             generators[method] = trainer.generator
         elif method == "gamp":
             trainer = build_gamp(demos, config)
-            trainer.train(iterations=config.iterations, seconds=config.seconds, progress=progress)
+            curve = train_with_curve(trainer, demos, config, progress)
+            if config.curve_iterations:
+                part["gamp_curve"] = curve
             part["iterations"] = trainer.iteration
             part["train_seconds"] = float(sum(trainer.history["seconds"]))
             part["gamp_gains"] = trainer.policy.gains_summary(demos.n_steps)

@@ -63,6 +63,8 @@ class _Letters(_Experiment):
                    for name in ("mse", "bd")}
         if item in results["iterations"]:
             metrics["gamp/iterations"] = results["iterations"][item]
+        for count, envs in results.get("gamp_curve", {}).get(item, {}).items():
+            metrics.update({f"gamp/{env}/bd@{count}": number(v["bd"]) for env, v in envs.items()})
         if item in results.get("gamp_nn", {}):
             metrics["gamp_nn/iterations"] = results["gamp_nn"][item]["iterations"]
         return metrics
