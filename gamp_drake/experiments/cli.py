@@ -23,7 +23,7 @@ def _letters(args) -> int:
                            letters=args.letters.split(",") if args.letters else None,
                            seconds=args.seconds, iterations=args.iterations, seed=args.seed,
                            n_eval_samples=args.eval_samples, methods=args.methods.split(","),
-                           curve_iterations=_counts(args.curve))
+                           curve_iterations=args.curve)
     checkpoints = args.checkpoints
     if checkpoints is None and args.out:
         from pathlib import Path
@@ -223,14 +223,12 @@ def add_executor_options(parser, what: str) -> None:
                        "a local Ray")
 
 
-def _counts(text: str | None) -> tuple:
-    """'250,500,1000' → (250, 500, 1000) (LettersConfig checks them)."""
-    if not text:
-        return ()
+def _counts(text: str) -> tuple:
+    """'250,500,1000' → (250, 500, 1000) (LettersConfig checks their order)."""
     try:
-        return tuple(int(x) for x in text.split(","))
+        return tuple(int(x) for x in text.split(",")) if text else ()
     except ValueError:
-        raise SystemExit(f"--curve: expected comma-separated iteration counts, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated iteration counts, got {text!r}") from None
 
 
 def _workers(text: str) -> int:
@@ -322,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="optional iteration cap per letter")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-samples", type=int, default=20)
-    p.add_argument("--curve", default=None, metavar="COUNTS",
+    p.add_argument("--curve", type=_counts, default=(), metavar="COUNTS",
                    help="also evaluate GAMP after these iteration counts, e.g. 250,500,1000 (JSON gamp_curve, "
                    "curve_summary)")
     p.add_argument("--methods", default="gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
