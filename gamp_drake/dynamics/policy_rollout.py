@@ -639,15 +639,15 @@ class _PolicyArrays:
         self.context_dim = policy.context_dim
 
     def layers(self):
-        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as numpy arrays of network_dtype (in
+        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as torch tensors of network_dtype (in
         float64, W and b share the parameters' memory)."""
-        dtype = self.network_dtype
+        dtype = getattr(torch, self.network_dtype.name)
         out = []
         for linears in self._linears:
             entries = []
             for layer in linears:
-                W = layer.weight.detach().numpy().astype(dtype, copy=False)
-                entries.append((W, np.ascontiguousarray(W.T), layer.bias.detach().numpy().astype(dtype, copy=False)))
+                W = layer.weight.detach().to(dtype)
+                entries.append((W, W.T.contiguous(), layer.bias.detach().to(dtype)))
             out.append(entries)
         return out
 
@@ -671,14 +671,15 @@ def _times_tanh_derivative(delta, h):
             delta[i, j] *= 1.0 - h[i, j] * h[i, j]
 
 
-def _matmul(a, b, out):
-    """out = a @ b through torch's BLAS (MKL: faster than numpy's at these sizes), in place."""
-    torch.matmul(torch.from_numpy(a), torch.from_numpy(b), out=torch.from_numpy(out))
-    return out
+def _steps(array):
+    """Torch views of array[t] (T, …) for every step, made in one call: the layers run through
+    torch's BLAS (MKL: faster than numpy's at these sizes) on the numba kernels' numpy arrays,
+    and a per-step torch.from_numpy costs as much as a small product's overhead."""
+    return torch.from_numpy(array).unbind(0)
 
 
 class _CompiledRollout(torch.autograd.Function):
-    """One call for the whole rollout: per step, the experts' layers as BLAS products and numpy's
+    """One call for the whole rollout: per step, the experts' layers as BLAS products and torch's
     vectorized tanh over all samples (numba's scalar tanh costs 10× more), and the compiled
     per-sample algebra; backwards, the compiled adjoint of that algebra and the layers' products."""
 
@@ -694,8 +695,12 @@ class _CompiledRollout(torch.autograd.Function):
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
         H = [[np.empty((T, N, h), dtype) for h in hidden] for hidden in arrays.hidden]
         Outs = tuple(np.empty((T, N, m)) for _, m in arrays.widths)  # the heads' outputs, float64 for the algebra
-        heads = [np.empty((N, m), dtype) for _, m in arrays.widths]
+        heads = [torch.empty((N, m), dtype=layers[p][-1][0].dtype) for p, (_, m) in enumerate(arrays.widths)]
         Zins = tuple(np.empty((T, N, w), dtype) for w, _ in arrays.widths)
+        H_steps = [[_steps(a) for a in Hp] for Hp in H]
+        out_steps = [_steps(a) for a in Outs]
+        in_steps = [_steps(a) for a in Zins]
+        same_dtype = dtype == np.float64
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
@@ -703,15 +708,17 @@ class _CompiledRollout(torch.autograd.Function):
         for t in range(T):
             for p, expert in enumerate(layers):
                 _inputs(arrays.kind, p, X[t], Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale, Zins[p][t])
-                h = Zins[p][t]
+                h = in_steps[p][t]
                 for l, (_, WT, bias) in enumerate(expert[:-1]):
-                    out = H[p][l][t]
-                    _matmul(h, WT, out)
-                    out += bias
-                    np.tanh(out, out=out)
+                    out = H_steps[p][l][t]
+                    torch.addmm(bias, h, WT, out=out)
+                    out.tanh_()
                     h = out
                 _, WT, bias = expert[-1]
-                np.add(_matmul(h, WT, heads[p]), bias, out=Outs[p][t])
+                if same_dtype:
+                    torch.addmm(bias, h, WT, out=out_steps[p][t])
+                else:
+                    out_steps[p][t].copy_(torch.addmm(bias, h, WT, out=heads[p]))
             if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
                                  Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
                                  factors):
@@ -733,8 +740,10 @@ class _CompiledRollout(torch.autograd.Function):
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
         dtype = arrays.network_dtype
         deltas = [[np.empty((T, N, W.shape[0]), dtype) for W, _, _ in expert] for expert in layers]
+        delta_steps = [[_steps(a) for a in expert] for expert in deltas]
         out_bars = tuple(np.empty((N, m)) for _, m in arrays.widths)
         zbars = tuple(np.empty((N, w), dtype) for w, _ in arrays.widths)
+        zbars_t = [torch.from_numpy(z) for z in zbars]
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
@@ -743,11 +752,10 @@ class _CompiledRollout(torch.autograd.Function):
             for p, expert in enumerate(layers):
                 deltas[p][-1][t] = out_bars[p]
                 for l in range(len(expert) - 1, 0, -1):  # into the layer below, times tanh' there
-                    below = deltas[p][l - 1][t]
-                    _matmul(deltas[p][l][t], expert[l][0], below)
-                    _times_tanh_derivative(below, H[p][l - 1][t])
-                zbar = _matmul(deltas[p][0][t], expert[0][0], zbars[p])
-                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbar, lam_t)
+                    torch.matmul(delta_steps[p][l][t], expert[l][0], out=delta_steps[p][l - 1][t])
+                    _times_tanh_derivative(deltas[p][l - 1][t], H[p][l - 1][t])
+                torch.matmul(delta_steps[p][0][t], expert[0][0], out=zbars_t[p])
+                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbars[p], lam_t)
             lam_next, lam_t = lam_t, lam_next
         flat = []
         for p, expert in enumerate(layers):
