@@ -43,9 +43,13 @@ def test_block_diagonal_time_gaussian_is_the_product_of_per_block_models():
     z = rng.standard_normal((12, 5, 7)) @ rng.standard_normal((7, 7))
     joint = TimeGaussian.fit(z, reg=1e-3, blocks=(3, 4))
     parts = [TimeGaussian.fit(z[..., :3], reg=1e-3), TimeGaussian.fit(z[..., 3:], reg=1e-3)]
-    x = torch.tensor(rng.standard_normal((4, 5, 7)))
+    x = torch.tensor(rng.standard_normal((4, 5, 7)), requires_grad=True)
     expected = parts[0].log_prob(x[..., :3]) + parts[1].log_prob(x[..., 3:])
-    np.testing.assert_allclose(joint.log_prob(x).numpy(), expected.numpy(), rtol=1e-12)
+    got = joint.log_prob(x)
+    np.testing.assert_allclose(got.detach().numpy(), expected.detach().numpy(), rtol=1e-12)
+    grad_got, = torch.autograd.grad(got.sum(), x)
+    grad_expected, = torch.autograd.grad(expected.sum(), x)
+    np.testing.assert_allclose(grad_got.numpy(), grad_expected.numpy(), rtol=1e-10, atol=1e-12)
     # The memory update keeps the blocks: cross-block covariances stay zero.
     joint.update(z[None, :6].repeat(2, 0)[0], 0.5)
     assert np.abs(joint.cov[:, :3, 3:]).max() == 0.0

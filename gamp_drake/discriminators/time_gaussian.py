@@ -14,9 +14,10 @@ from ..gaussian import LOG_2PI
 # run over independent samples and vectorize.
 
 @numba.njit(cache=True)
-def _log_prob_kernel(z, mean, precision, const, out, y):
+def _log_prob_kernel(z, mean, precision, const, lo, hi, out, y):
     """out[t,g,m] = const − ½ (z − μ)ᵀ P (z − μ) and y = P (z − μ) for z (T, D, G, M); the model
-    (T, G_model, ·) has G_model = G, or 1 to broadcast over the groups."""
+    (T, G_model, ·) has G_model = G, or 1 to broadcast over the groups. P is block-diagonal:
+    row d is nonzero in the columns lo[d] … hi[d] − 1 only (its block)."""
     T, D, G, M = z.shape
     diff = np.empty((D, M))
     quad = np.empty(M)
@@ -31,7 +32,7 @@ def _log_prob_kernel(z, mean, precision, const, out, y):
             for d in range(D):
                 for m in range(M):
                     y[t, d, g, m] = 0.0
-                for e in range(D):
+                for e in range(lo[d], hi[d]):
                     c = precision[t, gm, d, e]
                     for m in range(M):
                         y[t, d, g, m] += c * diff[e, m]
@@ -42,8 +43,10 @@ def _log_prob_kernel(z, mean, precision, const, out, y):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _moments_kernel(z, mean, cov):
-    """Mean (T, G, D) and biased covariance (T, G, D, D) over the sample axis of z (T, D, G, M)."""
+def _moments_kernel(z, lo, mean, cov):
+    """Mean (T, G, D) and biased covariance (T, G, D, D) over the sample axis of z (T, D, G, M),
+    the covariance within each block only (row d: columns lo[d] … d and their mirror; cov comes
+    zeroed)."""
     T, D, G, M = z.shape
     for t in range(T):
         for g in range(G):
@@ -53,7 +56,7 @@ def _moments_kernel(z, mean, cov):
                     acc += z[t, d, g, m]
                 mean[t, g, d] = acc / M
             for d in range(D):
-                for e in range(d + 1):
+                for e in range(lo[d], d + 1):
                     acc = 0.0
                     md, me = mean[t, g, d], mean[t, g, e]
                     for m in range(M):
@@ -115,7 +118,7 @@ class _StepLogProb(torch.autograd.Function):
         T, D, G, M = z_np.shape
         out = np.empty((T, G, M))
         y = np.empty_like(z_np)
-        _log_prob_kernel(z_np, model._mean, model._precision, model._const, out, y)
+        _log_prob_kernel(z_np, model._mean, model._precision, model._const, *model._spans, out, y)
         ctx.y = y
         return torch.from_numpy(out)
 
@@ -149,7 +152,7 @@ class _FusedGeneratorLoss(torch.autograd.Function):
         outs, scores = [], []
         for model in (q_data, q_samples):
             out, y = np.empty((T, G, M)), np.empty_like(z_np)
-            _log_prob_kernel(z_np, model._mean, model._precision, model._const, out, y)
+            _log_prob_kernel(z_np, model._mean, model._precision, model._const, *model._spans, out, y)
             outs.append(out)
             scores.append(y)
         loss, w_data, w_samples = generator_loss_and_step_weights(outs[0], outs[1], time_reduction)
@@ -210,7 +213,7 @@ class TimeGaussian:
         model = cls.__new__(cls)
         model.batched, model.reg = batched, np.asarray(reg, np.float64)
         model.blocks = _check_blocks(blocks, z_tm.shape[1])
-        mean, cov = _moments(z_tm)
+        mean, cov = _moments(z_tm, model.blocks)
         if shrinkage > 0.0:
             diag = np.einsum("...ii->...i", cov)
             cov = (1.0 - shrinkage) * cov
@@ -227,7 +230,7 @@ class TimeGaussian:
         if z_tm.shape[2] != self._mean.shape[1] or z_tm.shape[0] != self._mean.shape[0]:
             raise ValueError(f"z: expected {self._mean.shape[1]} groups of {self._mean.shape[0]} "
                              f"steps, got shape {tuple(z.shape)}")
-        new_mean, new_cov = _moments(z_tm)
+        new_mean, new_cov = _moments(z_tm, self.blocks)
         new_cov = new_cov + self._reg_matrix(z_tm.shape[1])
         if memory == 0.0:
             self._set(new_mean, new_cov)
@@ -241,17 +244,24 @@ class TimeGaussian:
         return self
 
     def _set(self, mean_tm, cov_tm):
-        """Store time-major (T, G, ·) moments and precompute precisions and normalizers."""
+        """Store time-major (T, G, ·) moments and precompute precisions and normalizers, block by
+        block (a block-diagonal covariance's factorization costs Σ d_b³, not D³)."""
         self._mean = np.ascontiguousarray(mean_tm)
         self._cov = np.ascontiguousarray(cov_tm)
         if self.blocks is not None:
             self._cov = self._cov * _block_mask(self.blocks)
         T, G, D, _ = self._cov.shape
-        self._precision = np.empty_like(self._cov)
-        half_logdet = np.empty((T, G))
-        if not _precision_kernel(self._cov.reshape(T * G, D, D), self._precision.reshape(T * G, D, D),
-                                 half_logdet.reshape(T * G)):
-            raise np.linalg.LinAlgError("cov: a covariance is not positive definite; raise reg")
+        self._spans = _block_spans(self.blocks, D)
+        self._precision = np.zeros_like(self._cov)
+        half_logdet = np.zeros((T, G))
+        edges = np.cumsum((0,) + (self.blocks or (D,)))
+        for a, b in zip(edges[:-1], edges[1:]):
+            block = np.ascontiguousarray(self._cov[..., a:b, a:b]).reshape(T * G, b - a, b - a)
+            precision, block_logdet = np.empty_like(block), np.empty(T * G)
+            if not _precision_kernel(block, precision, block_logdet):
+                raise np.linalg.LinAlgError("cov: a covariance is not positive definite; raise reg")
+            self._precision[..., a:b, a:b] = precision.reshape(T, G, b - a, b - a)
+            half_logdet += block_logdet.reshape(T, G)
         self._const = -half_logdet - 0.5 * self._mean.shape[-1] * LOG_2PI
 
     def _reg_matrix(self, dim: int):
@@ -315,6 +325,13 @@ def _check_blocks(blocks, dim: int):
     return blocks
 
 
+def _block_spans(blocks, dim: int):
+    """(lo, hi) (D,) int arrays: coordinate d's block is lo[d] … hi[d] − 1 (one block: all)."""
+    edges = np.cumsum((0,) + (blocks or (dim,)))
+    ids = np.repeat(np.arange(len(edges) - 1), np.diff(edges))
+    return edges[ids].astype(np.int64), edges[ids + 1].astype(np.int64)
+
+
 def _block_mask(blocks) -> np.ndarray:
     ids = np.repeat(np.arange(len(blocks)), blocks)
     return (ids[:, None] == ids[None, :]).astype(np.float64)
@@ -359,12 +376,13 @@ def _time_major(z, check: bool = True):
     return z.transpose(2, 3, 0, 1), batched
 
 
-def _moments(z_tm):
-    """Mean (T, G, D) and biased covariance (T, G, D, D) over the sample axis of (T, D, G, M)."""
+def _moments(z_tm, blocks=None):
+    """Mean (T, G, D) and biased covariance (T, G, D, D) over the sample axis of (T, D, G, M)
+    (with blocks: within each block, zero between blocks)."""
     z_tm = np.ascontiguousarray(z_tm, dtype=np.float64)
     T, D, G, M = z_tm.shape
-    mean, cov = np.empty((T, G, D)), np.empty((T, G, D, D))
-    _moments_kernel(z_tm, mean, cov)
+    mean, cov = np.empty((T, G, D)), np.zeros((T, G, D, D))
+    _moments_kernel(z_tm, _block_spans(blocks, D)[0], mean, cov)
     # Any NaN or inf sample propagates into its step's mean: one cheap check on the moments.
     if not np.isfinite(mean).all():
         raise ValueError("z: non-finite values (a rollout diverged?)")
