@@ -71,9 +71,10 @@ class LettersConfig:
     # marginals of u as well (eq. 5's [ξ, u]) forbids the noise that produces the demonstrations'
     # state spread (measured on G: sample spread 18 % of the demos' with [ξ, u], 58 % with ξ).
     # q_data's covariances are shrunk 30 % towards their diagonals (13 demos in 4-D; measured on
-    # the 14 letters: mean BD in theta1 0.475 → 0.363).
+    # the 14 letters: mean BD in theta1 0.475 → 0.363). Eq. 8's sum over the steps, not their mean
+    # (measured over 14 letters × 3 seeds: lower BD at every iteration count, docs/design.md).
     algorithm: Algorithm1Config = field(
-        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3))
+        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum"))
     # gamp_nn: the same trainer and budget, D_q alone first, then D_q · D_φ (eq. 8).
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
 

@@ -71,9 +71,10 @@ class FitConfig:
     kp_max_factor: float = 0.1
     kv_max_factor: float = 1.5
     # Algorithm 1: state features and q_data shrinkage 0.3 (measured on the 14 letters: mean BD
-    # θ1 0.475 → 0.363; [ξ, u] features left 18 % of the demos' spread on G, ξ 58 %).
+    # θ1 0.475 → 0.363; [ξ, u] features left 18 % of the demos' spread on G, ξ 58 %); eq. 8's sum
+    # over steps (lower BD than the time average on 83–95 % of the letters × seeds, docs/design.md).
     algorithm: Algorithm1Config = field(
-        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3))
+        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum"))
     # Time-independent kinds (MLP, product): the moving-object experiment's settings.
     hidden: tuple[int, ...] = (150, 150)
     covariance: str = "expm"
