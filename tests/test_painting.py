@@ -53,6 +53,8 @@ def test_block_diagonal_time_gaussian_is_the_product_of_per_block_models():
     # The memory update keeps the blocks: cross-block covariances stay zero.
     joint.update(z[None, :6].repeat(2, 0)[0], 0.5)
     assert np.abs(joint.cov[:, :3, 3:]).max() == 0.0
+    with pytest.raises(ValueError, match="features"):
+        joint.update(z[..., :6], 0.5)
     with pytest.raises(ValueError, match="blocks"):
         TimeGaussian.fit(z, blocks=(3, 3))
 

@@ -227,9 +227,10 @@ class TimeGaussian:
         if not 0.0 <= memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {memory}")
         z_tm, _ = _time_major(z)
-        if z_tm.shape[2] != self._mean.shape[1] or z_tm.shape[0] != self._mean.shape[0]:
+        if (z_tm.shape[2] != self._mean.shape[1] or z_tm.shape[0] != self._mean.shape[0]
+                or z_tm.shape[1] != self.dim):
             raise ValueError(f"z: expected {self._mean.shape[1]} groups of {self._mean.shape[0]} "
-                             f"steps, got shape {tuple(z.shape)}")
+                             f"steps of {self.dim} features, got shape {tuple(z.shape)}")
         new_mean, new_cov = _moments(z_tm, self.blocks)
         new_cov = new_cov + self._reg_matrix(z_tm.shape[1])
         if memory == 0.0:

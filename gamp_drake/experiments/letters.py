@@ -308,26 +308,32 @@ def run_letters(config: LettersConfig, out: str | Path | None = None, plots: str
     return results
 
 
-def train_with_curve(trainer, demos, config: LettersConfig, progress: bool = True) -> dict:
+def train_with_curve(trainer, demos, config: LettersConfig, progress: bool = True) -> tuple[dict, float]:
     """Train within the config's budget (seconds and/or iteration cap), pausing at each of
     config.curve_iterations the budget reaches to evaluate the policy in the paper's
-    environments (the evaluation is off the clock); {str(count): metrics per environment}."""
-    curve = {}
+    environments (the evaluation is off the clock); ({str(count): metrics per environment}, the
+    evaluations' seconds). Counts are steps taken, rejected ones included, as train() counts them."""
+    curve, evaluation_seconds, steps = {}, 0.0, [0]
+
+    def count_step(_trainer):
+        steps[0] += 1
 
     def left():
         return None if config.seconds is None else max(0.0, config.seconds - sum(trainer.history["seconds"]))
     for count in config.curve_iterations:
         if config.iterations is not None and count > config.iterations or left() == 0.0:
             break
-        trainer.train(iterations=count - trainer.iteration, seconds=left(), progress=progress)
-        if trainer.iteration < count:  # the clock ran out first
+        trainer.train(iterations=count - steps[0], seconds=left(), progress=progress, callback=count_step)
+        if steps[0] < count:  # the clock ran out first
             break
+        start = time.perf_counter()
         curve[str(count)] = evaluate_sampler(generator_sampler(trainer.generator), demos,
                                              n_samples=config.n_eval_samples, seed=config.seed + 1)
-    if left() != 0.0 and (config.iterations is None or trainer.iteration < config.iterations):
-        trainer.train(iterations=None if config.iterations is None else config.iterations - trainer.iteration,
+        evaluation_seconds += time.perf_counter() - start
+    if left() != 0.0 and (config.iterations is None or steps[0] < config.iterations):
+        trainer.train(iterations=None if config.iterations is None else config.iterations - steps[0],
                       seconds=left(), progress=progress)
-    return curve
+    return curve, evaluation_seconds
 
 
 def summarize_curve(per_letter_curves: dict) -> dict:
@@ -360,7 +366,7 @@ def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress
             generators[method] = trainer.generator
         elif method == "gamp":
             trainer = build_gamp(demos, config)
-            curve = train_with_curve(trainer, demos, config, progress)
+            curve, curve_seconds = train_with_curve(trainer, demos, config, progress)
             if config.curve_iterations:
                 part["gamp_curve"] = curve
             part["iterations"] = trainer.iteration
@@ -376,7 +382,7 @@ def _run_letter(name, demos, config: LettersConfig, plots, checkpoints, progress
             generators[method] = fit_baseline(method, demos, config)
             if method == "promp_pd":
                 part["promp_pd_gains"] = generators[method].gains
-        fit_seconds[method] = time.perf_counter() - start
+        fit_seconds[method] = time.perf_counter() - start - (curve_seconds if method == "gamp" else 0.0)
     if "gamp" in fit_seconds:
         part["setup_seconds"] = fit_seconds["gamp"] - part["train_seconds"]
     part["fit_seconds"] = fit_seconds

@@ -217,6 +217,8 @@ class ProductTrajectoryGenerator(TrajectoryGenerator):
         from ..taskspaces.maps import task_space_accelerations, task_space_states
         if not self.with_commands:
             return torch.cat([z for z, _ in task_space_states(self.discriminator_maps, states, contexts)], -1)
+        if controls is None:
+            raise ValueError("controls: features='state_control' needs the commands with the states")
         pairs = task_space_accelerations(self.discriminator_maps, states, controls, contexts)
         return torch.cat([torch.cat([z, ydd], -1) for z, ydd in pairs], -1)
 
