@@ -63,6 +63,11 @@ def cases():
         SimpleIntegrator(2, 0.05), ctx2)
     yield ("product without context", ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2, hidden=(5, 5)),
            DoubleIntegrator(2, 0.05), None)
+    # Two experts of one shape (one batched product per layer) beside one of another.
+    mixed = [MLPGaussianPolicy(4, 2, hidden=(6, 5)), MLPGaussianPolicy(4, 2, hidden=(7,), covariance="cholesky"),
+             MLPGaussianPolicy(4, 2, hidden=(6, 5))]
+    yield ("product of experts of two shapes", ProductOfPolicies([IdentityMap(2), ObjectFrameMap(2), fixed], mixed, 4,
+                                                                 context_dim=6), DoubleIntegrator(2, 0.05), ctx2)
 
 
 @pytest.mark.parametrize("name, policy, dynamics, context", list(cases()), ids=[c[0] for c in cases()])

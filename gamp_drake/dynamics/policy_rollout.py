@@ -31,6 +31,17 @@ def _jacobi_eigh(A, Q, lam, W):
     """Eigenvalues lam and eigenvectors Q (columns) of the symmetric A (d, d) by cyclic Jacobi
     rotations; W is scratch (d, d). A is not modified."""
     d = A.shape[0]
+    if d == 2:  # one rotation is exact: skip the sweeps' loops and convergence test (7× faster)
+        a, b, c = A[0, 0], A[0, 1], A[1, 1]
+        t = 0.0
+        if b != 0.0:
+            theta = (c - a) / (2.0 * b)
+            t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+        cs = 1.0 / math.sqrt(t * t + 1.0)
+        sn = t * cs
+        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = cs, sn, -sn, cs
+        lam[0], lam[1] = a - t * b, c + t * b
+        return
     for i in range(d):
         for j in range(d):
             W[i, j] = A[i, j]
@@ -89,14 +100,20 @@ def _expm_from_eigh(Q, lam, scale, out):
 @numba.njit(cache=True)
 def _expm_adjoint(Q, lam, scale, Kbar, Fbar, W):
     """For K = expm(scale · F) with F = Q diag(λ) Qᵀ: Fbar = scale · Q ((Qᵀ K̄ Q) ∘ G) Qᵀ with
-    G_ij = (e^{s λ_i} − e^{s λ_j}) / (s λ_i − s λ_j) (e^{s λ_i} on ties), K̄ symmetrized."""
+    G_ij = (e^{s λ_i} − e^{s λ_j}) / (s λ_i − s λ_j) (e^{s λ_i} on ties), K̄ symmetrized.
+    Kbar is overwritten (scratch of the d³ products)."""
     d = Q.shape[0]
-    for i in range(d):  # W = Qᵀ sym(K̄) Q
+    for a in range(d):  # Fbar = sym(K̄) Q
+        for j in range(d):
+            acc = 0.0
+            for b in range(d):
+                acc += (Kbar[a, b] + Kbar[b, a]) * Q[b, j]
+            Fbar[a, j] = 0.5 * acc
+    for i in range(d):  # W = Qᵀ Fbar
         for j in range(d):
             acc = 0.0
             for a in range(d):
-                for b in range(d):
-                    acc += Q[a, i] * 0.5 * (Kbar[a, b] + Kbar[b, a]) * Q[b, j]
+                acc += Q[a, i] * Fbar[a, j]
             W[i, j] = acc
     for i in range(d):  # G is symmetric: each pair once
         for j in range(i + 1):
@@ -109,12 +126,17 @@ def _expm_adjoint(Q, lam, scale, Kbar, Fbar, W):
             W[i, j] *= g
             if j < i:
                 W[j, i] *= g
+    for i in range(d):  # Kbar = W Qᵀ, then Fbar = scale · Q Kbar
+        for b in range(d):
+            acc = 0.0
+            for j in range(d):
+                acc += W[i, j] * Q[b, j]
+            Kbar[i, b] = acc
     for a in range(d):
         for b in range(d):
             acc = 0.0
             for i in range(d):
-                for j in range(d):
-                    acc += Q[a, i] * W[i, j] * Q[b, j]
+                acc += Q[a, i] * Kbar[i, b]
             Fbar[a, b] = scale * acc
 
 
@@ -630,6 +652,10 @@ class _PolicyArrays:
         self.cols = tuple(np.ascontiguousarray(e._tril[1].numpy()) for e in experts)
         self.widths = [(e.input_mean.shape[0], e.control_dim + e._tril.shape[1]) for e in experts]
         self.hidden = [tuple(e.hidden) for e in experts]
+        # Experts of the same layer shapes run as one batched product per layer (one call, not one
+        # per expert): the groups' members in expert order.
+        shapes = [(w, h) for w, h in zip(self.widths, self.hidden)]
+        self.groups = [[p for p, s in enumerate(shapes) if s == shape] for shape in dict.fromkeys(shapes)]
         if self.kind in (1, 2):
             self.maps = policy.task_maps
             self.control_scale = 1.0 / policy.mass if policy.control == "force" else 1.0
@@ -639,15 +665,16 @@ class _PolicyArrays:
         self.context_dim = policy.context_dim
 
     def layers(self):
-        """Per expert, [(W, Wᵀ contiguous, b)] of its layers as torch tensors of network_dtype (in
-        float64, W and b share the parameters' memory)."""
+        """Per group of experts (`groups`), [(W (G, out, in), Wᵀ (G, in, out) contiguous, b (G, 1, out))]
+        of its layers stacked over the members, as torch tensors of network_dtype."""
         dtype = getattr(torch, self.network_dtype.name)
         out = []
-        for linears in self._linears:
+        for members in self.groups:
             entries = []
-            for layer in linears:
-                W = layer.weight.detach().to(dtype)
-                entries.append((W, W.T.contiguous(), layer.bias.detach().to(dtype)))
+            for l in range(len(self._linears[members[0]])):
+                W = torch.stack([self._linears[p][l].weight.detach() for p in members]).to(dtype)
+                b = torch.stack([self._linears[p][l].bias.detach() for p in members]).to(dtype)
+                entries.append((W, W.transpose(1, 2).contiguous(), b.unsqueeze(1)))
             out.append(entries)
         return out
 
@@ -664,24 +691,27 @@ class _PolicyArrays:
 
 @numba.njit(cache=True)
 def _times_tanh_derivative(delta, h):
-    """delta *= 1 − h² (tanh' at the layer's output h), in place."""
-    N, M = delta.shape
-    for i in range(N):
-        for j in range(M):
-            delta[i, j] *= 1.0 - h[i, j] * h[i, j]
+    """delta *= 1 − h² (tanh' at the layer's output h), in place; (G, N, M), strided."""
+    G, N, M = delta.shape
+    for g in range(G):
+        for i in range(N):
+            for j in range(M):
+                delta[g, i, j] *= 1.0 - h[g, i, j] * h[g, i, j]
 
 
 def _steps(array):
-    """Torch views of array[t] (T, …) for every step, made in one call: the layers run through
-    torch's BLAS (MKL: faster than numpy's at these sizes) on the numba kernels' numpy arrays,
-    and a per-step torch.from_numpy costs as much as a small product's overhead."""
-    return torch.from_numpy(array).unbind(0)
+    """Torch views of array[:, t] (G, T, …) for every step, made in one call: the layers run
+    through torch's BLAS (MKL: faster than numpy's at these sizes) on the numba kernels' numpy
+    arrays, and a per-step torch.from_numpy costs as much as a small product's overhead. Each
+    member's (T, …) block stays contiguous for the kernels; the step views are strided batches."""
+    return torch.from_numpy(array).unbind(1)
 
 
 class _CompiledRollout(torch.autograd.Function):
-    """One call for the whole rollout: per step, the experts' layers as BLAS products and torch's
-    vectorized tanh over all samples (numba's scalar tanh costs 10× more), and the compiled
-    per-sample algebra; backwards, the compiled adjoint of that algebra and the layers' products."""
+    """One call for the whole rollout: per step, each group of experts' layers as one batched
+    BLAS product over all samples and torch's vectorized tanh (numba's scalar tanh costs 10× more),
+    and the compiled per-sample algebra; backwards, the compiled adjoint of that algebra and the
+    layers' products."""
 
     @staticmethod
     def forward(ctx, arrays, dynamics, xi0, eps, eta, sigma, context, *parameters):
@@ -689,36 +719,45 @@ class _CompiledRollout(torch.autograd.Function):
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
         dtype = arrays.network_dtype
-        layers = arrays.layers()  # per expert: [(W, Wᵀ, b)]
+        layers = arrays.layers()  # per group: [(W, Wᵀ, b)]
         Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
-        H = [[np.empty((T, N, h), dtype) for h in hidden] for hidden in arrays.hidden]
-        Outs = tuple(np.empty((T, N, m)) for _, m in arrays.widths)  # the heads' outputs, float64 for the algebra
-        heads = [torch.empty((N, m), dtype=layers[p][-1][0].dtype) for p, (_, m) in enumerate(arrays.widths)]
-        Zins = tuple(np.empty((T, N, w), dtype) for w, _ in arrays.widths)
-        H_steps = [[_steps(a) for a in Hp] for Hp in H]
-        out_steps = [_steps(a) for a in Outs]
-        in_steps = [_steps(a) for a in Zins]
+        groups = arrays.groups
+        # Per group (G members, one shape): inputs, hidden outputs and heads as (G, T, N, ·); the
+        # heads in float64 for the algebra (written through a network_dtype buffer otherwise).
+        width = lambda g: arrays.widths[groups[g][0]]
+        Zin = [np.empty((len(ps), T, N, width(g)[0]), dtype) for g, ps in enumerate(groups)]
+        H = [[np.empty((len(ps), T, N, h), dtype) for h in arrays.hidden[ps[0]]] for ps in groups]
+        Out = [np.empty((len(ps), T, N, width(g)[1])) for g, ps in enumerate(groups)]
         same_dtype = dtype == np.float64
+        heads = [None if same_dtype else torch.empty((len(ps), N, width(g)[1]), dtype=getattr(torch, dtype.name))
+                 for g, ps in enumerate(groups)]
+        member = {p: (g, j) for g, ps in enumerate(groups) for j, p in enumerate(ps)}
+        Outs = tuple(Out[member[p][0]][member[p][1]] for p in range(len(arrays.widths)))  # per expert (T, N, m)
+        Zins = tuple(Zin[member[p][0]][member[p][1]] for p in range(len(arrays.widths)))
+        in_steps = [_steps(a) for a in Zin]
+        H_steps = [[_steps(a) for a in Hg] for Hg in H]
+        out_steps = [_steps(a) for a in Out]
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         ok = True
         for t in range(T):
-            for p, expert in enumerate(layers):
+            for p in range(len(Zins)):
                 _inputs(arrays.kind, p, X[t], Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale, Zins[p][t])
-                h = in_steps[p][t]
-                for l, (_, WT, bias) in enumerate(expert[:-1]):
-                    out = H_steps[p][l][t]
-                    torch.addmm(bias, h, WT, out=out)
+            for g, group in enumerate(layers):
+                h = in_steps[g][t]
+                for l, (_, WT, bias) in enumerate(group[:-1]):
+                    out = H_steps[g][l][t]
+                    torch.baddbmm(bias, h, WT, out=out)
                     out.tanh_()
                     h = out
-                _, WT, bias = expert[-1]
+                _, WT, bias = group[-1]
                 if same_dtype:
-                    torch.addmm(bias, h, WT, out=out_steps[p][t])
+                    torch.baddbmm(bias, h, WT, out=out_steps[g][t])
                 else:
-                    out_steps[p][t].copy_(torch.addmm(bias, h, WT, out=heads[p]))
+                    out_steps[g][t].copy_(torch.baddbmm(bias, h, WT, out=heads[g]))
             if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
                                  Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
                                  factors):
@@ -726,12 +765,12 @@ class _CompiledRollout(torch.autograd.Function):
                 break
         if not ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
-        ctx.saved = (arrays, layers, A, B, Js, eps, H, Outs, Zins, factors)
+        ctx.saved = (arrays, layers, A, B, Js, eps, H, Outs, Zin, factors, member)
         return torch.from_numpy(X), torch.from_numpy(U)
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
-        arrays, layers, A, B, Js, eps, H, Outs, Zins, factors = ctx.saved
+        arrays, layers, A, B, Js, eps, H, Outs, Zin, factors, member = ctx.saved
         T, N, du = eps.shape
         n = A.shape[0]
         GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
@@ -739,33 +778,40 @@ class _CompiledRollout(torch.autograd.Function):
         # dL/d(pre-activation) of every layer at every step, kept for one weight-gradient product
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
         dtype = arrays.network_dtype
-        deltas = [[np.empty((T, N, W.shape[0]), dtype) for W, _, _ in expert] for expert in layers]
-        delta_steps = [[_steps(a) for a in expert] for expert in deltas]
+        deltas = [[np.empty((W.shape[0], T, N, W.shape[1]), dtype) for W, _, _ in group] for group in layers]
+        delta_steps = [[_steps(a) for a in group] for group in deltas]
         out_bars = tuple(np.empty((N, m)) for _, m in arrays.widths)
-        zbars = tuple(np.empty((N, w), dtype) for w, _ in arrays.widths)
+        zbars = [np.empty((group[0][0].shape[0], N, group[0][0].shape[2]), dtype) for group in layers]
         zbars_t = [torch.from_numpy(z) for z in zbars]
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
                            arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
                            factors, out_bars, lam_t)
-            for p, expert in enumerate(layers):
-                deltas[p][-1][t] = out_bars[p]
-                for l in range(len(expert) - 1, 0, -1):  # into the layer below, times tanh' there
-                    torch.matmul(delta_steps[p][l][t], expert[l][0], out=delta_steps[p][l - 1][t])
-                    _times_tanh_derivative(deltas[p][l - 1][t], H[p][l - 1][t])
-                torch.matmul(delta_steps[p][0][t], expert[0][0], out=zbars_t[p])
-                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbars[p], lam_t)
+            for p, (g, j) in member.items():
+                deltas[g][-1][j, t] = out_bars[p]
+            for g, group in enumerate(layers):
+                for l in range(len(group) - 1, 0, -1):  # into the layer below, times tanh' there
+                    torch.bmm(delta_steps[g][l][t], group[l][0], out=delta_steps[g][l - 1][t])
+                    _times_tanh_derivative(deltas[g][l - 1][:, t], H[g][l - 1][:, t])
+                torch.bmm(delta_steps[g][0][t], group[0][0], out=zbars_t[g])
+            for p, (g, j) in member.items():
+                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbars[g][j], lam_t)
             lam_next, lam_t = lam_t, lam_next
+        grads = {}
+        for g, group in enumerate(layers):
+            G = group[0][0].shape[0]
+            for l in range(len(group)):
+                below = Zin[g] if l == 0 else H[g][l - 1]
+                delta_t = torch.from_numpy(deltas[g][l].reshape(G, T * N, -1)).transpose(1, 2)
+                grad_W = torch.bmm(delta_t, torch.from_numpy(below.reshape(G, T * N, -1))).to(torch.float64)
+                grad_b = torch.matmul(delta_t, torch.ones(T * N, dtype=delta_t.dtype)).to(torch.float64)  # one BLAS pass
+                for j, p in enumerate(arrays.groups[g]):
+                    grads[p, l] = (grad_W[j], grad_b[j])
         flat = []
-        for p, expert in enumerate(layers):
-            for l in range(len(expert)):
-                below = Zins[p] if l == 0 else H[p][l - 1]
-                delta = deltas[p][l].reshape(T * N, -1)
-                delta_t = torch.from_numpy(delta).T
-                grad_W = delta_t @ torch.from_numpy(below.reshape(T * N, -1))
-                grad_b = torch.mv(delta_t, torch.ones(T * N, dtype=delta_t.dtype))  # one BLAS pass, like grad_W
-                flat += [grad_W.to(torch.float64), grad_b.to(torch.float64)]
+        for p in range(len(arrays.widths)):  # the parameters' order: per expert, per layer, weight then bias
+            for l in range(len(layers[member[p][0]])):
+                flat += list(grads[p, l])
         return (None,) * 7 + tuple(flat)
 
 
