@@ -255,7 +255,7 @@ class TimeGaussian:
         self._spans = _block_spans(self.blocks, D)
         self._precision = np.zeros_like(self._cov)
         half_logdet = np.zeros((T, G))
-        edges = np.cumsum((0,) + (self.blocks or (D,)))
+        edges = _block_edges(self.blocks, D)
         for a, b in zip(edges[:-1], edges[1:]):
             block = np.ascontiguousarray(self._cov[..., a:b, a:b]).reshape(T * G, b - a, b - a)
             precision, block_logdet = np.empty_like(block), np.empty(T * G)
@@ -326,9 +326,14 @@ def _check_blocks(blocks, dim: int):
     return blocks
 
 
+def _block_edges(blocks, dim: int) -> np.ndarray:
+    """The blocks' boundaries 0 = e_0 < e_1 < … < e_B = D (one block: [0, D])."""
+    return np.cumsum((0,) + (blocks or (dim,)))
+
+
 def _block_spans(blocks, dim: int):
     """(lo, hi) (D,) int arrays: coordinate d's block is lo[d] … hi[d] − 1 (one block: all)."""
-    edges = np.cumsum((0,) + (blocks or (dim,)))
+    edges = _block_edges(blocks, dim)
     ids = np.repeat(np.arange(len(edges) - 1), np.diff(edges))
     return edges[ids].astype(np.int64), edges[ids + 1].astype(np.int64)
 

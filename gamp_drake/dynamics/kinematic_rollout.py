@@ -474,7 +474,7 @@ def _rollout_backward(kinds, dims, has_pose, fR, fp, axes, Kx, Kx2, JA, off, Rl,
             Jp, Zp, Mrot, Wm, Rw = st[9][i, t], st[10][i, t], st[11][i, t], st[12][i, t], st[13][i, t]
             L, mu, v = st[14][i, t], st[15][i, t], st[16][i, t]
             _costate(A, B, GX[t, i], GU[t, i], lam_next, last, lam, ubar)
-            if with_commands:  # ÿ_p = J_p u + b_p: ū += J_pᵀ ÿ̄_p
+            if with_commands:  # ÿ_p = J_p u + b_p: ū += J_pᵀ ÿ̄_p (u recomputed: cheaper than a kept copy of U)
                 for c in range(n):
                     u[c] = mu[c] + v[c]
                 col = 0
