@@ -397,6 +397,13 @@ def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
 
 
 @numba.njit(cache=True)
+def _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins):
+    """Every expert's input at step t into Zins[p][t] (one call per step, not one per expert)."""
+    for p in range(len(Zins)):
+        _inputs(kind, p, X[t], Js, offsets, context, dims, in_mean, in_scale, Zins[p][t])
+
+
+@numba.njit(cache=True)
 def _expert_scratch(dims):
     """The largest expert width and the per-expert scratch of a factorization that the adjoint
     does not read (_sample_factors keeps the rest): E and T⁻¹, (P, dmax, dmax)."""
@@ -501,7 +508,7 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_
 @numba.njit(cache=True)
 def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
                    A, B, eps, GX, GU, lam_next, Outs, factors, out_bars, lam_t):
-    """The adjoint of step t's algebra: dL/d(head outputs) of each expert into out_bars (N, m_p),
+    """The adjoint of step t's algebra: dL/d(head outputs) of each expert into out_bars[p][t] (N, m_p),
     from ū_t = dL/dU[t] + Bᵀ λ_{t+1}; lam_t = dL/dX[t] + Aᵀ λ_{t+1} (the networks' part is added
     by _add_input_adjoint)."""
     T, N, du = eps.shape
@@ -519,7 +526,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
         _costate(A, B, GX[t, i], GU[t, i], lam_next[i], last, lam_t[i], ubar)
         if kind == 0:  # the factor S = L of Σ and expm's eigendecomposition, as the forward left them
             out_row = Outs[0][t, i]
-            ob = out_bars[0][i]
+            ob = out_bars[0][t, i]
             L, Q, lam_ = FL[t, i], FQ[t, i, 0, :du, :du], Flam[t, i, 0, :du]
             for a in range(du):
                 ob[a] = out_scale[0][a] * ubar[a]
@@ -544,7 +551,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control
         for p in range(P):
             dp = dims[p]
             out_row = Outs[p][t, i]
-            ob = out_bars[p][i]
+            ob = out_bars[p][t, i]
             J = Js[p][i]
             for a in range(dp):  # A r̄ and P A r̄ (A = scale · J)
                 acc = 0.0
@@ -600,6 +607,13 @@ def _add_input_adjoint(kind, p, dims, in_scale, Js, zbar, lam_t):
             for j in range(d):
                 lam_t[i, j] += J[i, a, j] * gy
                 lam_t[i, d + j] += J[i, a, j] * gyd
+
+
+@numba.njit(cache=True)
+def _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t):
+    """lam_t += dL/dX[t] through every expert's input, from zbars[p] (N, in_p)."""
+    for p in range(len(zbars)):
+        _add_input_adjoint(kind, p, dims, in_scale, Js, zbars[p], lam_t)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -744,8 +758,7 @@ class _CompiledRollout(torch.autograd.Function):
         factors = _sample_factors(T, N, arrays.dims, du)
         ok = True
         for t in range(T):
-            for p in range(len(Zins)):
-                _inputs(arrays.kind, p, X[t], Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale, Zins[p][t])
+            _inputs_all(arrays.kind, t, X, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale, Zins)
             for g, group in enumerate(layers):
                 h = in_steps[g][t]
                 for l, (_, WT, bias) in enumerate(group[:-1]):
@@ -780,23 +793,22 @@ class _CompiledRollout(torch.autograd.Function):
         dtype = arrays.network_dtype
         deltas = [[np.empty((W.shape[0], T, N, W.shape[1]), dtype) for W, _, _ in group] for group in layers]
         delta_steps = [[_steps(a) for a in group] for group in deltas]
-        out_bars = tuple(np.empty((N, m)) for _, m in arrays.widths)
+        # The algebra's adjoint writes each expert's head gradient straight into its deltas.
+        head_deltas = tuple(deltas[g][-1][j] for g, j in (member[p] for p in range(len(arrays.widths))))
         zbars = [np.empty((group[0][0].shape[0], N, group[0][0].shape[2]), dtype) for group in layers]
         zbars_t = [torch.from_numpy(z) for z in zbars]
+        expert_zbars = tuple(zbars[g][j] for g, j in (member[p] for p in range(len(arrays.widths))))
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
                            arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
-                           factors, out_bars, lam_t)
-            for p, (g, j) in member.items():
-                deltas[g][-1][j, t] = out_bars[p]
+                           factors, head_deltas, lam_t)
             for g, group in enumerate(layers):
                 for l in range(len(group) - 1, 0, -1):  # into the layer below, times tanh' there
                     torch.bmm(delta_steps[g][l][t], group[l][0], out=delta_steps[g][l - 1][t])
                     _times_tanh_derivative(deltas[g][l - 1][:, t], H[g][l - 1][:, t])
                 torch.bmm(delta_steps[g][0][t], group[0][0], out=zbars_t[g])
-            for p, (g, j) in member.items():
-                _add_input_adjoint(arrays.kind, p, arrays.dims, arrays.in_scale, Js, zbars[g][j], lam_t)
+            _input_adjoints_all(arrays.kind, arrays.dims, arrays.in_scale, Js, expert_zbars, lam_t)
             lam_next, lam_t = lam_t, lam_next
         grads = {}
         for g, group in enumerate(layers):
