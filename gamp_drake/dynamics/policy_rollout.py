@@ -11,7 +11,8 @@ every weight and bias. Matrix exponentials of the symmetric covariance parameter
 Jacobi eigendecomposition (exact for 2 × 2 in one rotation) and their adjoint through the
 divided differences of exp on the eigenvalues.
 
-Layout: sample-major, (T, N, ·) arrays; float64.
+Layout: the algebra's arrays (T, N, ·), float64; the layers' (G, T, N, ·) per group of experts
+of one shape, in the network's dtype (one batched product per layer and step).
 """
 
 from __future__ import annotations
@@ -645,8 +646,9 @@ def compiled_rollout_supports(policy, dynamics) -> bool:
 
 
 class _PolicyArrays:
-    """The policy's layers, normalizations and covariance layout as numpy (views of the live
-    parameters: no copy), and its parameters in a fixed order for the gradients."""
+    """The policy's normalizations and covariance layout as numpy, its layers stacked per group
+    of experts (`layers`, copied at each call), and its parameters in a fixed order for the
+    gradients."""
 
     def __init__(self, policy, network_precision: str = "float64"):
         self.kind, experts = _experts_of(policy)
