@@ -314,6 +314,13 @@ def test_panda_draw_config_names_bad_fields(data_dir):
     assert setup.push == {"n_pushes": 2, "magnitude": 30.0, "duration": 0.1}
 
 
+def test_panda_draw_single_model_seeds_are_apart_across_run_seeds():
+    from gamp_drake.experiments.panda_draw import PandaDrawConfig
+    singles = [PandaDrawConfig(seed=s).single_model_seed(k) for s in range(3) for k in range(3)]
+    assert len(set(singles)) == 9 and min(singles) >= 1_000  # no two runs share an initialization
+    assert PandaDrawConfig(seed=2).single_model_seed(0) == 1_002
+
+
 @pytest.mark.slow
 def test_simulation_in_the_loop_tutorial_runs_top_to_bottom(monkeypatch, tmp_path):
     import runpy

@@ -81,6 +81,8 @@ class PandaDrawConfig:
         if self.single_model_inits < 0:
             raise ValueError(f"single_model_inits: expected ≥ 0, got {self.single_model_inits}")
         self.algorithm(self.ensemble, self.seed)  # the executions' counts validated before any work
+        if self.single_model_inits:
+            self.algorithm(1, self.single_model_seed(self.single_model_inits - 1))
         if not (self.push_force >= 0 and self.push_duration > 0):
             raise ValueError(f"push_force, push_duration: expected ≥ 0 N and > 0 s, got {self.push_force}, "
                              f"{self.push_duration}")
@@ -89,6 +91,11 @@ class PandaDrawConfig:
                              f"'push' is expected, got {self.environment!r}")
         if self.control_policy_steps < 1 or self.control_dynamics_steps < 1:
             raise ValueError("control_policy_steps and control_dynamics_steps: expected ≥ 1")
+
+    def single_model_seed(self, k: int) -> int:
+        """The seed of the single-model comparison's k-th initialization: apart from every run's
+        ensemble seed and from the other seeds' initializations (for seeds below 1,000)."""
+        return self.seed + 1_000 * (k + 1)
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
@@ -236,9 +243,9 @@ def run_panda_draw(config: PandaDrawConfig, out, progress: bool = False, log=pri
 
     def single_unit(k):
         log(f"single model, initialization {k}")
-        single, _ = run_loop(demos, setup, config.algorithm(1, config.seed + 1 + k, surface),
+        single, _ = run_loop(demos, setup, config.algorithm(1, config.single_model_seed(k), surface),
                              config.single_model_iterations, executor, progress, log)
-        results["units"][f"single_{k}"] = {"seed": config.seed + 1 + k, "iterations": single.history}
+        results["units"][f"single_{k}"] = {"seed": config.single_model_seed(k), "iterations": single.history}
 
     def push_control_unit():
         log("push control: the first update with and without the pushes (same policy and seeds)")
