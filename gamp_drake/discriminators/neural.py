@@ -82,7 +82,7 @@ class NeuralDiscriminator:
         with torch.random.fork_rng():  # seeded weights, the caller's random stream untouched
             torch.manual_seed(self.config.seed)
             self.network = TrajectoryClassifier(z.shape[-1], dim, self.config)
-        # fused: one pass per tensor (2–3× faster at these sizes), the same values to rounding
+        # fused: one pass per tensor, the same values to rounding
         self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate, fused=True)
         self.history: list[float] = []
 

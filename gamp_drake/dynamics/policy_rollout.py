@@ -32,7 +32,7 @@ def _jacobi_eigh(A, Q, lam, W):
     """Eigenvalues lam and eigenvectors Q (columns) of the symmetric A (d, d) by cyclic Jacobi
     rotations; W is scratch (d, d). A is not modified."""
     d = A.shape[0]
-    if d == 2:  # one rotation is exact: skip the sweeps' loops and convergence test (7× faster)
+    if d == 2:  # one rotation is exact: skip the sweeps' loops and convergence test
         a, b, c = A[0, 0], A[0, 1], A[1, 1]
         t = 0.0
         if b != 0.0:
@@ -669,8 +669,8 @@ class _PolicyArrays:
         self.widths = [(e.input_mean.shape[0], e.control_dim + e._tril.shape[1]) for e in experts]
         self.hidden = [tuple(e.hidden) for e in experts]
         # float32: experts of the same layer shapes run as one batched product per layer (one call,
-        # not one per expert; 7–8 % off the moving-object rollout). float64 keeps one product per
-        # expert: there the batched products measured 10 % slower. Members in expert order.
+        # not one per expert). float64 keeps one product per expert, where batched products measured
+        # slower (docs/design.md). Members in expert order.
         shapes = [(w, h) for w, h in zip(self.widths, self.hidden)]
         if self.network_dtype == np.float64:
             self.groups = [[p] for p in range(len(shapes))]
@@ -821,7 +821,7 @@ class _CompiledRollout(torch.autograd.Function):
         for g, group in enumerate(layers):
             for l in range(len(group)):
                 below = Zin[g] if l == 0 else H[g][l - 1]
-                for j, p in enumerate(arrays.groups[g]):  # per member: a batched product would copy δᵀ
+                for j, p in enumerate(arrays.groups[g]):  # per member: 2-D products take δᵀ as a transposed view
                     delta_t = torch.from_numpy(deltas[g][l][j].reshape(T * N, -1)).T
                     grad_W = delta_t @ torch.from_numpy(below[j].reshape(T * N, -1))
                     grad_b = torch.mv(delta_t, torch.ones(T * N, dtype=delta_t.dtype))  # one BLAS pass, like grad_W

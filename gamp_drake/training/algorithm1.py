@@ -75,7 +75,7 @@ class RobustTrainer(TrainingLoop):
         self.generator = generator or TrajectoryGenerator(policy, dynamics, initial_state, demos.n_steps)
         self.parameter_distribution = parameter_distribution
         self.parameters = list(policy.parameters() if parameters is None else parameters)
-        # fused: one pass per tensor (2–3× faster at these sizes), the same values to rounding
+        # fused: one pass per tensor, the same values to rounding
         self.optimizer = torch.optim.Adam(self.parameters, lr=self.config.learning_rate, fused=True)
         # Separate streams for θ_f draws and rollout noise, both from the config's seed.
         self.rng = np.random.default_rng(self.config.seed)

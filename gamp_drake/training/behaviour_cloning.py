@@ -48,7 +48,7 @@ def fit_behaviour_cloning(policy, demos, iterations: int = 200, learning_rate: f
             def log_prob():
                 idx = torch.randint(pairs[0].shape[0], (batch_size,), generator=generator)
                 return policy.log_prob(*(None if a is None else a[idx] for a in pairs))
-    # fused: one pass per tensor (2–3× faster at these sizes), the same values to rounding
+    # fused: one pass per tensor, the same values to rounding
     optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate, fused=True)
     history, start = [], time.perf_counter()
     for _ in range(iterations):

@@ -133,7 +133,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.policy, self.dynamics, self.demos = policy, dynamics, demos
         self.velocity_control = dynamics.state_dim == dynamics.control_dim
         self.maps = list(discriminator_maps) if discriminator_maps else [IdentityMap(dynamics.dim)]
-        # fused: one pass per tensor (2–3× faster at these sizes), the same values to rounding
+        # fused: one pass per tensor, the same values to rounding
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate, fused=True)
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)
