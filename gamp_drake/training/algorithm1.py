@@ -11,7 +11,7 @@ from ..discriminators.loss import time_scale
 from ..discriminators import (NeuralDiscriminator, TimeGaussian, fused_generator_loss,
                               parameter_features, relative_reg, trajectory_features)
 from .generator import TrajectoryGenerator
-from .loop import TrainingLoop
+from .loop import TrainingLoop, adam
 
 
 FEATURES = ("state_control", "state")
@@ -75,8 +75,7 @@ class RobustTrainer(TrainingLoop):
         self.generator = generator or TrajectoryGenerator(policy, dynamics, initial_state, demos.n_steps)
         self.parameter_distribution = parameter_distribution
         self.parameters = list(policy.parameters() if parameters is None else parameters)
-        # fused: one pass per tensor, the same values to rounding
-        self.optimizer = torch.optim.Adam(self.parameters, lr=self.config.learning_rate, fused=True)
+        self.optimizer = adam(self.parameters, self.config.learning_rate)
         # Separate streams for θ_f draws and rollout noise, both from the config's seed.
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)

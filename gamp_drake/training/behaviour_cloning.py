@@ -6,6 +6,8 @@ import time
 
 import torch
 
+from .loop import adam
+
 
 def fit_behaviour_cloning(policy, demos, iterations: int = 200, learning_rate: float = 0.1,
                           seconds: float | None = None, batch_size: int | None = None,
@@ -48,8 +50,7 @@ def fit_behaviour_cloning(policy, demos, iterations: int = 200, learning_rate: f
             def log_prob():
                 idx = torch.randint(pairs[0].shape[0], (batch_size,), generator=generator)
                 return policy.log_prob(*(None if a is None else a[idx] for a in pairs))
-    # fused: one pass per tensor, the same values to rounding
-    optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate, fused=True)
+    optimizer = adam(policy.parameters(), learning_rate)
     history, start = [], time.perf_counter()
     for _ in range(iterations):
         if seconds is not None and time.perf_counter() - start > seconds:

@@ -20,7 +20,7 @@ from ..discriminators import BatchedGMM, NeuralDiscriminator, NeuralDiscriminato
 from ..dynamics.policy_rollout import NETWORK_PRECISIONS, compiled_rollout_supports, rollout_compiled
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.maps import IdentityMap, task_space_states
-from .loop import TrainingLoop
+from .loop import TrainingLoop, adam
 
 
 FEATURES = ("state", "state_control")
@@ -133,8 +133,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.policy, self.dynamics, self.demos = policy, dynamics, demos
         self.velocity_control = dynamics.state_dim == dynamics.control_dim
         self.maps = list(discriminator_maps) if discriminator_maps else [IdentityMap(dynamics.dim)]
-        # fused: one pass per tensor, the same values to rounding
-        self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.config.learning_rate, fused=True)
+        self.optimizer = adam(policy.parameters(), self.config.learning_rate)
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)
         self.iteration = 0

@@ -11,6 +11,11 @@ import torch
 from tqdm.auto import tqdm
 
 
+def adam(parameters, learning_rate: float) -> torch.optim.Adam:
+    """The trainers' optimizer: Adam, fused (one pass per tensor, the same values to rounding)."""
+    return torch.optim.Adam(parameters, lr=learning_rate, fused=True)
+
+
 class TrainingLoop:
     """Mixin: subclasses define step() → loss, `iteration` and `history` (with "loss" and
     "seconds" lists), and a `progress_label`. Their steps end in `descend(loss)` (or
