@@ -754,9 +754,10 @@ class _CompiledRollout(torch.autograd.Function):
         same_dtype = dtype == np.float64
         heads = [None if same_dtype else torch.empty((len(ps), N, width(g)[1]), dtype=getattr(torch, dtype.name))
                  for g, ps in enumerate(groups)]
-        member = {p: (g, j) for g, ps in enumerate(groups) for j, p in enumerate(ps)}
-        Outs = tuple(Out[member[p][0]][member[p][1]] for p in range(len(arrays.widths)))  # per expert (T, N, m)
-        Zins = tuple(Zin[member[p][0]][member[p][1]] for p in range(len(arrays.widths)))
+        # (group, index in the group) of each expert, in expert order
+        member = [gj for _, gj in sorted((p, (g, j)) for g, ps in enumerate(groups) for j, p in enumerate(ps))]
+        Outs = tuple(Out[g][j] for g, j in member)  # per expert (T, N, m)
+        Zins = tuple(Zin[g][j] for g, j in member)
         in_steps = [_steps(a) for a in Zin]
         H_steps = [[_steps(a) for a in Hg] for Hg in H]
         out_steps = [_steps(a) for a in Out]
@@ -801,10 +802,10 @@ class _CompiledRollout(torch.autograd.Function):
         deltas = [[np.empty((W.shape[0], T, N, W.shape[1]), dtype) for W, _, _ in group] for group in layers]
         delta_steps = [[_steps(a) for a in group] for group in deltas]
         # The algebra's adjoint writes each expert's head gradient straight into its deltas.
-        head_deltas = tuple(deltas[g][-1][j] for g, j in (member[p] for p in range(len(arrays.widths))))
+        head_deltas = tuple(deltas[g][-1][j] for g, j in member)
         zbars = [np.empty((group[0][0].shape[0], N, group[0][0].shape[2]), dtype) for group in layers]
         zbars_t = [torch.from_numpy(z) for z in zbars]
-        expert_zbars = tuple(zbars[g][j] for g, j in (member[p] for p in range(len(arrays.widths))))
+        expert_zbars = tuple(zbars[g][j] for g, j in member)
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
             _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,

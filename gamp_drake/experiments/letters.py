@@ -18,7 +18,7 @@ from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
 from ..primitives.plots import draw_demos_and_samples, frame_on_demos
-from ..primitives.fit import build_time_feedback_trainer
+from ..primitives.fit import build_time_feedback_trainer, measured_algorithm_config
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt, promp_tracker
 from ..policies import TimeFeedbackPolicy
 from .common import config_hash, resume_results, run_units
@@ -67,14 +67,7 @@ class LettersConfig:
     force_noise_range: tuple[float, float] | str = "auto"   # "auto": 2.5 control stds (FitConfig)
     init_position_noise_range: tuple[float, float] = (0.0, 0.035)
     noise_uniform_in: str = "variance"   # "std" or "variance" (see UniformParameterDistribution)
-    # Algorithm 1. The letters use state features: with white policy noise, matching the per-step
-    # marginals of u as well (eq. 5's [ξ, u]) forbids the noise that produces the demonstrations'
-    # state spread (measured on G: sample spread 18 % of the demos' with [ξ, u], 58 % with ξ).
-    # q_data's covariances are shrunk 30 % towards their diagonals (13 demos in 4-D; measured on
-    # the 14 letters: mean BD in theta1 0.475 → 0.363). Eq. 8's sum over the steps, not their mean
-    # (measured over 14 letters × 3 seeds: lower BD at every iteration count, docs/design.md).
-    algorithm: Algorithm1Config = field(
-        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum"))
+    algorithm: Algorithm1Config = field(default_factory=measured_algorithm_config)
     # gamp_nn: the same trainer and budget, D_q alone first, then D_q · D_φ (eq. 8).
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)
 
@@ -313,25 +306,26 @@ def train_with_curve(trainer, demos, config: LettersConfig, progress: bool = Tru
     config.curve_iterations the budget reaches to evaluate the policy in the paper's
     environments (the evaluation is off the clock); ({str(count): metrics per environment}, the
     evaluations' seconds). Counts are steps taken, rejected ones included, as train() counts them."""
-    curve, evaluation_seconds, steps = {}, 0.0, [0]
+    curve, evaluation_seconds, steps = {}, 0.0, 0
 
     def count_step(_trainer):
-        steps[0] += 1
+        nonlocal steps
+        steps += 1
 
     def left():
         return None if config.seconds is None else max(0.0, config.seconds - sum(trainer.history["seconds"]))
     for count in config.curve_iterations:
         if config.iterations is not None and count > config.iterations or left() == 0.0:
             break
-        trainer.train(iterations=count - steps[0], seconds=left(), progress=progress, callback=count_step)
-        if steps[0] < count:  # the clock ran out first
+        trainer.train(iterations=count - steps, seconds=left(), progress=progress, callback=count_step)
+        if steps < count:  # the clock ran out first
             break
         start = time.perf_counter()
         curve[str(count)] = evaluate_sampler(generator_sampler(trainer.generator), demos,
                                              n_samples=config.n_eval_samples, seed=config.seed + 1)
         evaluation_seconds += time.perf_counter() - start
-    if left() != 0.0 and (config.iterations is None or steps[0] < config.iterations):
-        trainer.train(iterations=None if config.iterations is None else config.iterations - steps[0],
+    if left() != 0.0 and (config.iterations is None or steps < config.iterations):
+        trainer.train(iterations=None if config.iterations is None else config.iterations - steps,
                       seconds=left(), progress=progress)
     return curve, evaluation_seconds
 

@@ -32,6 +32,17 @@ IMITATION_SHARE = 0.25
 FORCE_NOISE_PER_CONTROL_STD = 2.5
 
 
+def measured_algorithm_config() -> Algorithm1Config:
+    """Algorithm 1 as measured best on the letters, the default of `fit` and of the letters
+    experiment. State features: with white policy noise, matching the per-step marginals of u as
+    well (eq. 5's [ξ, u]) forbids the noise that produces the demonstrations' state spread (on G:
+    sample spread 18 % of the demos' with [ξ, u], 58 % with ξ). q_data's covariances shrunk 30 %
+    towards their diagonals (13 demos in 4-D; mean BD in θ1 over the 14 letters 0.475 → 0.363).
+    Eq. 8's sum over the steps, not their mean (lower BD at every iteration count over 14 letters
+    × 3 seeds, docs/design.md)."""
+    return Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum")
+
+
 @dataclass
 class FitConfig:
     """What `fit` does; every field is validated before any work.
@@ -70,11 +81,7 @@ class FitConfig:
     full_noise: bool = True
     kp_max_factor: float = 0.1
     kv_max_factor: float = 1.5
-    # Algorithm 1: state features and q_data shrinkage 0.3 (measured on the 14 letters: mean BD
-    # θ1 0.475 → 0.363; [ξ, u] features left 18 % of the demos' spread on G, ξ 58 %); eq. 8's sum
-    # over steps (lower BD than the time average on 83–95 % of the letters × seeds, docs/design.md).
-    algorithm: Algorithm1Config = field(
-        default_factory=lambda: Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum"))
+    algorithm: Algorithm1Config = field(default_factory=measured_algorithm_config)
     # Time-independent kinds (MLP, product): the moving-object experiment's settings.
     hidden: tuple[int, ...] = (150, 150)
     covariance: str = "expm"
