@@ -3,8 +3,9 @@
 bc_seconds: the CLI's behaviour cloning (300 steps of the three-expert product on the 7 demos,
 1,575 states); gamp_iteration_ms: median of one adversarial iteration (28 rollouts of T = 225
 through the product, the block-diagonal discriminator, backward) with the compiled rollout and
-adjoint, gamp_iteration_ms_state_control the same with each space's command in its discriminator
-(features="state_control"), gamp_iteration_ms_torch the same through the per-step torch graph, all with
+adjoint and each space's command in its discriminator (features="state_control", the default),
+gamp_iteration_ms_state the same with states only (features="state"), gamp_iteration_ms_torch the
+default through the per-step torch graph, all with
 alg1_iteration_ms (the letters core, benchmarks/bench_gmm.py) measured in the same run and their
 ratios to it; rollout_ms / backward_ms: the compiled iteration's parts;
 execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
@@ -41,16 +42,16 @@ def main() -> None:
     policy, generator = trainer.policy, trainer.generator
     figures = {"bc_seconds": round(time.perf_counter() - start, 2)}
     figures["gamp_iteration_ms"] = median_ms(trainer.step, 15, warmup=2)
-    with_commands, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, features="state_control",
-                                                                                     bc_iterations=0))
-    with_commands.policy.load_state_dict(policy.state_dict())
-    figures["gamp_iteration_ms_state_control"] = median_ms(with_commands.step, 15, warmup=2)
+    states_only, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, features="state",
+                                                                                   bc_iterations=0))
+    states_only.policy.load_state_dict(policy.state_dict())
+    figures["gamp_iteration_ms_state"] = median_ms(states_only.step, 15, warmup=2)
     reference, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, compiled=False,
                                                                                 bc_iterations=0))
     reference.policy.load_state_dict(policy.state_dict())  # the same policy on both paths
     figures["gamp_iteration_ms_torch"] = median_ms(reference.step, 3, warmup=1)
     figures["alg1_iteration_ms"] = alg1_iteration_ms()
-    for key in ("gamp_iteration_ms", "gamp_iteration_ms_state_control", "gamp_iteration_ms_torch"):
+    for key in ("gamp_iteration_ms", "gamp_iteration_ms_state", "gamp_iteration_ms_torch"):
         figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / figures["alg1_iteration_ms"], 1)
     noise = generator.noise(1, cfg.n_samples, torch.Generator().manual_seed(0))
     start = time.perf_counter()

@@ -195,7 +195,8 @@ def _painting(args) -> int:
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
                             bc_iterations=args.bc_iterations, neural_discriminator=args.neural_discriminator,
-                            features=args.features, record_html=not args.no_html, evaluate_imitation=not args.no_imitation,
+                            features=args.features or PaintingConfig.features, record_html=not args.no_html,
+                            evaluate_imitation=not args.no_imitation,
                             evaluate_promp=not args.no_promp)
     with _executor(args) as executor:
         run = lambda cfg, out: run_painting(cfg, out, progress=not args.no_progress, resume=args.resume,
@@ -435,8 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the ProMP baseline (it does not depend on GAMP's settings: for GAMP ablations)")
     p.add_argument("--neural-discriminator", action="store_true",
                    help="GAMP with D_q · D_φ (eq. 8): D_q alone first, then the classifier too, in the same budget")
-    p.add_argument("--features", choices=["state", "state_control"], default="state",
-                   help="each task space's discriminator features: [y, ẏ], or with its command ÿ = J q̈ + J̇ q̇ (eq. 7)")
+    p.add_argument("--features", choices=["state", "state_control"], default=None,
+                   help="each task space's discriminator features: [y, ẏ], or with its command ÿ = J q̈ + J̇ q̇ "
+                        "(eq. 7); default: PaintingConfig's, the measured state_control")
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--resume", action="store_true", help="keep the units (training, each method's evaluation) "
                    "an earlier run of the same settings finished in --out")

@@ -31,7 +31,10 @@ class TimeProductConfig:
     learning_rate: float = 0.001
     q_reg: float = 0.01
     q_data_shrinkage: float = 0.3
-    features: str = "state"           # per-space [y_p, ẏ_p]; "state_control" adds ÿ_p = J_p u + J̇_p q̇ (eq. 7)
+    # Per-space [y_p, ẏ_p, ÿ_p], ÿ_p = J_p u + J̇_p q̇ (eq. 7): the joint accelerations constrain the
+    # feed-forward that states leave free (painting, 450 iterations, seeds 0 and 1: lower BD than
+    # "state", [y_p, ẏ_p], in every column, docs/experiments.md).
+    features: str = "state_control"
     compiled: bool = True             # the compiled rollout and adjoint (False: the torch graph)
     seed: int = 0
 
