@@ -38,8 +38,8 @@ def measured_algorithm_config() -> Algorithm1Config:
     well (eq. 5's [ξ, u]) forbids the noise that produces the demonstrations' state spread (on G:
     sample spread 18 % of the demos' with [ξ, u], 58 % with ξ). q_data's covariances shrunk 30 %
     towards their diagonals (13 demos in 4-D; mean BD in θ1 over the 14 letters 0.475 → 0.363).
-    Eq. 8's sum over the steps, not their mean (lower BD at every iteration count over 14 letters
-    × 3 seeds, docs/design.md)."""
+    Eq. 8's sum over the steps, not their mean (lower BD than the time average on 83–95 % of the
+    14 letters × 3 seeds, docs/design.md)."""
     return Algorithm1Config(features="state", q_data_shrinkage=0.3, time_reduction="sum")
 
 
