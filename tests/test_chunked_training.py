@@ -221,12 +221,12 @@ def test_high_dim_end_to_end(tmp_path, data_dir):
     out = tmp_path / "hd.json"
     assert main(["high-dim", "--data-dir", str(data_dir), "--out", str(out), "--plots", str(tmp_path),
                  "--dims", "2,4", "--concatenations", "1", "--imitation-seconds", "0.3",
-                 "--eval-times", "0.3,0.6", "--no-progress"]) == 0
+                 "--eval-times", "0.001,0.002,0.6", "--no-progress"]) == 0
     result = json.loads(out.read_text())
-    for dim in ("2", "4"):
+    for dim in ("2", "4"):  # one step outlasts 1 ms, so the second segment starts past its time
         r = result["dims"][dim]
-        assert r["times_s"] == [0.0, 0.3, 0.6]
-        assert len(r["log_final_dist"]) == len(r["log_final_std"]) == 3 and isinstance(r["diverged"], int)
+        assert r["times_s"] == [0.0, 0.001, 0.002, 0.6]
+        assert len(r["log_final_dist"]) == len(r["log_final_std"]) == 4 and isinstance(r["diverged"], int)
     assert (tmp_path / "high_dim.png").exists()
 
 

@@ -190,7 +190,8 @@ def _run_dim(dim: int, draws, config: HighDimConfig, progress, log) -> dict:
             if config.neural_discriminator and start == config.neural_join_time():
                 neural_from = trainer.iteration
                 trainer.enable_neural_discriminator(config.neural)
-            trainer.train(iterations=config.iterations_per_eval, seconds=t - trained, progress=progress)
+            # A step may end past its budget, so a slow machine can reach t before this segment.
+            trainer.train(iterations=config.iterations_per_eval, seconds=max(t - trained, 0.0), progress=progress)
             trained += trainer.history["seconds"][-1]  # training time, the warm-up excluded
             figures.append(final_state_figures(policy, dynamics, demos, config, generator))
         per_run.append({"letters": demos.metadata["letters"], "figures": figures,
