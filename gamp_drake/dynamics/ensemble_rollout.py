@@ -36,7 +36,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
     added along the third axis (a table under a 3-D point mass).
     Z (T, n + d_u, N) = [ξ; u]; H1, H2 (T, h, N) keep the hidden activations and F (T, d_u, N)
     the total force before the mass scaling, for the adjoint."""
-    T, du, N = eps.shape
+    T, du, N = eta.shape
     n = A.shape[0]
     L = W1.shape[0]
     M = N // L
@@ -222,7 +222,7 @@ class EnsembleRollout(torch.autograd.Function):
         arrays = [_np(x) for x in (K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma, inv_mass, xi0)]
         K_, k_, S_, A_, B_, mean_, scale_, W1_, b1_, W2_, b2_, W3_, b3_, sigma_, inv_mass_, xi0_ = arrays
         eps_, eta_ = _np(eps), _np(eta)
-        T, du, N = eps_.shape
+        T, du, N = eta_.shape
         n = A_.shape[0]
         Z = np.empty((T, n + du, N))
         H1 = np.zeros((T, W1_.shape[2], N))
@@ -239,7 +239,7 @@ class EnsembleRollout(torch.autograd.Function):
     def backward(ctx, grad_Z):
         K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F, eps, eta, b1, b2, b3, sigma = ctx.arrays
         T, du, n = K.shape
-        gK, gk, gS = np.zeros_like(K), np.zeros((T, du)), np.zeros((T, du, du))
+        gK, gk, gS = np.zeros_like(K), np.zeros((T, du)), np.zeros((T, du, eps.shape[1]))
         grads = [np.zeros_like(x) for x in (W1, b1, W2, b2, W3, b3, sigma, inv_mass)]
         _ensemble_backward(K, A, B, mean, scale, W1, W2, W3, inv_mass, Z, H1, H2, F, eps, eta, ctx.surface,
                            _np(grad_Z), gK, gk, gS, *grads)

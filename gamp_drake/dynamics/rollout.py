@@ -26,8 +26,9 @@ import torch
 def _policy_command(K, k, S, eps, Z, t, n):
     """Z[t, n:] = k_t − K_t Z[t, :n] + S_t ε_t: the linear-Gaussian command at step t, written
     into Z (indexed in place: slices would lose the contiguous layout that lets the sample loops
-    vectorize). Shared by the linear and the ensemble rollouts."""
-    du, N = eps.shape[1], eps.shape[2]
+    vectorize). S_t (d_u, d_ε) may have more noise columns than commands (a per-trajectory latent
+    beside the per-step noise). Shared by the linear and the ensemble rollouts."""
+    du, de, N = K.shape[1], eps.shape[1], eps.shape[2]
     for a in range(du):
         for i in range(N):
             Z[t, n + a, i] = k[t, a]
@@ -35,7 +36,7 @@ def _policy_command(K, k, S, eps, Z, t, n):
             c = K[t, a, j]
             for i in range(N):
                 Z[t, n + a, i] -= c * Z[t, j, i]
-        for j in range(du):
+        for j in range(de):
             c = S[t, a, j]
             if c != 0.0:
                 for i in range(N):
@@ -65,8 +66,8 @@ def _linear_step(A, B, Z, applied, t):
 @numba.njit(cache=True)
 def _rollout_forward(K, k, S, A, B, xi0, eps, eta, sigma_f, Z):
     """X[0] = ξ0; U[t] = k_t − K_t X[t] + S_t ε_t; X[t+1] = A X[t] + B (U[t] + σ_f η_t).
-    Z (T, n + d_u, N) holds [X; U]; eps/eta (T, d_u, N), sigma_f (N,)."""
-    T, du, N = eps.shape
+    Z (T, n + d_u, N) holds [X; U]; eps (T, d_ε, N), eta (T, d_u, N), sigma_f (N,)."""
+    T, du, N = eta.shape
     n = A.shape[0]
     applied = np.empty((du, N))
     Z[0, :n] = xi0
@@ -99,7 +100,7 @@ def _force_adjoint(B, lam_next, out, last):
 def _policy_gradients(mu, Z, eps, t, gK, gk, gS):
     """dk_t = Σ μ_t, dK_t = −Σ μ_t ξ_tᵀ, dS_t = Σ μ_t ε_tᵀ (sums over samples), μ_t = dL/du_t."""
     du, N = mu.shape
-    n = gK.shape[2]
+    n, de = gK.shape[2], gS.shape[2]
     for a in range(du):
         acc = 0.0
         for i in range(N):
@@ -110,7 +111,7 @@ def _policy_gradients(mu, Z, eps, t, gK, gk, gS):
             for i in range(N):
                 acc += mu[a, i] * Z[t, j, i]
             gK[t, a, j] = -acc
-        for j in range(du):
+        for j in range(de):
             acc = 0.0
             for i in range(N):
                 acc += mu[a, i] * eps[t, j, i]
@@ -166,8 +167,8 @@ def _np(x, dtype=np.float64):
 class LinearGaussianRollout(torch.autograd.Function):
     """Closed loop of u_t = −K_t ξ_t + k_t + S_t ε_t on ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t).
 
-    Differentiable in K (T, d_u, n), k (T, d_u), S (T, d_u, d_u) and ξ0 (n, N); A, B, the noise
-    (T, d_u, N) and σ_f (N,) are constants. Returns the trajectory Z (T, n + d_u, N) = [ξ_t; u_t]
+    Differentiable in K (T, d_u, n), k (T, d_u), S (T, d_u, d_ε) and ξ0 (n, N); A, B, the noise
+    ε (T, d_ε, N), η (T, d_u, N) and σ_f (N,) are constants. Returns the trajectory Z (T, n + d_u, N) = [ξ_t; u_t]
     in one tensor (the discriminator's features [ξ_t, u_t] without a copy).
     Forward and adjoint are compiled loops (numba): the rollout is sequential in time and a
     per-step torch graph costs tens of microseconds per op.
@@ -178,7 +179,7 @@ class LinearGaussianRollout(torch.autograd.Function):
         K_np, k_np, S_np, xi0_np, A_np, B_np = (_np(x) for x in (K, k, S, xi0, A, B))
         # Noise keeps its own dtype (float32 draws are exact in float64 arithmetic).
         eps_np, eta_np = (np.ascontiguousarray(x.numpy()) for x in (eps, eta))
-        T, du, N = eps_np.shape
+        T, du, N = eta_np.shape
         Z = np.empty((T, A_np.shape[0] + du, N))
         _rollout_forward(K_np, k_np, S_np, A_np, B_np, xi0_np, eps_np, eta_np, _np(sigma_f), Z)
         ctx.arrays = (K_np, A_np, B_np, Z, eps_np)
@@ -188,7 +189,7 @@ class LinearGaussianRollout(torch.autograd.Function):
     def backward(ctx, grad_Z):
         K, A, B, Z, eps = ctx.arrays
         gK, gk = np.empty_like(K), np.empty(K.shape[:2])
-        gS = np.empty((K.shape[0], K.shape[1], K.shape[1]))
+        gS = np.empty((K.shape[0], K.shape[1], eps.shape[1]))
         gxi0 = np.empty((K.shape[2], Z.shape[2]))
         _rollout_backward(K, A, B, Z, eps, _np(grad_Z), gK, gk, gS, gxi0)
         t = torch.from_numpy
@@ -200,8 +201,10 @@ class RolloutNoise:
     """Standard-normal noise that fully determines a batch of rollouts (reparametrization).
 
     Layout (time, coordinate, sample), N = L·M trajectories ordered dynamics-major
-    (sample index l·M + m): initial (n, N) for p(ξ1); policy (T, d_u, N) for S_t ε_t;
-    force (T, d_u, N) for the dynamics' force noise σ_f η_t.
+    (sample index l·M + m): initial (n, N) for p(ξ1); policy (T, d_u + d_w, N) for S_t ε_t, the
+    per-step draws in its first d_u rows and, for policies with a trajectory latent, its d_w
+    draws w (one per trajectory, the same at every step) in the rest; force (T, d_u, N) for the
+    dynamics' force noise σ_f η_t.
     """
 
     initial: torch.Tensor
@@ -211,27 +214,35 @@ class RolloutNoise:
 
     @classmethod
     def sample(cls, n_dynamics, n_samples, n_steps, state_dim, control_dim,
-               generator: torch.Generator) -> "RolloutNoise":
+               generator: torch.Generator, latent_dim: int = 0) -> "RolloutNoise":
         # float32 draws: torch's vectorized sampler is ~4× faster than float64 draws here; the
         # rollouts run in float64, where float32 values are exact.
         n = n_dynamics * n_samples
         draw = lambda *shape: torch.randn(shape, generator=generator, dtype=torch.float32)
-        return cls(draw(state_dim, n).double(), draw(n_steps, control_dim, n),
-                   draw(n_steps, control_dim, n), n_dynamics)
+        initial, policy, force = draw(state_dim, n).double(), draw(n_steps, control_dim, n), draw(n_steps, control_dim, n)
+        if latent_dim:  # drawn last: the other draws do not depend on whether a policy has one
+            latent = draw(latent_dim, n)
+            policy = torch.cat([policy, latent.expand(n_steps, latent_dim, n)], dim=1)
+        return cls(initial, policy, force, n_dynamics)
 
     @property
     def n_samples(self) -> int:
         return self.initial.shape[1] // self.n_dynamics
+
+    @property
+    def latent(self) -> torch.Tensor:
+        """The trajectory latents w (d_w, N) (empty for policies without one)."""
+        return self.policy[0, self.force.shape[1]:]
 
 
 def rollout_linear_gaussian(gains, feedforward, noise_chol, A, B, xi0, policy_noise,
                             force_noise_std, force_noise):
     """Roll out u_t = −K_t ξ_t + k_t + S_t ε_t through ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t).
 
-    gains K (T, d_u, n), feedforward k (T, d_u), noise_chol S (T, d_u, d_u): torch, may carry
-    gradients. A (n, n), B (n, d_u): dynamics matrices. Batches of N trajectories in the
-    (time, coordinate, sample) layout: xi0 (n, N) initial states; policy_noise ε and force_noise
-    η (T, d_u, N) standard normal; force_noise_std σ_f (N,) per trajectory.
+    gains K (T, d_u, n), feedforward k (T, d_u), noise_chol S (T, d_u, d_ε): torch, may carry
+    gradients (d_ε > d_u: a trajectory latent's columns, see RolloutNoise). A (n, n), B (n, d_u): dynamics matrices. Batches of N trajectories in the
+    (time, coordinate, sample) layout: xi0 (n, N) initial states; policy_noise ε (T, d_ε, N) and
+    force_noise η (T, d_u, N) standard normal; force_noise_std σ_f (N,) per trajectory.
     Returns the trajectory (T, n + d_u, N): states ξ_t in its first n rows, commanded controls
     u_t in the rest (the command is the policy's output; the force noise acts on the plant, not
     on what the policy commands). `split_trajectory` gives the two parts.

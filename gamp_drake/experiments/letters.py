@@ -59,6 +59,7 @@ class LettersConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     bc_init: bool = False                # start Algorithm 1 from the behaviour-cloning fit
     full_noise: bool = True
+    n_latent: int | None = None          # GAMP's trajectory latent (None: FitConfig's default)
     # p(θ_f) for robust training: independent ranges that cover the test environments with a
     # margin on the force noise (14 N for a 10 N test), drawn uniformly in variance, the quantity
     # the noise adds to the spread (see UniformParameterDistribution). Measured on the 14 letters
@@ -77,7 +78,8 @@ class LettersConfig:
                          force_noise_std=self.force_noise_range,
                          init_position_noise_std=self.init_position_noise_range,
                          noise_uniform_in=self.noise_uniform_in, n_basis=self.n_basis, kp_init=self.kp_init,
-                         noise_std_init=self.noise_std_init, full_noise=self.full_noise, algorithm=self.algorithm)
+                         noise_std_init=self.noise_std_init, full_noise=self.full_noise, n_latent=self.n_latent,
+                         algorithm=self.algorithm)
 
     def __post_init__(self):
         if isinstance(self.algorithm, dict):

@@ -142,7 +142,8 @@ def initial_model(demos, algorithm_config: Algorithm2Config) -> GampModel:
     """The model Algorithm 2 starts from: the eq.-15 policy initialized from the demos on the
     config's point mass."""
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=algorithm_config.n_basis,
-                                                    kp_init=algorithm_config.kp_init)
+                                                    kp_init=algorithm_config.kp_init,
+                                                    n_latent=algorithm_config.n_latent)
     return GampModel.untrained(demos, policy, algorithm_config.mass)
 
 

@@ -63,12 +63,14 @@ class LinearGaussianController:
 
 class LinearGaussianSnapshot:
     """Numpy table of a time-dependent linear-Gaussian policy u = −K(t) ξ + k(t) + S(t) ε at the
-    update times t_j = j · period (one table lookup per step), for Drake systems."""
+    update times t_j = j · period (one table lookup per step), for Drake systems. S (·, d_u, d_ε):
+    d_ε = d_u + latent_dim, ε = [per-step noise; a per-trajectory latent] (see TimeFeedbackPolicy)."""
 
     def __init__(self, K, k, S, period: float):
         self.K, self.k, self.S = (np.ascontiguousarray(np.asarray(x, float)) for x in (K, k, S))
         self.period = float(period)
         self.state_dim, self.control_dim = self.K.shape[2], self.K.shape[1]
+        self.latent_dim = self.S.shape[2] - self.control_dim
 
     @staticmethod
     def update_times(period: float, duration: float) -> np.ndarray:

@@ -22,12 +22,23 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
       Σ(t) = S(t) S(t)ᵀ with S lower triangular: diagonal exp(Φ(s) W_logstd), strictly lower
         entries Φ(s) W_offdiag (full_noise=True; zero and fixed otherwise). A full Σ lets the noise
         act along the path, the way timing variations of the demonstrations do.
+
+    With n_latent > 0 the command also gets P(t) w, w ~ N(0, I) drawn once per trajectory and
+    P(t) = Φ(s) W_latent (d × n_latent): a force correlated over the whole movement. White noise
+    redrawn every step through a stable loop cannot produce the demonstrations' whole-trajectory
+    variations (their position-velocity covariance at each step); the latent can. W_latent starts
+    at zero, so the policy starts as eq. 15. The noise input is then [ε_t; w] (d + n_latent) and
+    linear_gaussian's S is [S(t) | P(t)] (d × (d + n_latent)).
     """
 
     def __init__(self, dim: int, duration: float, n_basis: int = 30, kp_max: float = 1000.0,
-                 kv_max: float = 100.0, width_factor: float = 1.0, full_noise: bool = True):
+                 kv_max: float = 100.0, width_factor: float = 1.0, full_noise: bool = True,
+                 n_latent: int = 0):
         super().__init__()
+        if isinstance(n_latent, bool) or int(n_latent) != n_latent or n_latent < 0:
+            raise ValueError(f"n_latent: expected an integer ≥ 0, got {n_latent!r}")
         self.dim, self.duration = int(dim), float(duration)
+        self.n_latent = int(n_latent)
         self.kp_max, self.kv_max = float(kp_max), float(kv_max)
         self.basis = NormalizedGaussianBasis(n_basis, width_factor)
         # One tensor for the six weight sets (one matmul per evaluation), rows named by TERMS.
@@ -36,6 +47,8 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         self._lower = torch.tril_indices(dim, dim, offset=-1)
         if self.full_noise:
             self.noise_offdiag = nn.Parameter(torch.zeros(n_basis, self._lower.shape[1], dtype=torch.float64))
+        if self.n_latent:
+            self.latent_weights = nn.Parameter(torch.zeros(n_basis, dim * self.n_latent, dtype=torch.float64))
 
     TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
 
@@ -89,6 +102,15 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         kv = self.kv_max * torch.sigmoid(values[1])
         return kp, kv, values[2], values[3], values[4], torch.exp(values[5])
 
+    @property
+    def noise_dim(self) -> int:
+        """Size of the noise input [ε_t; w]: the per-step noise and the trajectory latent."""
+        return self.dim + self.n_latent
+
+    def latent_factor(self, basis) -> torch.Tensor:
+        """P (T, d, n_latent): the trajectory latent's force at each phase."""
+        return (basis @ self.latent_weights).reshape(basis.shape[0], self.dim, self.n_latent)
+
     def noise_factor(self, std, basis):
         """S (T, d, d): lower-triangular factor of Σ(t)."""
         S = torch.diag_embed(std)
@@ -99,13 +121,17 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         return S
 
     def linear_gaussian(self, phase=None, basis=None):
-        """The policy as u = −K ξ + k + S ε: K (T, d, 2d), k (T, d), S (T, d, d)."""
+        """The policy as u = −K ξ + k + S ε: K (T, d, 2d), k (T, d), S (T, d, d + n_latent)
+        (with a latent, ε = [ε_t; w] and S = [S(t) | P(t)])."""
         if basis is None:
             basis = self.basis_matrix(phase)
         kp, kv, xs, vs, ff, std = self.terms(basis=basis)
         K = torch.cat([torch.diag_embed(kp), torch.diag_embed(kv)], dim=-1)
         k = kp * xs + kv * vs + ff
-        return K, k, self.noise_factor(std, basis)
+        S = self.noise_factor(std, basis)
+        if self.n_latent:
+            S = torch.cat([S, self.latent_factor(basis)], dim=-1)
+        return K, k, S
 
     def mean(self, state, phase):
         """Mean command for states (..., T, 2d) at the T phases."""
@@ -113,12 +139,14 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         return k - torch.einsum("tij,...tj->...ti", K, torch.as_tensor(state, dtype=k.dtype))
 
     def log_prob(self, state, control, phase):
-        """log π(u_t | ξ_t, t) for (..., T, ·) arrays → (..., T)."""
+        """log π(u_t | ξ_t, t) for (..., T, ·) arrays → (..., T), at the latent's mean w = 0 (given
+        the state history w is not independent of the step, so it has no per-step density:
+        behaviour cloning fits the per-step terms and leaves the latent at zero)."""
         from ..gaussian import cholesky_log_prob
         K, k, S = self.linear_gaussian(phase)
         state = torch.as_tensor(state, dtype=k.dtype)
         mean = k - torch.einsum("tij,...tj->...ti", K, state)
-        return cholesky_log_prob(torch.as_tensor(control, dtype=k.dtype), mean, S)
+        return cholesky_log_prob(torch.as_tensor(control, dtype=k.dtype), mean, S[..., :self.dim])
 
     def snapshot(self, period: float, duration: float | None = None):
         """Numpy table of (K, k, S) at the update times j · period (Drake systems)."""
@@ -131,7 +159,8 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
     def config(self) -> dict:
         return {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
                 "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,
-                "width_factor": self.basis.width_factor, "full_noise": self.full_noise}
+                "width_factor": self.basis.width_factor, "full_noise": self.full_noise,
+                "n_latent": self.n_latent}
 
     @classmethod
     def from_config(cls, config: dict) -> "TimeFeedbackPolicy":
@@ -141,8 +170,12 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
 
     def gains_summary(self, n_steps: int) -> dict:
         with torch.no_grad():
-            kp, kv, *_ , std = self.terms(self.step_phase(n_steps))
-        return {"kp_mean": float(kp.mean()), "kv_mean": float(kv.mean()), "std_mean": float(std.mean())}
+            basis = self.basis_matrix(self.step_phase(n_steps))
+            kp, kv, *_ , std = self.terms(basis=basis)
+            summary = {"kp_mean": float(kp.mean()), "kv_mean": float(kv.mean()), "std_mean": float(std.mean())}
+            if self.n_latent:  # the latent force's std per axis, averaged over steps and axes
+                summary["latent_std_mean"] = float(self.latent_factor(basis).square().sum(-1).sqrt().mean())
+        return summary
 
 
 def _logit(p: float) -> float:

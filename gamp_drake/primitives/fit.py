@@ -27,6 +27,9 @@ POLICY_KINDS = ("time_feedback", "mlp", "product")
 IMITATION_SHARE = 0.25
 
 
+#: The eq.-15 policy's trajectory latent size by default (FitConfig.n_latent; measured there).
+DEFAULT_N_LATENT = 2
+
 #: force_noise_std="auto": p(θ_f)'s force-noise std reaches this many control stds of the demos
 #: (the letters: 14 N over a mean control std of 5.5 N).
 FORCE_NOISE_PER_CONTROL_STD = 2.5
@@ -64,6 +67,11 @@ class FitConfig:
     Angle, with 1.5 m / dt on none, mean BD unchanged (θ1/θ2/θ3 0.540/0.465/0.521 vs
     0.539/0.464/0.521 on GShape, Angle, G, W). A fit reports the share of steps a bound is
     active on (`history["gain_bounds"]`) and warns where it is most of an axis the demos move.
+    Trajectory latent of eq.-15 policies (n_latent, see TimeFeedbackPolicy): a force P(t) w with
+    w ~ N(0, I) drawn once per trajectory, beside the white per-step noise. Measured on the 14
+    letters × 3 seeds at 3,000 iterations: BD θ1 / θ2 / θ3 0.204 / 0.384 / 0.243 with 2 against
+    0.317 / 0.465 / 0.347 without, lower in every one of the 42 units and environments (the
+    mean's MSE 0.0021 against 0.0015).
     """
 
     policy: str = "time_feedback"
@@ -79,6 +87,7 @@ class FitConfig:
     kp_init: float = 100.0              # N/m per kg of mass (ω ≈ 10 rad/s), critically damped
     noise_std_init: float | None = None  # None: the demos' control spread
     full_noise: bool = True
+    n_latent: int | None = None         # trajectory latent's size (None: 2 for eq. 15, else 0)
     kp_max_factor: float = 0.1
     kv_max_factor: float = 1.5
     algorithm: Algorithm1Config = field(default_factory=measured_algorithm_config)
@@ -138,6 +147,11 @@ class FitConfig:
             raise ValueError(f"noise_uniform_in: expected 'std' or 'variance', got {self.noise_uniform_in!r}")
         if self.noise_std_init is not None:
             _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
+        if self.n_latent is None:
+            self.n_latent = DEFAULT_N_LATENT if self.policy == "time_feedback" else 0
+        _check_int(self.n_latent, "n_latent", 0)
+        if self.n_latent and self.policy != "time_feedback":
+            raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)
         _check_int(self.imitation_iterations, "imitation_iterations", 0)
         _check_int(self.imitation_batch, "imitation_batch", 1)
@@ -287,7 +301,7 @@ def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_st
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=kp_init,
                                                     kv_init=2.0 * np.sqrt(kp_init * cfg.mass),
                                                     std_init=cfg.noise_std_init, full_noise=cfg.full_noise,
-                                                    kp_max=kp_max, kv_max=kv_max)
+                                                    kp_max=kp_max, kv_max=kv_max, n_latent=cfg.n_latent)
     return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos),
                          cfg.parameter_distribution(), demos, replace(cfg.algorithm, seed=cfg.seed))
 

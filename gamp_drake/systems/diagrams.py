@@ -52,15 +52,20 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
     model: a GampModel, or a bare policy (give `duration`, the movement's length, where the
     policy has none; its noise is then held 10 ms by default).
     noise: a given standard-normal sequence (n, d_u), sample k held on [k, k + 1) · noise_period,
-    instead of the RandomSource (to replay a torch rollout's noise).
-    Seed a run with `diagram.SetRandomContext(context, RandomGenerator(seed))`.
+    instead of the RandomSource (to replay a torch rollout's noise); for a policy with a
+    trajectory latent, (n, d_u + n_latent) as in RolloutNoise.policy, the latent w in the last
+    columns (read from the first row).
+    A policy with a trajectory latent gets a second source, `{name}_latent` (a RandomSource, zero
+    when deterministic), which the policy latches when the simulator initializes: one w per run.
+    Seed a run with `diagram.SetRandomContext(context, RandomGenerator(seed))`, then
+    `simulator.Initialize()`.
     """
     if not isinstance(builder, DiagramBuilder):
         raise TypeError(f"builder: expected a pydrake DiagramBuilder, got {type(builder).__name__}")
     if not isinstance(name, str) or not name:
         raise ValueError(f"name: expected a non-empty string, got {name!r}")
     taken = {system.get_name() for system in builder.GetSystems()}
-    for system_name in (name, f"{name}_noise", f"{name}_context"):
+    for system_name in (name, f"{name}_noise", f"{name}_latent", f"{name}_context"):
         if system_name in taken:
             raise ValueError(f"name: the builder already has a system named {system_name!r}; give add_policy "
                              "another name")
@@ -81,6 +86,7 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
     system = builder.AddNamedSystem(name, PolicySystem(policy, period=period if hold else dt, duration=duration,
                                                        hold=hold, start_time=start_time))
     du = system.noise_port.size()
+    noise, latent = _split_latent(system, noise, "noise")
     if deterministic:
         source = ConstantVectorSource(np.zeros(du))
     elif noise is not None:
@@ -89,12 +95,42 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
         source = RandomSource(RandomDistribution.kGaussian, du, noise_period)
     noise_system = builder.AddNamedSystem(f"{name}_noise", source)
     builder.Connect(noise_system.get_output_port(), system.noise_port)
+    _connect_latent(builder, system, f"{name}_latent", False if deterministic else latent, noise_period)
     if context is not None:
         if system.context_port is None:
             raise ValueError("context: this policy takes no context")
         source = builder.AddNamedSystem(f"{name}_context", ConstantVectorSource(np.asarray(context, float)))
         builder.Connect(source.get_output_port(), system.context_port)
     return system
+
+
+def _split_latent(system: PolicySystem, sequence, label: str):
+    """A given noise sequence (n, d_u [+ n_latent]) → its per-step part and the latent (or None)."""
+    if sequence is None:
+        return None, None
+    sequence = np.asarray(sequence, float)
+    du = system.noise_port.size()
+    dw = 0 if system.latent_port is None else system.latent_port.size()
+    if sequence.ndim != 2 or sequence.shape[1] != du + dw or len(sequence) == 0:
+        raise ValueError(f"{label}: expected a (n, {du + dw}) standard-normal sequence (the per-step noise"
+                         f"{f' and the {dw} latent columns' if dw else ''}), got shape {sequence.shape}")
+    return sequence[:, :du], (sequence[0, du:] if dw else None)
+
+
+def _connect_latent(builder: DiagramBuilder, system: PolicySystem, name: str, latent, period: float) -> None:
+    """Feed a policy's trajectory latent: the given w, else a RandomSource (drawn by
+    SetRandomContext, latched by the policy at initialization); nothing for other policies.
+    `latent` False: zero (the mean motion)."""
+    if system.latent_port is None:
+        return
+    dw = system.latent_port.size()
+    if latent is False:
+        source = ConstantVectorSource(np.zeros(dw))
+    elif latent is not None:
+        source = ConstantVectorSource(np.asarray(latent, float))
+    else:  # its later redraws are never read: the policy latched the first
+        source = RandomSource(RandomDistribution.kGaussian, dw, period)
+    builder.Connect(builder.AddNamedSystem(name, source).get_output_port(), system.latent_port)
 
 
 def _policy_timing(model):
@@ -116,7 +152,9 @@ def build_model_diagram(policy, dynamics, initial_state, force_noise_std=0.0,
                         policy_noise=None, force_noise=None, context=None) -> ModelDiagram:
     """PolicySystem (no hold: the discrete model holds the command over its step) driving a
     LearnedDynamicsSystem at the model's dt. Noise comes from RandomSources (seed the run with
-    `diagram.SetRandomContext`), or from given sequences (T, d_u) to replay a torch rollout.
+    `diagram.SetRandomContext`), or from given sequences (T, d_u) to replay a torch rollout
+    (policy_noise (T, d_u + n_latent) for a policy with a trajectory latent, as in
+    RolloutNoise.policy).
     context: the policy's context vector (e.g. an object pose), fed by a constant source."""
     builder = DiagramBuilder()
     du = dynamics.control_dim
@@ -127,7 +165,9 @@ def build_model_diagram(policy, dynamics, initial_state, force_noise_std=0.0,
         if sequence is None:
             return builder.AddNamedSystem(name, RandomSource(RandomDistribution.kGaussian, du, dynamics.dt))
         return builder.AddNamedSystem(name, NoiseReplay(sequence, dynamics.dt))
+    policy_noise, latent = _split_latent(pol, policy_noise, "policy_noise")
     builder.Connect(source("policy_noise", policy_noise).get_output_port(), pol.GetInputPort("noise"))
+    _connect_latent(builder, pol, "policy_latent", latent, dynamics.dt)
     builder.Connect(source("force_noise", force_noise).get_output_port(), dyn.GetInputPort("force_noise"))
     builder.Connect(dyn.GetOutputPort("state"), pol.GetInputPort("state"))
     builder.Connect(pol.GetOutputPort("command"), dyn.GetInputPort("command"))

@@ -23,6 +23,7 @@ class FrozenPolicy:
         self.table = source(self.period, duration)
         self.state_dim, self.control_dim = self.table.state_dim, self.table.control_dim
         self.context_dim = getattr(self.table, "context_dim", 0)
+        self.latent_dim = getattr(self.table, "latent_dim", 0)
 
     def snapshot(self, period: float, duration: float | None = None):
         if float(period) != self.period or (duration is not None and duration != self.duration):
@@ -40,13 +41,15 @@ class PolicySystem(LeafSystem):
         input_ports:
         - state
         - noise
+        - latent (policies with a trajectory latent)
         - context (policies that take one)
         output_ports:
         - command
 
     Inputs: `state` (ξ), `noise` (standard normal, d_u; feed it from a RandomSource and seed runs
-    with SetRandomContext, or a zero source for the mean motion), and `context` (e.g. an object
-    pose) for policies that take one. Output: `command` (u). With `hold=True` (for continuous
+    with SetRandomContext, or a zero source for the mean motion), `latent` (standard normal,
+    n_latent, held for the whole movement: one draw per run) for policies with a trajectory
+    latent, and `context` (e.g. an object pose) for policies that take one. Output: `command` (u). With `hold=True` (for continuous
     plants) the command is a discrete state refreshed every `period` (zero-order hold); with
     `hold=False` (for discrete-time plants that hold the command themselves) it is computed
     directly from the inputs. The movement's phase is counted from `start_time`: a policy
@@ -68,6 +71,13 @@ class PolicySystem(LeafSystem):
         n, du = self.snapshot.state_dim, self.snapshot.control_dim
         self.state_port = self.DeclareVectorInputPort("state", n)
         self.noise_port = self.DeclareVectorInputPort("noise", du)
+        latent_dim = getattr(self.snapshot, "latent_dim", 0)
+        self.latent_port = self.DeclareVectorInputPort("latent", latent_dim) if latent_dim else None
+        if latent_dim:
+            # Latched once, when the simulator initializes: a RandomSource redraws at t = 0 (its
+            # first periodic event), which would give the first step another latent than the rest.
+            self._latent = self.DeclareDiscreteState(latent_dim)
+            self.DeclareInitializationDiscreteUpdateEvent(self._latch_latent)
         context_dim = getattr(self.snapshot, "context_dim", 0)
         self.context_port = (self.DeclareVectorInputPort("context", context_dim) if context_dim
                              else None)
@@ -90,23 +100,31 @@ class PolicySystem(LeafSystem):
         per execution); it must have the same state, command and context sizes."""
         snapshot = self._snapshot(policy)
         old = self.snapshot
-        if (snapshot.state_dim, snapshot.control_dim, getattr(snapshot, "context_dim", 0)) != \
-                (old.state_dim, old.control_dim, getattr(old, "context_dim", 0)):
-            raise ValueError("policy: expected the same state, command and context sizes as the diagram's")
+        sizes = lambda s: (s.state_dim, s.control_dim, getattr(s, "context_dim", 0), getattr(s, "latent_dim", 0))
+        if sizes(snapshot) != sizes(old):
+            raise ValueError("policy: expected the same state, command, context and latent sizes as the diagram's")
         self.snapshot = snapshot
 
     def _evaluate(self, context) -> np.ndarray:
         extra = () if self.context_port is None else (self.context_port.Eval(context),)
         state = self.state_port.Eval(context)
-        command = self.snapshot(context.get_time() - self.start_time, state,
-                                self.noise_port.Eval(context), *extra)
+        noise = self.noise_port.Eval(context)
+        if self.latent_port is not None:
+            noise = np.concatenate([noise, context.get_discrete_state(self._latent).get_value()])
+        command = self.snapshot(context.get_time() - self.start_time, state, noise, *extra)
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(command))):
             raise RuntimeError(f"PolicySystem: non-finite state or command at t = {context.get_time():.4g} s "
                                f"(the closed loop diverged)")
         return command
 
     def _update(self, context, discrete_state):
-        discrete_state.set_value(self._evaluate(context))
+        discrete_state.get_mutable_vector(self._command).SetFromVector(self._evaluate(context))
+
+    def _latch_latent(self, context, discrete_state):
+        latent = self.latent_port.Eval(context)
+        if not np.all(np.isfinite(latent)):
+            raise RuntimeError("PolicySystem: non-finite trajectory latent at initialization")
+        discrete_state.get_mutable_vector(self._latent).SetFromVector(latent)
 
     def _calc_command(self, context, output: BasicVector):
         output.SetFromVector(self._evaluate(context))

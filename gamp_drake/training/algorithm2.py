@@ -50,6 +50,7 @@ class Algorithm2Config:
     mass_axes: tuple | None = None
     n_basis: int = 30
     kp_init: float = 300.0           # N/m on the 3 kg model (ω ≈ 10 rad/s)
+    n_latent: int = 0                # the eq.-15 policy's trajectory latent (TimeFeedbackPolicy)
     n_model_samples: int = 10        # per member, for the model-vs-real figures
     # (d) keeps the best ensemble it visits: every `select_every` steps the model-vs-real BD
     # (model samples of a selection seed, not the reported one) is checked and the update ends
@@ -83,6 +84,8 @@ class Algorithm2Config:
         self.hidden = tuple(self.hidden)
         if self.select_every < 1:
             raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
+        if isinstance(self.n_latent, bool) or int(self.n_latent) != self.n_latent or self.n_latent < 0:
+            raise ValueError(f"n_latent: expected an integer ≥ 0, got {self.n_latent!r}")
         if self.n_members < 1 or self.n_executions < 2:
             raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
         if isinstance(self.n_heldout_executions, bool) or not isinstance(self.n_heldout_executions, int) \
@@ -137,7 +140,7 @@ class Algorithm2:
                                                    mass_spread=cfg.mass_spread, mass_axes=self.mass_axes(demos),
                                                    seed=cfg.seed)
         self.policy = policy if policy is not None else TimeFeedbackPolicy.from_demonstrations(
-            demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init)
+            demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init, n_latent=cfg.n_latent)
         self.initial_state = GaussianInitialState.fit(demos)
         self.parameter_sets = FixedParameterSets([DynamicsParameters()] * cfg.n_members)
         generator = EnsembleTrajectoryGenerator(self.policy, self.ensemble, self.initial_state, demos.n_steps)

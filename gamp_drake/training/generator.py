@@ -24,7 +24,8 @@ class TrajectoryGenerator:
 
     def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
-                                   self.dynamics.control_dim, generator)
+                                   self.dynamics.control_dim, generator,
+                                   latent_dim=getattr(self.policy, "n_latent", 0))
 
     def initial_states(self, params, noise: RolloutNoise, initial_states=None):
         """ξ1 (L, M, n) of a batch: drawn from p(ξ1) with each θ_f's extra position noise, or the
@@ -133,7 +134,7 @@ class EnsembleTrajectoryGenerator(TrajectoryGenerator):
         sigma = self.dynamics.force_noise_std.reshape(L, 1, du)
         rows = []
         for t in range(self.n_steps):
-            eps = noise.policy[t].T.reshape(L, M, du).double()
+            eps = noise.policy[t].T.reshape(L, M, -1).double()  # [ε_t; w]
             u = k[t] - xi @ K[t].transpose(0, 1) + eps @ S[t].transpose(0, 1)
             rows.append(torch.cat([xi, u], -1))
             if t + 1 < self.n_steps:

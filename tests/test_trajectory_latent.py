@@ -1,0 +1,183 @@
+"""The eq.-15 policy's trajectory latent: a force P(t) w with w drawn once per trajectory. The
+compiled rollout and its adjoint against a per-step torch loop, the noise streams, the Drake
+path (replay and one latched draw per run), behaviour cloning and the configs."""
+
+import numpy as np
+import pytest
+import torch
+
+from gamp_drake.dynamics import (DoubleIntegrator, DynamicsParameters, GaussianInitialState,
+                                 PerturbedPointMassEnsemble, RolloutNoise, rollout_linear_gaussian,
+                                 split_trajectory)
+from gamp_drake.policies import TimeFeedbackPolicy
+from gamp_drake.training import EnsembleTrajectoryGenerator, TrajectoryGenerator, fit_behaviour_cloning
+
+
+def latent_policy(demos, n_latent=2, seed=0, per_step_std=None):
+    """An eq.-15 policy away from its initialization, with a non-zero latent factor."""
+    torch.manual_seed(seed)
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12, n_latent=n_latent)
+    with torch.no_grad():
+        policy.weights.add_(0.3 * torch.randn_like(policy.weights))
+        policy.noise_offdiag.normal_(0, 0.5)
+        policy.latent_weights.normal_(0, 2.0)
+        if per_step_std is not None:
+            policy.weight("log_std").fill_(np.log(per_step_std))
+            policy.noise_offdiag.zero_()
+    return policy
+
+
+def torch_loop(K, k, S, A, B, xi0, eps, sigma_f, eta):
+    """The closed loop step by step in torch (the reference for the compiled rollout)."""
+    A, B = torch.as_tensor(A), torch.as_tensor(B)
+    xi, rows = xi0, []
+    for t in range(K.shape[0]):
+        u = k[t][:, None] - K[t] @ xi + S[t] @ eps[t].double()
+        rows.append(torch.cat([xi, u]))
+        xi = A @ xi + B @ (u + sigma_f * eta[t].double())
+    return torch.stack(rows)
+
+
+def test_compiled_rollout_with_a_latent_matches_the_torch_loop_with_gradients(synthetic_demos):
+    demos = synthetic_demos
+    policy = latent_policy(demos, n_latent=3)
+    dyn = DoubleIntegrator(2, demos.dt)
+    gen = TrajectoryGenerator(policy, dyn, GaussianInitialState.fit(demos), demos.n_steps)
+    noise = gen.noise(2, 3, torch.Generator().manual_seed(1))
+    assert noise.policy.shape == (demos.n_steps, 2 + 3, 6) and noise.latent.shape == (3, 6)
+    params = [DynamicsParameters(force_noise_std=2.0), DynamicsParameters(force_noise_std=0.5)]
+    xi0 = torch.as_tensor(gen.initial_states(params, noise)).reshape(-1, 4).T
+    sigma_f = torch.tensor([2.0] * 3 + [0.5] * 3, dtype=torch.float64)
+    weights = torch.randn(demos.n_steps, 6, 6, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    results = []
+    for compiled in (True, False):
+        policy.zero_grad()
+        K, k, S = policy.linear_gaussian(basis=gen.basis)
+        assert S.shape == (demos.n_steps, 2, 5)
+        if compiled:
+            Z = rollout_linear_gaussian(K, k, S, dyn.A, dyn.B, xi0, noise.policy, sigma_f, noise.force)
+        else:
+            Z = torch_loop(K, k, S, dyn.A, dyn.B, xi0, noise.policy, sigma_f, noise.force)
+        (torch.sin(Z) * weights).sum().backward()
+        results.append((Z.detach().clone(), [p.grad.clone() for p in policy.parameters()]))
+    (Z_fast, g_fast), (Z_slow, g_slow) = results
+    np.testing.assert_allclose(Z_fast.numpy(), Z_slow.numpy(), rtol=1e-10, atol=1e-12)
+    assert float(g_fast[-1].abs().max()) > 1e-3  # the latent's gradient is not vacuous
+    for a, b in zip(g_fast, g_slow):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-8, atol=1e-10)
+
+
+def test_latent_draws_leave_the_other_streams_alone():
+    g = lambda: torch.Generator().manual_seed(7)
+    plain = RolloutNoise.sample(2, 4, 30, 4, 2, g())
+    latent = RolloutNoise.sample(2, 4, 30, 4, 2, g(), latent_dim=3)
+    for a, b in ((plain.initial, latent.initial), (plain.force, latent.force), (plain.policy, latent.policy[:, :2])):
+        assert torch.equal(a, b)
+    assert torch.equal(latent.policy[:, 2:], latent.latent.expand(30, 3, 8))  # the same w at every step
+    assert abs(float(latent.latent.std()) - 1.0) < 0.5 and plain.latent.shape == (0, 8)
+
+
+def test_a_zero_latent_is_eq15_and_behaviour_cloning_leaves_it_at_zero(synthetic_demos):
+    demos = synthetic_demos
+    with_latent = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12, n_latent=2)
+    plain = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12)
+    with torch.no_grad():
+        plain.weights.add_(0.2 * torch.randn_like(plain.weights))
+        with_latent.weights.copy_(plain.weights)
+    dyn, init = DoubleIntegrator(2, demos.dt), GaussianInitialState.fit(demos)
+    x_plain, _ = TrajectoryGenerator(plain, dyn, init, demos.n_steps).sample([DynamicsParameters()], 5, seed=3)
+    x_latent, _ = TrajectoryGenerator(with_latent, dyn, init, demos.n_steps).sample([DynamicsParameters()], 5, seed=3)
+    np.testing.assert_allclose(x_latent, x_plain, atol=1e-12)
+    phase = plain.step_phase(demos.n_steps)
+    with torch.no_grad():
+        with_latent.latent_weights.normal_()  # the density is at w = 0, whatever P
+        np.testing.assert_allclose(with_latent.log_prob(demos.state, demos.control, phase).numpy(),
+                                   plain.log_prob(demos.state, demos.control, phase).numpy(), rtol=1e-12)
+        with_latent.latent_weights.zero_()
+    fit_behaviour_cloning(with_latent, demos, iterations=20)
+    assert float(with_latent.latent_weights.detach().abs().max()) == 0.0
+    assert with_latent.gains_summary(demos.n_steps)["latent_std_mean"] == 0.0
+
+
+def test_the_ensemble_rollout_takes_the_latent():
+    """The compiled ensemble rollout and its torch loop agree for a policy with a latent."""
+    from test_ensemble import demos_3d
+    demos = demos_3d()
+    policy = latent_policy(demos, n_latent=2)
+    ens = PerturbedPointMassEnsemble(3, 3, 0.01, 3.0, reference_states=demos.state, perturbation_std=5.0,
+                                     force_noise_std=(0.7, 0.3, 1.1), seed=2)
+    init = GaussianInitialState.fit(demos)
+    params = [DynamicsParameters(init_position_noise_std=0.01)] * 3
+    fast = EnsembleTrajectoryGenerator(policy, ens, init, 30)
+    slow = EnsembleTrajectoryGenerator(policy, ens, init, 30, compiled=False)
+    noise = fast.noise(3, 4, torch.Generator().manual_seed(1))
+    weights = torch.randn(30, 9, 12, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    out = []
+    for gen in (fast, slow):
+        policy.zero_grad()
+        Z = gen.rollout_time_major(params, noise)
+        (torch.sin(Z) * weights).sum().backward()
+        out.append((Z.detach().clone(), policy.latent_weights.grad.clone()))
+    np.testing.assert_allclose(out[0][0].numpy(), out[1][0].numpy(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out[0][1].numpy(), out[1][1].numpy(), rtol=1e-8, atol=1e-10)
+
+
+def test_drake_replays_a_latent_rollout(synthetic_demos):
+    from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
+    demos = synthetic_demos
+    policy = latent_policy(demos)
+    dyn = DoubleIntegrator(2, demos.dt)
+    gen = TrajectoryGenerator(policy, dyn, GaussianInitialState.fit(demos), demos.n_steps)
+    noise = gen.noise(1, 2, torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        Z = gen.rollout_time_major([DynamicsParameters(force_noise_std=1.5)], noise).numpy()
+    for j in range(2):
+        model = build_model_diagram(policy, dyn, Z[0, :4, j], 1.5, policy_noise=noise.policy[:, :, j].numpy(),
+                                    force_noise=noise.force[:, :, j].numpy())
+        states, commands = run_model_diagram(model, demos.n_steps)
+        np.testing.assert_allclose(states, Z[:, :4, j], atol=1e-8)
+        np.testing.assert_allclose(commands, Z[:, 4:, j], atol=1e-8)
+    with pytest.raises(ValueError, match="policy_noise: expected a \\(n, 4\\)"):
+        build_model_diagram(policy, dyn, Z[0, :4, 0], policy_noise=noise.policy[:, :2, 0].numpy())
+
+
+def test_drake_draws_one_latent_per_run(synthetic_demos):
+    """With the per-step noise negligible, every step's command residual u − (k − K ξ) = P(t) w
+    gives back the same w — the first step's too (a RandomSource redraws at t = 0, which the
+    policy's latch at initialization skips); the same seed gives the same w, another seed
+    another."""
+    from gamp_drake.systems.diagrams import build_model_diagram, run_model_diagram
+    demos = synthetic_demos
+    policy = latent_policy(demos, per_step_std=1e-12)
+    dyn = DoubleIntegrator(2, demos.dt)
+    model = build_model_diagram(policy, dyn, demos.state[0, 0])
+    with torch.no_grad():
+        K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.step_phase(demos.n_steps)))
+
+    def latent_of_run(seed):
+        states, commands = run_model_diagram(model, demos.n_steps, seed=seed)
+        residual = commands - k + np.einsum("tij,tj->ti", K, states)
+        w = np.array([np.linalg.lstsq(S[t, :, 2:], residual[t], rcond=None)[0] for t in range(demos.n_steps)])
+        np.testing.assert_allclose(w, np.broadcast_to(w[0], w.shape), atol=1e-6)
+        return w[0]
+    a, b, c = latent_of_run(3), latent_of_run(3), latent_of_run(4)
+    assert np.abs(a).max() > 0.05
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_the_latent_is_validated_and_travels_with_the_model(synthetic_demos, tmp_path):
+    import gamp_drake as gd
+    from gamp_drake.primitives.fit import FitConfig
+    with pytest.raises(ValueError, match="n_latent"):
+        TimeFeedbackPolicy(2, 1.0, n_latent=1.5)
+    with pytest.raises(ValueError, match="n_latent: expected an integer ≥ 0"):
+        FitConfig(iterations=1, n_latent=-1)
+    with pytest.raises(ValueError, match="n_latent: a trajectory latent"):
+        FitConfig(iterations=1, policy="mlp", n_latent=2)
+    assert (FitConfig(iterations=1).n_latent, FitConfig(iterations=1, policy="mlp").n_latent) == (2, 0)
+    model = gd.fit(synthetic_demos, iterations=5, seed=0, n_latent=2, progress=False)
+    assert model.policy.n_latent == 2 and float(model.policy.latent_weights.detach().abs().max()) > 0
+    model.save(tmp_path / "m.gamp")
+    loaded = gd.GampModel.load(tmp_path / "m.gamp")
+    np.testing.assert_array_equal(model.sample(4, seed=2)[0], loaded.sample(4, seed=2)[0])
