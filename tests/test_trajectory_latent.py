@@ -171,13 +171,81 @@ def test_the_latent_is_validated_and_travels_with_the_model(synthetic_demos, tmp
     from gamp_drake.primitives.fit import FitConfig
     with pytest.raises(ValueError, match="n_latent"):
         TimeFeedbackPolicy(2, 1.0, n_latent=1.5)
-    with pytest.raises(ValueError, match="n_latent: expected an integer ≥ 0"):
+    with pytest.raises(ValueError, match="n_latent: expected an integer in \\[0, 64\\]"):
         FitConfig(iterations=1, n_latent=-1)
     with pytest.raises(ValueError, match="n_latent: a trajectory latent"):
         FitConfig(iterations=1, policy="mlp", n_latent=2)
-    assert (FitConfig(iterations=1).n_latent, FitConfig(iterations=1, policy="mlp").n_latent) == (2, 0)
+    assert (FitConfig(iterations=1).latent_size, FitConfig(iterations=1, policy="mlp").latent_size) == (2, 0)
+    assert FitConfig(iterations=1).resolved_for(synthetic_demos).n_latent == 2  # what a model records
+    for bad in (None, 1.0, float("nan"), 65, True):
+        with pytest.raises(ValueError, match="n_latent"):
+            TimeFeedbackPolicy(2, 1.0, n_latent=bad)
     model = gd.fit(synthetic_demos, iterations=5, seed=0, n_latent=2, progress=False)
     assert model.policy.n_latent == 2 and float(model.policy.latent_weights.detach().abs().max()) > 0
     model.save(tmp_path / "m.gamp")
     loaded = gd.GampModel.load(tmp_path / "m.gamp")
     np.testing.assert_array_equal(model.sample(4, seed=2)[0], loaded.sample(4, seed=2)[0])
+
+
+def test_a_held_command_keeps_the_latched_latent_and_a_run_needs_initialize(synthetic_demos):
+    """hold=True (the command a discrete state refreshed every period, beside the latent's):
+    every held command is k − K ξ + P w with the w latched at initialization; a context whose
+    latent was never latched refuses to evaluate instead of using w = 0."""
+    from pydrake.common import RandomGenerator
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+    from gamp_drake.systems import add_policy
+    demos = synthetic_demos
+    policy = latent_policy(demos, per_step_std=1e-12)
+    builder = DiagramBuilder()
+    system = add_policy(builder, policy, period=demos.dt, duration=policy.duration)
+    x0 = demos.state[0, 0]
+    state = builder.AddSystem(ConstantVectorSource(x0))
+    builder.Connect(state.get_output_port(), system.GetInputPort("state"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    diagram.SetRandomContext(context, RandomGenerator(2))
+    simulator.Initialize()
+    own = system.GetMyContextFromRoot(context)
+    w = own.get_discrete_state(system._latent).get_value().copy()
+    assert np.isfinite(w).all() and np.abs(w).max() > 0.05
+    with torch.no_grad():
+        K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.phase(np.arange(5) * demos.dt)))
+    for j in range(1, 5):
+        simulator.AdvanceTo(j * demos.dt + 1e-9)  # the command held now was computed at step j
+        held = system.GetOutputPort("command").Eval(own)
+        np.testing.assert_allclose(held, k[j] - K[j] @ x0 + S[j, :, 2:] @ w, atol=1e-8)
+    assert np.array_equal(own.get_discrete_state(system._latent).get_value(), w)
+    diagram.SetRandomContext(context, RandomGenerator(3))  # a new run without Initialize()
+    with pytest.raises(RuntimeError, match="call simulator.Initialize"):
+        simulator.AdvanceTo(10 * demos.dt)
+
+
+def test_noise_shapes_are_checked_before_any_work(synthetic_demos):
+    from pydrake.systems.framework import DiagramBuilder
+    from gamp_drake.systems import add_policy
+    demos = synthetic_demos
+    policy = latent_policy(demos)
+    K, k, S = policy.linear_gaussian(policy.step_phase(demos.n_steps))
+    dyn = DoubleIntegrator(2, demos.dt)
+    xi0 = torch.zeros(4, 3, dtype=torch.float64)
+    eta = torch.zeros(demos.n_steps, 2, 3)
+    with pytest.raises(ValueError, match="policy_noise: expected"):  # the latent's columns missing
+        rollout_linear_gaussian(K, k, S, dyn.A, dyn.B, xi0, torch.zeros(demos.n_steps, 2, 3), torch.zeros(3), eta)
+    with pytest.raises(ValueError, match="noise_chol: expected"):
+        rollout_linear_gaussian(K, k, S[:, :, :1], dyn.A, dyn.B, xi0, torch.zeros(demos.n_steps, 1, 3),
+                                torch.zeros(3), eta)
+    builder = DiagramBuilder()
+    varying = np.random.default_rng(0).standard_normal((10, 4))
+    for bad, message in ((varying[:, :3], "expected a \\(n, 4\\)"), (varying, "one draw, the same in every row"),
+                         (np.full((10, 4), np.nan), "finite")):
+        with pytest.raises(ValueError, match=message):
+            add_policy(builder, policy, duration=policy.duration, noise=bad)
+    assert builder.GetSystems() == []  # nothing was added: the same builder takes the policy next
+    add_policy(builder, policy, duration=policy.duration)
+    from gamp_drake.policies import TimeProductOfPolicies
+    from gamp_drake.taskspaces import IdentityMap
+    with pytest.raises(ValueError, match="experts\\[0\\]: expected n_latent = 0"):
+        TimeProductOfPolicies([IdentityMap(2)], [policy], 4)

@@ -12,7 +12,7 @@ import numba
 import numpy as np
 import torch
 
-from .rollout import (_force_adjoint, _linear_step, _np, _policy_command, _policy_gradients,
+from .rollout import (_force_adjoint, _linear_step, _np, _policy_command, _policy_gradients, check_noise_shapes,
                       _state_adjoint)
 
 
@@ -250,9 +250,11 @@ class EnsembleRollout(torch.autograd.Function):
 def rollout_ensemble(K, k, S, ensemble, xi0, eps, eta):
     """Trajectories (T, n + d_u, L·M) of u_t = −K_t ξ_t + k_t + S_t ε_t through the members of a
     PerturbedPointMassEnsemble with two hidden layers (perturbation of the state, or of the
-    state and the command); xi0 (n, L·M), eps/eta (T, d_u, L·M)."""
+    state and the command); xi0 (n, L·M), eps (T, d_ε, L·M) (d_ε = d_u + a trajectory latent's
+    size, see RolloutNoise), eta (T, d_u, L·M)."""
     if len(ensemble.weights) != 3:
         raise ValueError("ensemble: the compiled rollout supports two hidden layers")
+    check_noise_shapes(K, S, eps, eta)
     surface = np.zeros(4) if ensemble.surface is None else np.array([*ensemble.surface, 1.0])
     W1, W2, W3 = ensemble.weights
     b1, b2, b3 = ensemble.biases

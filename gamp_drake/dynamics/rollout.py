@@ -235,6 +235,21 @@ class RolloutNoise:
         return self.policy[0, self.force.shape[1]:]
 
 
+def check_noise_shapes(gains, noise_chol, policy_noise, force_noise) -> None:
+    """The compiled loops index S by the noise's width and read η by the command's, unchecked:
+    the shapes must agree (K (T, d_u, n), S (T, d_u, d_ε), ε (T, d_ε, N), η (T, d_u, N))."""
+    T, du = gains.shape[:2]
+    de = noise_chol.shape[2]
+    N = policy_noise.shape[2]
+    if tuple(noise_chol.shape) != (T, du, de) or de < du:
+        raise ValueError(f"noise_chol: expected ({T}, {du}, ≥ {du}) beside the gains, got {tuple(noise_chol.shape)}")
+    if tuple(policy_noise.shape) != (T, de, N):
+        raise ValueError(f"policy_noise: expected ({T}, {de}, N) for a noise factor of {de} columns, got "
+                         f"{tuple(policy_noise.shape)}")
+    if tuple(force_noise.shape) != (T, du, N):
+        raise ValueError(f"force_noise: expected ({T}, {du}, {N}), got {tuple(force_noise.shape)}")
+
+
 def rollout_linear_gaussian(gains, feedforward, noise_chol, A, B, xi0, policy_noise,
                             force_noise_std, force_noise):
     """Roll out u_t = −K_t ξ_t + k_t + S_t ε_t through ξ_{t+1} = A ξ_t + B (u_t + σ_f η_t).
@@ -247,6 +262,7 @@ def rollout_linear_gaussian(gains, feedforward, noise_chol, A, B, xi0, policy_no
     u_t in the rest (the command is the policy's output; the force noise acts on the plant, not
     on what the policy commands). `split_trajectory` gives the two parts.
     """
+    check_noise_shapes(gains, noise_chol, policy_noise, force_noise)
     as_t = lambda x: torch.as_tensor(x, dtype=torch.float64)
     return LinearGaussianRollout.apply(gains, feedforward, noise_chol, as_t(xi0), as_t(A), as_t(B),
                                        torch.as_tensor(policy_noise), torch.as_tensor(force_noise),

@@ -18,7 +18,7 @@ from ..dynamics import DoubleIntegrator, GaussianInitialState
 from ..metrics import evaluate_in_environments
 from ..primitives import TEST_ENVIRONMENTS, FitConfig
 from ..primitives.plots import draw_demos_and_samples, frame_on_demos
-from ..primitives.fit import build_time_feedback_trainer, measured_algorithm_config
+from ..primitives.fit import DEFAULT_N_LATENT, build_time_feedback_trainer, measured_algorithm_config
 from ..baselines import ProMP, fit_gmr_lqt, fit_hmm_lqt, promp_tracker
 from ..policies import TimeFeedbackPolicy
 from .common import config_hash, resume_results, run_units
@@ -59,7 +59,7 @@ class LettersConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     bc_init: bool = False                # start Algorithm 1 from the behaviour-cloning fit
     full_noise: bool = True
-    n_latent: int | None = None          # GAMP's trajectory latent (None: FitConfig's default)
+    n_latent: int = DEFAULT_N_LATENT     # GAMP's trajectory latent (TimeFeedbackPolicy)
     # p(θ_f) for robust training: independent ranges that cover the test environments with a
     # margin on the force noise (14 N for a 10 N test), drawn uniformly in variance, the quantity
     # the noise adds to the spread (see UniformParameterDistribution). Measured on the 14 letters

@@ -70,7 +70,11 @@ class LinearGaussianSnapshot:
         self.K, self.k, self.S = (np.ascontiguousarray(np.asarray(x, float)) for x in (K, k, S))
         self.period = float(period)
         self.state_dim, self.control_dim = self.K.shape[2], self.K.shape[1]
-        self.latent_dim = self.S.shape[2] - self.control_dim
+        n, du = self.K.shape[:2]
+        if self.k.shape != (n, du) or self.S.ndim != 3 or self.S.shape[:2] != (n, du) or self.S.shape[2] < du:
+            raise ValueError(f"k/S: expected ({n}, {du}) and ({n}, {du}, ≥ {du}) beside K {self.K.shape}, "
+                             f"got {self.k.shape} and {self.S.shape}")
+        self.latent_dim = self.S.shape[2] - du
 
     @staticmethod
     def update_times(period: float, duration: float) -> np.ndarray:

@@ -220,6 +220,8 @@ class TimeProductOfPolicies(nn.Module):
         for i, (m, e) in enumerate(zip(task_maps, experts)):
             if e.dim != m.dim:
                 raise ValueError(f"experts[{i}]: width {e.dim} does not match task_maps[{i}].dim = {m.dim}")
+            if getattr(e, "n_latent", 0):  # the product fuses per-step Gaussians (square factors)
+                raise ValueError(f"experts[{i}]: expected n_latent = 0 in a product, got {e.n_latent}")
         durations = {round(e.duration, 9) for e in experts}
         if len(durations) != 1:
             raise ValueError(f"experts: expected one duration, got {sorted(durations)}")

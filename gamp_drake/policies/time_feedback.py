@@ -10,6 +10,17 @@ from ..dynamics.double_integrator import PositionVelocityDimensions
 from .basis import NormalizedGaussianBasis, phase_of_steps
 
 
+#: The largest trajectory latent accepted (its factor has n_basis · d · n_latent weights).
+MAX_LATENT = 64
+
+
+def check_latent_size(value, name: str = "n_latent") -> int:
+    """A trajectory latent's size: an integer in [0, MAX_LATENT]."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= MAX_LATENT:
+        raise ValueError(f"{name}: expected an integer in [0, {MAX_LATENT}], got {value!r}")
+    return int(value)
+
+
 class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
     """π(u | ξ, t) = N(u; −K_p(t) x − K_v(t) ẋ + d(t), Σ(t)) for state ξ = [x, ẋ] (eq. 15).
 
@@ -35,10 +46,8 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
                  kv_max: float = 100.0, width_factor: float = 1.0, full_noise: bool = True,
                  n_latent: int = 0):
         super().__init__()
-        if isinstance(n_latent, bool) or int(n_latent) != n_latent or n_latent < 0:
-            raise ValueError(f"n_latent: expected an integer ≥ 0, got {n_latent!r}")
         self.dim, self.duration = int(dim), float(duration)
-        self.n_latent = int(n_latent)
+        self.n_latent = check_latent_size(n_latent)
         self.kp_max, self.kv_max = float(kp_max), float(kv_max)
         self.basis = NormalizedGaussianBasis(n_basis, width_factor)
         # One tensor for the six weight sets (one matmul per evaluation), rows named by TERMS.
@@ -157,10 +166,12 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         return LinearGaussianSnapshot(K.numpy(), k.numpy(), S.numpy(), period)
 
     def config(self) -> dict:
-        return {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
-                "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,
-                "width_factor": self.basis.width_factor, "full_noise": self.full_noise,
-                "n_latent": self.n_latent}
+        config = {"kind": "TimeFeedbackPolicy", "dim": self.dim, "duration": self.duration,
+                  "n_basis": self.basis.n_basis, "kp_max": self.kp_max, "kv_max": self.kv_max,
+                  "width_factor": self.basis.width_factor, "full_noise": self.full_noise}
+        if self.n_latent:  # absent otherwise: such a file stays readable by versions without latents
+            config["n_latent"] = self.n_latent
+        return config
 
     @classmethod
     def from_config(cls, config: dict) -> "TimeFeedbackPolicy":

@@ -16,6 +16,7 @@ from ..data import Demonstrations
 from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, GaussianInitialState, UniformParameterDistribution
 from ..policies import MLPGaussianPolicy, ProductOfPolicies, TimeFeedbackPolicy
+from ..policies.time_feedback import MAX_LATENT
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (Algorithm1Config, ChunkedAdversarialTrainer, ChunkedConfig, RobustTrainer,
                         fit_behaviour_cloning)
@@ -147,9 +148,8 @@ class FitConfig:
             raise ValueError(f"noise_uniform_in: expected 'std' or 'variance', got {self.noise_uniform_in!r}")
         if self.noise_std_init is not None:
             _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
-        if self.n_latent is None:
-            self.n_latent = DEFAULT_N_LATENT if self.policy == "time_feedback" else 0
-        _check_int(self.n_latent, "n_latent", 0)
+        if self.n_latent is not None:
+            _check_int(self.n_latent, "n_latent", 0, MAX_LATENT)
         if self.n_latent and self.policy != "time_feedback":
             raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)
@@ -169,13 +169,22 @@ class FitConfig:
         if self.covariance not in ("expm", "cholesky"):
             raise ValueError(f"covariance: expected 'expm' or 'cholesky', got {self.covariance!r}")
 
+    @property
+    def latent_size(self) -> int:
+        """n_latent, its default (None) resolved for the policy kind."""
+        if self.n_latent is None:
+            return DEFAULT_N_LATENT if self.policy == "time_feedback" else 0
+        return int(self.n_latent)
+
     def resolved_for(self, demos) -> "FitConfig":
         """This config with force_noise_std "auto" made a range for the demos (their commands'
-        std, averaged over axes, × FORCE_NOISE_PER_CONTROL_STD)."""
-        if not (isinstance(self.force_noise_std, str) and self.force_noise_std == "auto"):
-            return self
-        high = FORCE_NOISE_PER_CONTROL_STD * float(np.asarray(demos.control).std(axis=(0, 1)).mean())
-        return replace(self, force_noise_std=(0.0, high))
+        std, averaged over axes, × FORCE_NOISE_PER_CONTROL_STD) and n_latent's default made its
+        size, so that a model records what it was trained with."""
+        changes = {} if self.n_latent is not None else {"n_latent": self.latent_size}
+        if isinstance(self.force_noise_std, str) and self.force_noise_std == "auto":
+            high = FORCE_NOISE_PER_CONTROL_STD * float(np.asarray(demos.control).std(axis=(0, 1)).mean())
+            changes["force_noise_std"] = (0.0, high)
+        return replace(self, **changes) if changes else self
 
     def parameter_distribution(self) -> UniformParameterDistribution:
         """p(θ_f) of these ranges (resolve "auto" first: resolved_for)."""
@@ -301,7 +310,7 @@ def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_st
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=kp_init,
                                                     kv_init=2.0 * np.sqrt(kp_init * cfg.mass),
                                                     std_init=cfg.noise_std_init, full_noise=cfg.full_noise,
-                                                    kp_max=kp_max, kv_max=kv_max, n_latent=cfg.n_latent)
+                                                    kp_max=kp_max, kv_max=kv_max, n_latent=cfg.latent_size)
     return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos),
                          cfg.parameter_distribution(), demos, replace(cfg.algorithm, seed=cfg.seed))
 

@@ -132,6 +132,7 @@ def _config(model: GampModel, executions: int, seed: int, config, options) -> Al
     unknown = sorted(set(options) - fields)
     if unknown:
         raise TypeError(f"refine: unknown option(s) {unknown}; see gamp_drake.Algorithm2Config")
+    base["n_latent"] = getattr(model.policy, "n_latent", 0)  # the policy refined is the model's
     base.update(options)
     if config is None:
         base.update(n_executions=int(executions), seed=int(seed))

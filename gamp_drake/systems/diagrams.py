@@ -28,6 +28,10 @@ class NoiseReplay(LeafSystem):
         output.SetFromVector(self.samples[k])
 
 
+#: How often a trajectory latent's RandomSource redraws: never within a run (the policy reads
+#: only the draw it latched at initialization).
+LATENT_REDRAW_PERIOD = 1e9
+
 #: The shortest command and noise periods add_policy accepts, and the longest policy table.
 MIN_PERIOD = 1e-6
 MAX_TABLE_STEPS = 1e7
@@ -83,10 +87,10 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
         raise ValueError(f"period: {period} s tabulates {duration / period:.3g} steps of the policy; expected "
                          f"≤ {MAX_TABLE_STEPS:g} (a longer period)")
     hold = period is not None
-    system = builder.AddNamedSystem(name, PolicySystem(policy, period=period if hold else dt, duration=duration,
-                                                       hold=hold, start_time=start_time))
+    system = PolicySystem(policy, period=period if hold else dt, duration=duration, hold=hold, start_time=start_time)
+    noise, latent = _split_latent(system, noise, "noise")  # checked before the builder changes
+    builder.AddNamedSystem(name, system)
     du = system.noise_port.size()
-    noise, latent = _split_latent(system, noise, "noise")
     if deterministic:
         source = ConstantVectorSource(np.zeros(du))
     elif noise is not None:
@@ -95,7 +99,7 @@ def add_policy(builder: DiagramBuilder, model, *, deterministic: bool = False, s
         source = RandomSource(RandomDistribution.kGaussian, du, noise_period)
     noise_system = builder.AddNamedSystem(f"{name}_noise", source)
     builder.Connect(noise_system.get_output_port(), system.noise_port)
-    _connect_latent(builder, system, f"{name}_latent", False if deterministic else latent, noise_period)
+    _connect_latent(builder, system, f"{name}_latent", False if deterministic else latent)
     if context is not None:
         if system.context_port is None:
             raise ValueError("context: this policy takes no context")
@@ -114,10 +118,14 @@ def _split_latent(system: PolicySystem, sequence, label: str):
     if sequence.ndim != 2 or sequence.shape[1] != du + dw or len(sequence) == 0:
         raise ValueError(f"{label}: expected a (n, {du + dw}) standard-normal sequence (the per-step noise"
                          f"{f' and the {dw} latent columns' if dw else ''}), got shape {sequence.shape}")
+    if not np.all(np.isfinite(sequence)):
+        raise ValueError(f"{label}: expected finite values")
+    if dw and not np.array_equal(sequence[:, du:], np.broadcast_to(sequence[0, du:], (len(sequence), dw))):
+        raise ValueError(f"{label}: the latent columns (the last {dw}) must hold one draw, the same in every row")
     return sequence[:, :du], (sequence[0, du:] if dw else None)
 
 
-def _connect_latent(builder: DiagramBuilder, system: PolicySystem, name: str, latent, period: float) -> None:
+def _connect_latent(builder: DiagramBuilder, system: PolicySystem, name: str, latent) -> None:
     """Feed a policy's trajectory latent: the given w, else a RandomSource (drawn by
     SetRandomContext, latched by the policy at initialization); nothing for other policies.
     `latent` False: zero (the mean motion)."""
@@ -128,8 +136,8 @@ def _connect_latent(builder: DiagramBuilder, system: PolicySystem, name: str, la
         source = ConstantVectorSource(np.zeros(dw))
     elif latent is not None:
         source = ConstantVectorSource(np.asarray(latent, float))
-    else:  # its later redraws are never read: the policy latched the first
-        source = RandomSource(RandomDistribution.kGaussian, dw, period)
+    else:  # the policy latches its first draw; a long period spares the redraws nobody reads
+        source = RandomSource(RandomDistribution.kGaussian, dw, LATENT_REDRAW_PERIOD)
     builder.Connect(builder.AddNamedSystem(name, source).get_output_port(), system.latent_port)
 
 
@@ -167,8 +175,9 @@ def build_model_diagram(policy, dynamics, initial_state, force_noise_std=0.0,
         return builder.AddNamedSystem(name, NoiseReplay(sequence, dynamics.dt))
     policy_noise, latent = _split_latent(pol, policy_noise, "policy_noise")
     builder.Connect(source("policy_noise", policy_noise).get_output_port(), pol.GetInputPort("noise"))
-    _connect_latent(builder, pol, "policy_latent", latent, dynamics.dt)
     builder.Connect(source("force_noise", force_noise).get_output_port(), dyn.GetInputPort("force_noise"))
+    # Added last: the other sources' draws for a seed do not depend on whether the policy has one.
+    _connect_latent(builder, pol, "policy_latent", latent)
     builder.Connect(dyn.GetOutputPort("state"), pol.GetInputPort("state"))
     builder.Connect(pol.GetOutputPort("command"), dyn.GetInputPort("command"))
     if pol.context_port is not None:

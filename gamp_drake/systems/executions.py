@@ -18,7 +18,7 @@ from pydrake.systems.framework import LeafSystem
 from ..data import ExecutionRecord
 from ..parallel import TaskFailure, as_executor
 from .hardware import build_hardware_diagram, remember, run_hardware
-from .policy_system import FrozenPolicy
+from .policy_system import FrozenPolicy, latent_size
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
 PEN_DOWN = RotationMatrix(RollPitchYaw(np.pi, 0.0, 0.0))
@@ -123,7 +123,7 @@ _DIAGRAMS: dict = {}
 def _diagram_key(policy, setup: ExecutionSetup, discriminator) -> str:
     """What a built diagram fixes: the setup, the policy's sizes, the monitor's horizon and width."""
     sizes = (getattr(policy, "state_dim", None), getattr(policy, "control_dim", None),
-             getattr(policy, "context_dim", 0))
+             getattr(policy, "context_dim", 0), latent_size(policy))
     horizon = None if discriminator is None else (discriminator[0].n_steps, discriminator[0].dim)
     return repr((sorted(asdict(setup).items()), sizes, horizon))
 

@@ -21,7 +21,7 @@ from ..policies import LinearGaussianController
 from .controllers import CartesianForceController, TaskSpaceState
 from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
 from .diagrams import add_policy
-from .policy_system import FrozenPolicy, PolicySystem
+from .policy_system import FrozenPolicy, PolicySystem, latent_size
 
 PEN_TIP_RADIUS = 0.005
 TABLE_OFFSET = 0.1  # table centre in front of the reference tip (m)
@@ -226,7 +226,8 @@ class HardwareRuns:
     contact: str = "point"
 
     def __call__(self, seed):
-        key = (self.policy.duration, self.contact, self.policy.state_dim, self.policy.control_dim)
+        key = (self.policy.duration, self.contact, self.policy.state_dim, self.policy.control_dim,
+               latent_size(self.policy))
         hw = _RUN_DIAGRAMS.get(key)
         if hw is None:
             hw = remember(_RUN_DIAGRAMS, key, build_hardware_diagram(self.policy, self.policy.duration,

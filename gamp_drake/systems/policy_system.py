@@ -10,6 +10,11 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from ..dynamics.parameters import per_axis_std
 
 
+def latent_size(policy) -> int:
+    """The trajectory latent's size of a policy, a FrozenPolicy or a snapshot (0: none)."""
+    return int(getattr(policy, "latent_dim", getattr(policy, "n_latent", 0)))
+
+
 class FrozenPolicy:
     """A policy's numpy table at one (period, duration), standing in for the policy wherever it
     travels to other processes (executor workers): PolicySystem takes it like the policy, and
@@ -71,13 +76,8 @@ class PolicySystem(LeafSystem):
         n, du = self.snapshot.state_dim, self.snapshot.control_dim
         self.state_port = self.DeclareVectorInputPort("state", n)
         self.noise_port = self.DeclareVectorInputPort("noise", du)
-        latent_dim = getattr(self.snapshot, "latent_dim", 0)
+        latent_dim = latent_size(self.snapshot)
         self.latent_port = self.DeclareVectorInputPort("latent", latent_dim) if latent_dim else None
-        if latent_dim:
-            # Latched once, when the simulator initializes: a RandomSource redraws at t = 0 (its
-            # first periodic event), which would give the first step another latent than the rest.
-            self._latent = self.DeclareDiscreteState(latent_dim)
-            self.DeclareInitializationDiscreteUpdateEvent(self._latch_latent)
         context_dim = getattr(self.snapshot, "context_dim", 0)
         self.context_port = (self.DeclareVectorInputPort("context", context_dim) if context_dim
                              else None)
@@ -88,6 +88,12 @@ class PolicySystem(LeafSystem):
             self.DeclareStateOutputPort("command", self._command)
         else:
             self.DeclareVectorOutputPort("command", du, self._calc_command)
+        if latent_dim:
+            # Latched once, when the simulator initializes: a RandomSource redraws at t = 0 (its
+            # first periodic event), which would give the first step another latent than the rest.
+            # NaN until then, so that a run that skipped Initialize() fails instead of using w = 0.
+            self._latent = self.DeclareDiscreteState(np.full(latent_dim, np.nan))
+            self.DeclareInitializationDiscreteUpdateEvent(self._latch_latent)
 
     def _snapshot(self, policy):
         snapshot = getattr(policy, "snapshot", None)
@@ -110,7 +116,11 @@ class PolicySystem(LeafSystem):
         state = self.state_port.Eval(context)
         noise = self.noise_port.Eval(context)
         if self.latent_port is not None:
-            noise = np.concatenate([noise, context.get_discrete_state(self._latent).get_value()])
+            latent = context.get_discrete_state(self._latent).get_value()
+            if not np.all(np.isfinite(latent)):
+                raise RuntimeError("PolicySystem: the trajectory latent is not drawn: call simulator.Initialize() "
+                                   "after SetRandomContext (the policy latches it then)")
+            noise = np.concatenate([noise, latent])
         command = self.snapshot(context.get_time() - self.start_time, state, noise, *extra)
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(command))):
             raise RuntimeError(f"PolicySystem: non-finite state or command at t = {context.get_time():.4g} s "

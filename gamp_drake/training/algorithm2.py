@@ -16,6 +16,7 @@ from ..discriminators import NeuralDiscriminatorConfig, TimeGaussian, trajectory
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
 from ..policies import TimeFeedbackPolicy
+from ..policies.time_feedback import check_latent_size
 from .algorithm1 import Algorithm1Config, RobustTrainer
 from .generator import EnsembleTrajectoryGenerator
 
@@ -84,8 +85,7 @@ class Algorithm2Config:
         self.hidden = tuple(self.hidden)
         if self.select_every < 1:
             raise ValueError(f"select_every: expected ≥ 1, got {self.select_every}")
-        if isinstance(self.n_latent, bool) or int(self.n_latent) != self.n_latent or self.n_latent < 0:
-            raise ValueError(f"n_latent: expected an integer ≥ 0, got {self.n_latent!r}")
+        check_latent_size(self.n_latent)
         if self.n_members < 1 or self.n_executions < 2:
             raise ValueError("n_members ≥ 1 and n_executions ≥ 2 expected")
         if isinstance(self.n_heldout_executions, bool) or not isinstance(self.n_heldout_executions, int) \
@@ -139,6 +139,9 @@ class Algorithm2:
                                                    reference_commands=demos.control, learn_mass=cfg.learn_mass,
                                                    mass_spread=cfg.mass_spread, mass_axes=self.mass_axes(demos),
                                                    seed=cfg.seed)
+        if policy is not None and getattr(policy, "n_latent", 0) != cfg.n_latent:
+            raise ValueError(f"n_latent: the given policy has a trajectory latent of {getattr(policy, 'n_latent', 0)}, "
+                             f"the config says {cfg.n_latent}")
         self.policy = policy if policy is not None else TimeFeedbackPolicy.from_demonstrations(
             demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init, n_latent=cfg.n_latent)
         self.initial_state = GaussianInitialState.fit(demos)
