@@ -187,10 +187,10 @@ def test_the_latent_is_validated_and_travels_with_the_model(synthetic_demos, tmp
     np.testing.assert_array_equal(model.sample(4, seed=2)[0], loaded.sample(4, seed=2)[0])
 
 
-def test_a_held_command_keeps_the_latched_latent_and_a_run_needs_initialize(synthetic_demos):
+def test_a_held_command_keeps_the_latched_latent(synthetic_demos):
     """hold=True (the command a discrete state refreshed every period, beside the latent's):
-    every held command is k − K ξ + P w with the w latched at initialization; a context whose
-    latent was never latched refuses to evaluate instead of using w = 0."""
+    every held command is k − K ξ + P w with the w latched at initialization; a rerun that
+    skipped Initialize() gets the latent source's new draw, not w = 0."""
     from pydrake.common import RandomGenerator
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
@@ -212,15 +212,19 @@ def test_a_held_command_keeps_the_latched_latent_and_a_run_needs_initialize(synt
     w = own.get_discrete_state(system._latent).get_value().copy()
     assert np.isfinite(w).all() and np.abs(w).max() > 0.05
     with torch.no_grad():
-        K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.phase(np.arange(5) * demos.dt)))
+        K, k, S = (x.numpy() for x in policy.linear_gaussian(policy.phase(np.arange(8) * demos.dt)))
     for j in range(1, 5):
         simulator.AdvanceTo(j * demos.dt + 1e-9)  # the command held now was computed at step j
         held = system.GetOutputPort("command").Eval(own)
         np.testing.assert_allclose(held, k[j] - K[j] @ x0 + S[j, :, 2:] @ w, atol=1e-8)
     assert np.array_equal(own.get_discrete_state(system._latent).get_value(), w)
     diagram.SetRandomContext(context, RandomGenerator(3))  # a new run without Initialize()
-    with pytest.raises(RuntimeError, match="call simulator.Initialize"):
-        simulator.AdvanceTo(10 * demos.dt)
+    source = diagram.GetSubsystemByName("policy_latent")
+    w3 = source.get_output_port().Eval(source.GetMyContextFromRoot(context)).copy()
+    assert not np.allclose(w3, w)
+    simulator.AdvanceTo(7 * demos.dt + 1e-9)  # the time goes on from the first run's
+    np.testing.assert_allclose(system.GetOutputPort("command").Eval(own), k[7] - K[7] @ x0 + S[7, :, 2:] @ w3,
+                               atol=1e-8)
 
 
 def test_noise_shapes_are_checked_before_any_work(synthetic_demos):

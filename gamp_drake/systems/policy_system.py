@@ -91,7 +91,8 @@ class PolicySystem(LeafSystem):
         if latent_dim:
             # Latched once, when the simulator initializes: a RandomSource redraws at t = 0 (its
             # first periodic event), which would give the first step another latent than the rest.
-            # NaN until then, so that a run that skipped Initialize() fails instead of using w = 0.
+            # NaN until then (and after SetRandomContext): the port's own value stands in, so that
+            # a context evaluated outside a simulator, or rerun without Initialize(), gets a draw.
             self._latent = self.DeclareDiscreteState(np.full(latent_dim, np.nan))
             self.DeclareInitializationDiscreteUpdateEvent(self._latch_latent)
 
@@ -117,9 +118,8 @@ class PolicySystem(LeafSystem):
         noise = self.noise_port.Eval(context)
         if self.latent_port is not None:
             latent = context.get_discrete_state(self._latent).get_value()
-            if not np.all(np.isfinite(latent)):
-                raise RuntimeError("PolicySystem: the trajectory latent is not drawn: call simulator.Initialize() "
-                                   "after SetRandomContext (the policy latches it then)")
+            if not np.all(np.isfinite(latent)):  # not latched: a context outside a simulator
+                latent = self.latent_port.Eval(context)
             noise = np.concatenate([noise, latent])
         command = self.snapshot(context.get_time() - self.start_time, state, noise, *extra)
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(command))):
