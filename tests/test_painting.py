@@ -193,8 +193,11 @@ def test_painting_cli_maps_its_options(monkeypatch, tmp_path):
     assert (cfg.seed, cfg.n_test_contexts, cfg.n_executions, cfg.gamp_seconds, cfg.record_html,
             cfg.evaluate_imitation, cfg.evaluate_promp, cfg.neural_discriminator) == (3, 5, 4, 12.0, False, False,
                                                                                     False, False)
-    assert main(["painting", "--out", str(tmp_path), "--neural-discriminator", "--no-progress"]) == 0
+    assert cfg.features == "state_control"  # the measured default, when --features is not given
+    assert main(["painting", "--out", str(tmp_path), "--neural-discriminator", "--no-progress",
+                 "--features", "state"]) == 0
     assert seen["config"].neural_discriminator is True and seen["config"].evaluate_promp is True
+    assert seen["config"].features == "state"
 
 
 def test_painting_gamp_with_the_neural_discriminator_follows_the_schedule():
