@@ -111,11 +111,6 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         kv = self.kv_max * torch.sigmoid(values[1])
         return kp, kv, values[2], values[3], values[4], torch.exp(values[5])
 
-    @property
-    def noise_dim(self) -> int:
-        """Size of the noise input [ε_t; w]: the per-step noise and the trajectory latent."""
-        return self.dim + self.n_latent
-
     def latent_factor(self, basis) -> torch.Tensor:
         """P (T, d, n_latent): the trajectory latent's force at each phase."""
         return (basis @ self.latent_weights).reshape(basis.shape[0], self.dim, self.n_latent)

@@ -16,7 +16,7 @@ from ..data import Demonstrations
 from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, GaussianInitialState, UniformParameterDistribution
 from ..policies import MLPGaussianPolicy, ProductOfPolicies, TimeFeedbackPolicy
-from ..policies.time_feedback import MAX_LATENT
+from ..policies.time_feedback import check_latent_size
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (Algorithm1Config, ChunkedAdversarialTrainer, ChunkedConfig, RobustTrainer,
                         fit_behaviour_cloning)
@@ -149,7 +149,7 @@ class FitConfig:
         if self.noise_std_init is not None:
             _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
         if self.n_latent is not None:
-            _check_int(self.n_latent, "n_latent", 0, MAX_LATENT)
+            check_latent_size(self.n_latent)
         if self.n_latent and self.policy != "time_feedback":
             raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)

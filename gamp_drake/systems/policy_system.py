@@ -28,7 +28,7 @@ class FrozenPolicy:
         self.table = source(self.period, duration)
         self.state_dim, self.control_dim = self.table.state_dim, self.table.control_dim
         self.context_dim = getattr(self.table, "context_dim", 0)
-        self.latent_dim = getattr(self.table, "latent_dim", 0)
+        self.latent_dim = latent_size(self.table)
 
     def snapshot(self, period: float, duration: float | None = None):
         if float(period) != self.period or (duration is not None and duration != self.duration):
@@ -107,7 +107,7 @@ class PolicySystem(LeafSystem):
         per execution); it must have the same state, command and context sizes."""
         snapshot = self._snapshot(policy)
         old = self.snapshot
-        sizes = lambda s: (s.state_dim, s.control_dim, getattr(s, "context_dim", 0), getattr(s, "latent_dim", 0))
+        sizes = lambda s: (s.state_dim, s.control_dim, getattr(s, "context_dim", 0), latent_size(s))
         if sizes(snapshot) != sizes(old):
             raise ValueError("policy: expected the same state, command, context and latent sizes as the diagram's")
         self.snapshot = snapshot
