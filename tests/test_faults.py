@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import gamp_drake as gd
@@ -87,6 +87,7 @@ finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, width=64)
        name=st.text(max_size=8), meta=st.dictionaries(st.text(min_size=1, max_size=5),
                                                       st.one_of(st.integers(-10, 10), finite, st.text(max_size=5)),
                                                       max_size=3))
+@example(n=2, T=2, d=1, c=0, dt=1.0, seed=0, name="a\x00", meta={"k\x00": "v\x00"})  # trailing NULs
 def test_demonstrations_round_trip_property(tmp_path, n, T, d, c, dt, seed, name, meta):
     rng = np.random.default_rng(seed)
     demos = Demonstrations(rng.uniform(-1e3, 1e3, (n, T, 2 * d)), rng.uniform(-1e3, 1e3, (n, T, d)), dt,

@@ -171,6 +171,8 @@ class Demonstrations:
         path = Path(path)
         arrays = dict(format_version=np.int64(FORMAT_VERSION), state=self.state,
                       control=self.control, dt=np.float64(self.dt), name=np.str_(self.name),
+                      # numpy's strings drop trailing NULs; JSON's escapes keep every character
+                      name_json=np.str_(json.dumps(self.name)),
                       metadata_json=np.str_(json.dumps(self.metadata, default=str)))
         if self.context is not None:
             arrays["context"] = self.context
@@ -216,9 +218,12 @@ class Demonstrations:
                 metadata = dict(zip(keys, values))
             else:
                 metadata = {}
+            if "name_json" in f:
+                name = json.loads(str(f["name_json"]))
+            else:  # files written before the JSON name
+                name = str(f["name"]) if "name" in f else ""
             return cls(state=f["state"], control=f["control"], dt=float(f["dt"]),
-                       context=f["context"] if "context" in f else None,
-                       name=str(f["name"]) if "name" in f else "", metadata=metadata)
+                       context=f["context"] if "context" in f else None, name=name, metadata=metadata)
 
 
 def atomic_write(path: Path, write, suffix: str = "") -> None:

@@ -3,16 +3,18 @@ policy, or a product of MLP experts over affine task spaces) through linear dyna
 hand-written adjoint.
 
 The torch path (`rollout_policy`) builds a graph of ~60 small ops per step; here a step is one
-compiled pass: the experts' layers as matrix products over all samples (BLAS), the per-sample
-Gaussian algebra (eqs. 3–4: Λ = Σ_p A_pᵀ Σ_p⁻¹ A_p + λI, μ = Λ⁻¹ Σ_p A_pᵀ Σ_p⁻¹ μ_p, u = μ + L⁻ᵀ ε;
-or u = μ + S ε for one MLP) in loops, and the linear step. The adjoint runs the steps backwards,
-recomputing the per-sample algebra from the stored network outputs, and returns the gradients of
-every weight and bias. Matrix exponentials of the symmetric covariance parameters go through a
+compiled pass: the experts' layers as matrix products over all samples (BLAS), the Gaussian
+algebra of every sample (eqs. 3–4: Λ = Σ_p A_pᵀ Σ_p⁻¹ A_p + λI, μ = Λ⁻¹ Σ_p A_pᵀ Σ_p⁻¹ μ_p,
+u = μ + L⁻ᵀ ε; or u = μ + S ε for one MLP) in loops vectorized over the samples, and the linear
+step. The adjoint runs the steps backwards from the factorizations the forward stored and
+returns the gradients of every weight and bias. Matrix exponentials of the symmetric covariance parameters go through a
 Jacobi eigendecomposition (exact for 2 × 2 in one rotation) and their adjoint through the
 divided differences of exp on the eigenvalues.
 
-Layout: the algebra's arrays (T, N, ·), float64; the layers' (G, T, N, ·) per group of experts
-of one shape, in the network's dtype (one batched product per layer and step).
+Layout: the algebra's arrays float64 with the samples last, (·, N) per step; the layers' (G, T, N, ·)
+per group of experts of one shape, in the network's dtype (one batched product per layer and
+step). The per-sample helpers below (one sample's Cholesky factor, solves, costate) serve the
+kinematic rollout, whose samples each run their own chain.
 """
 
 from __future__ import annotations
@@ -24,121 +26,7 @@ import numpy as np
 import torch
 
 # ---------------------------------------------------------------------------------------------
-# Small symmetric-matrix algebra (d ≤ ~6), on preallocated scratch.
-
-
-@numba.njit(cache=True)
-def _jacobi_eigh(A, Q, lam, W):
-    """Eigenvalues lam and eigenvectors Q (columns) of the symmetric A (d, d) by cyclic Jacobi
-    rotations; W is scratch (d, d). A is not modified."""
-    d = A.shape[0]
-    if d == 2:  # one rotation is exact: skip the sweeps' loops and convergence test
-        a, b, c = A[0, 0], A[0, 1], A[1, 1]
-        t = 0.0
-        if b != 0.0:
-            theta = (c - a) / (2.0 * b)
-            t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
-        cs = 1.0 / math.sqrt(t * t + 1.0)
-        sn = t * cs
-        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = cs, sn, -sn, cs
-        lam[0], lam[1] = a - t * b, c + t * b
-        return
-    for i in range(d):
-        for j in range(d):
-            W[i, j] = A[i, j]
-            Q[i, j] = 1.0 if i == j else 0.0
-    for _sweep in range(50):
-        off = 0.0
-        scale = 0.0
-        for i in range(d):
-            scale += W[i, i] * W[i, i]
-            for j in range(i + 1, d):
-                off += W[i, j] * W[i, j]
-        if off <= 1e-32 * (scale + 1e-300):
-            break
-        for p in range(d):
-            for q in range(p + 1, d):
-                apq = W[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (W[q, q] - W[p, p]) / (2.0 * apq)
-                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(d):  # W ← Jᵀ W J
-                    wkp, wkq = W[k, p], W[k, q]
-                    W[k, p] = c * wkp - s * wkq
-                    W[k, q] = s * wkp + c * wkq
-                for k in range(d):
-                    wpk, wqk = W[p, k], W[q, k]
-                    W[p, k] = c * wpk - s * wqk
-                    W[q, k] = s * wpk + c * wqk
-                for k in range(d):
-                    qkp, qkq = Q[k, p], Q[k, q]
-                    Q[k, p] = c * qkp - s * qkq
-                    Q[k, q] = s * qkp + c * qkq
-    for i in range(d):
-        lam[i] = W[i, i]
-
-
-@numba.njit(cache=True)
-def _expm_from_eigh(Q, lam, scale, out):
-    """out = Q diag(exp(scale · λ)) Qᵀ."""
-    d = Q.shape[0]
-    for i in range(d):
-        for j in range(d):
-            out[i, j] = 0.0
-    for k in range(d):  # Σ_k e^{s λ_k} q_k q_kᵀ: one exponential per eigenvalue
-        e = math.exp(scale * lam[k])
-        for i in range(d):
-            for j in range(i + 1):
-                out[i, j] += Q[i, k] * e * Q[j, k]
-    for i in range(d):
-        for j in range(i):
-            out[j, i] = out[i, j]
-
-
-@numba.njit(cache=True)
-def _expm_adjoint(Q, lam, scale, Kbar, Fbar, W):
-    """For K = expm(scale · F) with F = Q diag(λ) Qᵀ: Fbar = scale · Q ((Qᵀ K̄ Q) ∘ G) Qᵀ with
-    G_ij = (e^{s λ_i} − e^{s λ_j}) / (s λ_i − s λ_j) (e^{s λ_i} on ties), K̄ symmetrized.
-    Kbar is overwritten (scratch of the d³ products)."""
-    d = Q.shape[0]
-    for a in range(d):  # Fbar = sym(K̄) Q
-        for j in range(d):
-            acc = 0.0
-            for b in range(d):
-                acc += (Kbar[a, b] + Kbar[b, a]) * Q[b, j]
-            Fbar[a, j] = 0.5 * acc
-    for i in range(d):  # W = Qᵀ Fbar
-        for j in range(d):
-            acc = 0.0
-            for a in range(d):
-                acc += Q[a, i] * Fbar[a, j]
-            W[i, j] = acc
-    for i in range(d):  # G is symmetric: each pair once
-        for j in range(i + 1):
-            li, lj = scale * lam[i], scale * lam[j]
-            delta = li - lj
-            if delta == 0.0:
-                g = math.exp(lj)
-            else:
-                g = math.exp(lj) * math.expm1(delta) / delta
-            W[i, j] *= g
-            if j < i:
-                W[j, i] *= g
-    for i in range(d):  # Kbar = W Qᵀ, then Fbar = scale · Q Kbar
-        for b in range(d):
-            acc = 0.0
-            for j in range(d):
-                acc += W[i, j] * Q[b, j]
-            Kbar[i, b] = acc
-    for a in range(d):
-        for b in range(d):
-            acc = 0.0
-            for i in range(d):
-                acc += Q[a, i] * Kbar[i, b]
-            Fbar[a, b] = scale * acc
+# One sample's small symmetric-matrix algebra (d ≤ ~7), on preallocated scratch.
 
 
 @numba.njit(cache=True)
@@ -256,103 +144,334 @@ def _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-sample Gaussian algebra.
+# The same algebra over all samples at once: arrays (d, d, N) and (d, N), the sample index last
+# and innermost in every loop, so that the loops vectorize. One sample's 2 × 2 algebra is a chain
+# of divisions, square roots and exponentials, each waiting on the one before; N of them side by
+# side are not.
+
+# fastmath without the finite-values flags: a non-finite network must still show as non-finite.
+FAST = {"nsz", "contract", "reassoc"}
 
 
-@numba.njit(cache=True)
-def _entries_matrix(out_row, d, rows, cols, E):
-    """The symmetric (expm) or lower-triangular (cholesky) matrix of the head's entries."""
-    for i in range(d):
+@numba.njit(cache=True, fastmath=FAST)
+def _rotation_batch(W, p, q, c, s):
+    """The Jacobi rotation (c, s) per sample that zeroes W[p, q] of the symmetric W (d, d, N)."""
+    for i in range(W.shape[2]):
+        apq = W[p, q, i]
+        nonzero = apq != 0.0
+        theta = (W[q, q, i] - W[p, p, i]) / (2.0 * (apq if nonzero else 1.0))
+        t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+        t = t if nonzero else 0.0
+        c[i] = 1.0 / math.sqrt(t * t + 1.0)
+        s[i] = t * c[i]
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _eigh_batch(A, Q, lam, W, c, s):
+    """Eigenvalues lam (d, N) and eigenvectors Q (d, d, N) (columns) of the symmetric A (d, d, N)
+    by cyclic Jacobi rotations, exact in one rotation for d = 2; W (d, d, N), c and s (N,)
+    scratch. A is not modified."""
+    d, N = A.shape[0], A.shape[2]
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                W[a, b, i] = A[a, b, i]
+                Q[a, b, i] = 1.0 if a == b else 0.0
+    for sweep in range(1 if d == 2 else 50):
+        if d > 2:
+            converged = True
+            for i in range(N):
+                off, scale = 0.0, 0.0
+                for a in range(d):
+                    scale += W[a, a, i] * W[a, a, i]
+                    for b in range(a + 1, d):
+                        off += W[a, b, i] * W[a, b, i]
+                if not off <= 1e-32 * (scale + 1e-300):
+                    converged = False
+            if converged:
+                break
+        for p in range(d):
+            for q in range(p + 1, d):
+                _rotation_batch(W, p, q, c, s)
+                for k in range(d):  # W ← Jᵀ W J, Q ← Q J
+                    for i in range(N):
+                        wkp, wkq = W[k, p, i], W[k, q, i]
+                        W[k, p, i] = c[i] * wkp - s[i] * wkq
+                        W[k, q, i] = s[i] * wkp + c[i] * wkq
+                for k in range(d):
+                    for i in range(N):
+                        wpk, wqk = W[p, k, i], W[q, k, i]
+                        W[p, k, i] = c[i] * wpk - s[i] * wqk
+                        W[q, k, i] = s[i] * wpk + c[i] * wqk
+                for k in range(d):
+                    for i in range(N):
+                        qkp, qkq = Q[k, p, i], Q[k, q, i]
+                        Q[k, p, i] = c[i] * qkp - s[i] * qkq
+                        Q[k, q, i] = s[i] * qkp + c[i] * qkq
+    for a in range(d):
+        for i in range(N):
+            lam[a, i] = W[a, a, i]
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _expm_from_eigh_batch(Q, lam, scale, out, e):
+    """out = Q diag(exp(scale · λ)) Qᵀ per sample; e (N,) scratch."""
+    d, N = lam.shape
+    for a in range(d):
+        for b in range(a + 1):
+            for i in range(N):
+                out[a, b, i] = 0.0
+    for k in range(d):  # Σ_k e^{s λ_k} q_k q_kᵀ: one exponential per eigenvalue
+        for i in range(N):
+            e[i] = math.exp(scale * lam[k, i])
+        for a in range(d):
+            for b in range(a + 1):
+                for i in range(N):
+                    out[a, b, i] += Q[a, k, i] * e[i] * Q[b, k, i]
+    for a in range(d):
+        for b in range(a):
+            for i in range(N):
+                out[b, a, i] = out[a, b, i]
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _matmul_batch(A, B, out, transpose_a=False, transpose_b=False):
+    """out = op(A) op(B) per sample (op: the transpose where asked)."""
+    rows, cols, N = out.shape
+    inner = A.shape[0] if transpose_a else A.shape[1]
+    for r in range(rows):
+        for c in range(cols):
+            for i in range(N):
+                out[r, c, i] = 0.0
+            for k in range(inner):
+                for i in range(N):
+                    a = A[k, r, i] if transpose_a else A[r, k, i]
+                    b = B[c, k, i] if transpose_b else B[k, c, i]
+                    out[r, c, i] += a * b
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _expm_adjoint_batch(Q, lam, scale, Kbar, Fbar, W, g):
+    """For K = expm(scale · F) with F = Q diag(λ) Qᵀ: Fbar = scale · Q ((Qᵀ sym(K̄) Q) ∘ G) Qᵀ with
+    G_ij = (e^{s λ_i} − e^{s λ_j}) / (s λ_i − s λ_j) (e^{s λ_i} on ties), per sample. Kbar is
+    overwritten; W (d, d, N) and g (N,) scratch."""
+    d, N = lam.shape
+    for a in range(d):
+        for b in range(a + 1):
+            for i in range(N):
+                sym = 0.5 * (Kbar[a, b, i] + Kbar[b, a, i])
+                Kbar[a, b, i] = sym
+                Kbar[b, a, i] = sym
+    _matmul_batch(Kbar, Q, Fbar)
+    _matmul_batch(Q, Fbar, W, transpose_a=True)  # W = Qᵀ sym(K̄) Q
+    for r in range(d):  # G is symmetric: each pair once
+        for j in range(r + 1):
+            for i in range(N):
+                lr, lj = scale * lam[r, i], scale * lam[j, i]
+                delta = lr - lj
+                tie = delta == 0.0
+                g[i] = math.exp(lj) * (1.0 if tie else math.expm1(delta) / (delta if not tie else 1.0))
+                W[r, j, i] *= g[i]
+            if j < r:
+                for i in range(N):
+                    W[j, r, i] *= g[i]
+    _matmul_batch(W, Q, Kbar, transpose_b=True)
+    _matmul_batch(Q, Kbar, Fbar)
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                Fbar[a, b, i] *= scale
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _cholesky_batch(A, L):
+    """Lower Cholesky factors L (d, d, N) of the symmetric positive definite A (d, d, N); False if
+    one is not."""
+    d, N = A.shape[0], A.shape[2]
+    bad = 0
+    for j in range(d):
+        for i in range(N):
+            L[j, j, i] = A[j, j, i]
+        for k in range(j):
+            for i in range(N):
+                L[j, j, i] -= L[j, k, i] * L[j, k, i]
+        for i in range(N):
+            bad += 0 if L[j, j, i] > 0.0 else 1
+            L[j, j, i] = math.sqrt(L[j, j, i])
+        for r in range(j + 1, d):
+            for i in range(N):
+                L[r, j, i] = A[r, j, i]
+            for k in range(j):
+                for i in range(N):
+                    L[r, j, i] -= L[r, k, i] * L[j, k, i]
+            for i in range(N):
+                L[r, j, i] /= L[j, j, i]
+        for r in range(j):
+            for i in range(N):
+                L[r, j, i] = 0.0
+    return bad == 0
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _solve_lower_batch(L, b, out):
+    """out = L⁻¹ b per sample, b and out (d, N)."""
+    d, N = b.shape
+    for r in range(d):
+        for i in range(N):
+            out[r, i] = b[r, i]
+        for k in range(r):
+            for i in range(N):
+                out[r, i] -= L[r, k, i] * out[k, i]
+        for i in range(N):
+            out[r, i] /= L[r, r, i]
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _solve_upper_t_batch(L, b, out):
+    """out = L⁻ᵀ b per sample, b and out (d, N)."""
+    d, N = b.shape
+    for r in range(d - 1, -1, -1):
+        for i in range(N):
+            out[r, i] = b[r, i]
+        for k in range(r + 1, d):
+            for i in range(N):
+                out[r, i] -= L[k, r, i] * out[k, i]
+        for i in range(N):
+            out[r, i] /= L[r, r, i]
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _cholesky_adjoint_batch(L, Lbar, Abar, W, V):
+    """Ā (symmetric) of A = L Lᵀ from L̄ (lower part used), per sample: Ā = ½ sym(L⁻ᵀ Φ(Lᵀ L̄) L⁻¹),
+    Φ the lower triangle with a halved diagonal. W, V scratch (d, d, N)."""
+    d, N = L.shape[0], L.shape[2]
+    for r in range(d):  # W = Φ(Lᵀ tril(L̄))
         for j in range(d):
-            E[i, j] = 0.0
+            for i in range(N):
+                W[r, j, i] = 0.0
+            if j > r:
+                continue
+            for k in range(r, d):
+                for i in range(N):
+                    W[r, j, i] += L[k, r, i] * Lbar[k, j, i]
+            if r == j:
+                for i in range(N):
+                    W[r, j, i] *= 0.5
+    # V = L⁻ᵀ W (column by column), then Ā' = V L⁻¹ = (L⁻ᵀ Vᵀ)ᵀ (row by row) into W.
+    for j in range(d):
+        _solve_upper_t_batch(L, W[:, j], V[:, j])
+    for r in range(d):
+        _solve_upper_t_batch(L, V[r], W[r])
+    for r in range(d):
+        for j in range(d):
+            for i in range(N):
+                Abar[r, j, i] = 0.5 * (W[r, j, i] + W[j, r, i])
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _entries_batch(O, d, rows, cols, E):
+    """The symmetric (expm) or lower-triangular (cholesky) matrices (d, d, N) of the heads'
+    entries O[d:] (m, N)."""
+    N = O.shape[1]
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                E[a, b, i] = 0.0
     for k in range(rows.shape[0]):
-        E[rows[k], cols[k]] = out_row[d + k]
-        E[cols[k], rows[k]] = out_row[d + k]
+        for i in range(N):
+            E[rows[k], cols[k], i] = O[d + k, i]
+            E[cols[k], rows[k], i] = O[d + k, i]
 
 
-@numba.njit(cache=True)
-def _expert_precision(out_row, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, Tinv):
-    """Precision P = Σ_p⁻¹ of one expert: D⁻¹ expm(−E) D⁻¹, or (S Sᵀ)⁻¹ with S = D T
-    (T lower, exp'd diagonal). Leaves the eigendecomposition of E (expm) or T and T⁻¹
-    (cholesky) for the adjoint."""
-    _entries_matrix(out_row, d, rows, cols, E)
+@numba.njit(cache=True, fastmath=FAST)
+def _triangular_factor_batch(E, T):
+    """T = tril(E) with an exp'd diagonal (the cholesky parametrization's factor)."""
+    d, N = E.shape[0], E.shape[2]
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                T[a, b, i] = 0.0 if b > a else (math.exp(E[a, a, i]) if a == b else E[a, b, i])
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _expert_precision_batch(O, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, Tinv, c, s):
+    """Precisions P = Σ⁻¹ (d, d, N) of one expert: D⁻¹ expm(−E) D⁻¹, or (S Sᵀ)⁻¹ with S = D T (T
+    lower, exp'd diagonal). Leaves the eigendecomposition of E (expm) or T (cholesky) for the
+    adjoint."""
+    N = O.shape[1]
+    _entries_batch(O, d, rows, cols, E)
     if expm:
-        _jacobi_eigh(E, Q, lam, W)
-        _expm_from_eigh(Q, lam, -1.0, P)
-        for i in range(d):
-            for j in range(d):
-                P[i, j] /= oscale[i] * oscale[j]
+        _eigh_batch(E, Q, lam, W, c, s)
+        _expm_from_eigh_batch(Q, lam, -1.0, P, c)
     else:
-        for i in range(d):
-            for j in range(d):
-                T[i, j] = 0.0 if j > i else (math.exp(E[i, i]) if i == j else E[i, j])
-        # T⁻¹ by forward substitution, then P = D⁻¹ T⁻ᵀ T⁻¹ D⁻¹.
-        for j in range(d):
-            for i in range(d):
-                acc = 1.0 if i == j else 0.0
-                for k in range(i):
-                    acc -= T[i, k] * Tinv[k, j]
-                Tinv[i, j] = acc / T[i, i]
-        for i in range(d):
-            for j in range(d):
-                acc = 0.0
-                for k in range(d):
-                    acc += Tinv[k, i] * Tinv[k, j]
-                P[i, j] = acc / (oscale[i] * oscale[j])
+        _triangular_factor_batch(E, T)
+        for b in range(d):  # T⁻¹ by forward substitution, column by column
+            for r in range(d):
+                for i in range(N):
+                    Tinv[r, b, i] = 1.0 if r == b else 0.0
+                for k in range(r):
+                    for i in range(N):
+                        Tinv[r, b, i] -= T[r, k, i] * Tinv[k, b, i]
+                for i in range(N):
+                    Tinv[r, b, i] /= T[r, r, i]
+        _matmul_batch(Tinv, Tinv, P, transpose_a=True)  # T⁻ᵀ T⁻¹
+    for a in range(d):
+        for b in range(d):
+            f = 1.0 / (oscale[a] * oscale[b])
+            for i in range(N):
+                P[a, b, i] *= f
 
 
-@numba.njit(cache=True)
-def _expert_precision_adjoint(Pbar, d, expm, oscale, Q, lam, W, T, P, Ebar, out_bar_row, rows, cols, V):
-    """dL/d(head entries) of one expert from P̄ (written into out_bar_row[d:]); P its precision."""
+@numba.njit(cache=True, fastmath=FAST)
+def _expert_precision_adjoint_batch(Pbar, d, expm, oscale, Q, lam, T, P, ob, rows, cols, V, W, Ebar, g):
+    """dL/d(head entries) of one expert from P̄ (d, d, N), into ob[d:] (m, N); P its precisions."""
+    N = Pbar.shape[2]
+    for a in range(d):
+        for b in range(d):
+            f = 1.0 / (oscale[a] * oscale[b])
+            for i in range(N):
+                V[a, b, i] = (Pbar[a, b, i] if expm else 0.5 * (Pbar[a, b, i] + Pbar[b, a, i])) * f
     if expm:
-        for i in range(d):
-            for j in range(d):
-                V[i, j] = Pbar[i, j] / (oscale[i] * oscale[j])
-        _expm_adjoint(Q, lam, -1.0, V, Ebar, W)
+        _expm_adjoint_batch(Q, lam, -1.0, V, Ebar, W, g)
         for k in range(rows.shape[0]):
             r, c = rows[k], cols[k]
-            out_bar_row[d + k] = Ebar[r, c] if r == c else Ebar[r, c] + Ebar[c, r]
-    else:
-        # P = D⁻¹ M D⁻¹ with M = T⁻ᵀ T⁻¹ = (T Tᵀ)⁻¹: M̄ = D⁻¹ P̄ D⁻¹, (T Tᵀ)‾ = −M M̄ M,
-        # T̄ = 2 sym((T Tᵀ)‾) T.
-        for i in range(d):
-            for j in range(d):
-                V[i, j] = 0.5 * (Pbar[i, j] + Pbar[j, i]) / (oscale[i] * oscale[j])
-        for i in range(d):  # W = M V, with M = D P D
-            for j in range(d):
-                acc = 0.0
-                for k in range(d):
-                    acc += P[i, k] * oscale[i] * oscale[k] * V[k, j]
-                W[i, j] = acc
-        for i in range(d):  # Ebar = −W M  (the Σ̄ of Σ = T Tᵀ)
-            for j in range(d):
-                acc = 0.0
-                for k in range(d):
-                    acc += W[i, k] * P[k, j] * oscale[k] * oscale[j]
-                Ebar[i, j] = -acc
-        for k in range(rows.shape[0]):
-            r, c = rows[k], cols[k]
-            acc = 0.0
-            for a in range(d):
-                acc += (Ebar[r, a] + Ebar[a, r]) * T[a, c]
-            out_bar_row[d + k] = acc * T[r, c] if r == c else acc
+            for i in range(N):
+                ob[d + k, i] = Ebar[r, c, i] if r == c else Ebar[r, c, i] + Ebar[c, r, i]
+        return
+    # P = D⁻¹ M D⁻¹ with M = T⁻ᵀ T⁻¹ = (T Tᵀ)⁻¹: M̄ = D⁻¹ P̄ D⁻¹ (V), (T Tᵀ)‾ = −M M̄ M with M = D P D,
+    # T̄ = 2 sym((T Tᵀ)‾) T.
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                V[a, b, i] *= oscale[a]
+    _matmul_batch(P, V, W)  # P D M̄
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                W[a, b, i] *= oscale[a] * oscale[b]  # D P D M̄ D
+    _matmul_batch(W, P, Ebar)
+    for a in range(d):
+        for b in range(d):
+            for i in range(N):
+                Ebar[a, b, i] *= -oscale[b]  # −M M̄ M
+    for k in range(rows.shape[0]):
+        r, c = rows[k], cols[k]
+        for i in range(N):
+            g[i] = 0.0
+        for a in range(d):
+            for i in range(N):
+                g[i] += (Ebar[r, a, i] + Ebar[a, r, i]) * T[a, c, i]
+        for i in range(N):
+            ob[d + k, i] = g[i] * T[r, c, i] if r == c else g[i]
 
 
-@numba.njit(cache=True)
-def _mlp_factor(out_row, d, rows, cols, expm, oscale, S, E, Q, lam, W, K):
-    """S = D C: C = chol(expm(E)) (expm) or T with exp'd diagonal (cholesky); Σ = S Sᵀ."""
-    _entries_matrix(out_row, d, rows, cols, E)
-    if expm:
-        _jacobi_eigh(E, Q, lam, W)
-        _expm_from_eigh(Q, lam, 1.0, K)
-        _cholesky(K, S)
-    else:
-        for i in range(d):
-            for j in range(d):
-                S[i, j] = 0.0 if j > i else (math.exp(E[i, i]) if i == j else E[i, j])
-    for i in range(d):
-        for j in range(d):
-            S[i, j] *= oscale[i]
+@numba.njit(cache=True, fastmath=FAST)
+def _heads_batch(out_steps_p, t, O):
+    """O (m, N) = expert p's head outputs at step t (T, N, m), transposed."""
+    N, m = out_steps_p.shape[1], out_steps_p.shape[2]
+    for i in range(N):
+        for k in range(m):
+            O[k, i] = out_steps_p[t, i, k]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,179 +523,211 @@ def _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins)
         _inputs(kind, p, X[t], Js, offsets, context, dims, in_mean, in_scale, Zins[p][t])
 
 
-@numba.njit(cache=True)
-def _expert_scratch(dims):
-    """The largest expert width and the per-expert scratch of a factorization that the adjoint
-    does not read (_sample_factors keeps the rest): E and T⁻¹, (P, dmax, dmax)."""
-    P = len(dims)
-    dmax = 1
-    for p in range(P):
-        dmax = max(dmax, dims[p])
-    return dmax, np.empty((P, dmax, dmax)), np.empty((P, dmax, dmax))
-
-
 def _sample_factors(T, N, dims, du):
-    """Storage of each sample's factorization, per step, that the forward leaves for the adjoint
-    (which would otherwise refactorize): the experts' precisions P_p, eigenvectors and eigenvalues
-    of expm's E_p (or cholesky's T_p), L (a product's chol(Λ); one MLP's noise factor S), and a
-    product's mean and v = L⁻ᵀ ε."""
+    """Storage of the samples' factorizations, per step, that the forward leaves for the adjoint
+    (which would otherwise refactorize), samples last: the experts' precisions P_p,
+    eigenvectors and eigenvalues of expm's E_p (or cholesky's T_p), L (a product's chol(Λ); one
+    MLP's noise factor S), and a product's mean and v = L⁻ᵀ ε."""
     P, dmax = len(dims), max(1, int(max(dims)))
-    return (np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax, dmax)), np.empty((T, N, P, dmax)),
-            np.empty((T, N, P, dmax, dmax)), np.empty((T, N, du, du)), np.empty((T, N, du)), np.empty((T, N, du)))
+    return (np.empty((T, P, dmax, dmax, N)), np.empty((T, P, dmax, dmax, N)), np.empty((T, P, dmax, N)),
+            np.empty((T, P, dmax, dmax, N)), np.empty((T, du, du, N)), np.empty((T, du, N)), np.empty((T, du, N)))
 
 
-@numba.njit(cache=True)
-def _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision, eps, Outs,
-                   Ps, Es, Qs, lams, Ts, Tis, W, PA, Lam, L, r, mean, v, tmp):
-    """Sample i at step t of a product: each expert's precision P_p into Ps[p] (its
-    factorization into Es, Qs, lams or Ts, Tis, for the adjoint), Λ = Σ A_pᵀ P_p A_p + λI,
-    r = Σ A_pᵀ P_p μ_p, L = chol(Λ), mean = Λ⁻¹ r, v = L⁻ᵀ ε. False if Λ is not positive definite."""
-    du = Lam.shape[0]
-    for a in range(du):
-        r[a] = 0.0
-        for b in range(du):
-            Lam[a, b] = prior_precision if a == b else 0.0
-    for p in range(len(dims)):
-        dp = dims[p]
-        out_row = Outs[p][t, i]
-        Pp = Ps[p, :dp, :dp]
-        _expert_precision(out_row, dp, rows[p], cols[p], expm_flags[p], out_scale[p], Pp, Es[p, :dp, :dp],
-                          Qs[p, :dp, :dp], lams[p, :dp], W[:dp, :dp], Ts[p, :dp, :dp], Tis[p, :dp, :dp])
-        J = Js[p][i]
-        for a in range(dp):  # PA = P_p A_p, A_p = scale · J_p
-            for b in range(du):
-                acc = 0.0
-                for k in range(dp):
-                    acc += Pp[a, k] * J[k, b]
-                PA[a, b] = control_scale * acc
-        for a in range(du):
-            for b in range(du):
-                acc = 0.0
-                for k in range(dp):
-                    acc += control_scale * J[k, a] * PA[k, b]
-                Lam[a, b] += acc
-            acc = 0.0
-            for k in range(dp):
-                acc += PA[k, a] * out_scale[p][k] * out_row[k]
-            r[a] += acc
-    if not _cholesky(Lam, L):
-        return False
-    _solve_lower(L, r, tmp)
-    _solve_upper_t(L, tmp, mean)
-    for a in range(du):
-        tmp[a] = eps[t, i, a]
-    _solve_upper_t(L, tmp, v)
-    return True
-
-
-@numba.njit(cache=True)
-def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
+@numba.njit(cache=True, fastmath=FAST)
+def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
                   A, B, eps, eta, sigma, X, U, Outs, factors):
-    """From the experts' head outputs at step t: U[t] (the policy's sample with ε_t) and
-    X[t+1] = A X[t] + B (U[t] + σ η_t). Each sample's factorization goes into factors
-    (_sample_factors) for the adjoint. False if a precision is not positive definite."""
+    """From the experts' head outputs at step t: U[t] (the policy's samples with ε_t) and
+    X[t+1] = A X[t] + B (U[t] + σ η_t). JsT: the affine maps' J_p (d_p, d_u, N). The samples'
+    factorizations go into factors (_sample_factors) for the adjoint. False if a precision is
+    not positive definite."""
     T, N, du = eps.shape
-    dmax, Es, Tis = _expert_scratch(dims)
-    W, K = np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Lam = np.empty((du, du))
-    r, tmp = np.empty(du), np.empty(du)
-    PA = np.empty((dmax, du))
     FP, FQ, Flam, FT, FL, Fmean, Fv = factors
+    dmax = FP.shape[2]
+    m_max = 0
+    for p in range(len(dims)):
+        m_max = max(m_max, Outs[p].shape[2])
+    O = np.empty((m_max, N))
+    E, W, K = np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N))
+    PA = np.empty((dmax, du, N))
+    Lam, r, tmp, e_t = np.empty((du, du, N)), np.empty((du, N)), np.empty((du, N)), np.empty((du, N))
+    c, s = np.empty(N), np.empty(N)
     for i in range(N):
-        if kind == 0:
-            out_row = Outs[0][t, i]
-            L = FL[t, i]
-            _mlp_factor(out_row, du, rows[0], cols[0], expm_flags[0], out_scale[0], L, Es[0, :du, :du],
-                        FQ[t, i, 0, :du, :du], Flam[t, i, 0, :du], W[:du, :du], K[:du, :du])
-            for a in range(du):
-                acc = out_scale[0][a] * out_row[a]
-                for b in range(a + 1):
-                    acc += L[a, b] * eps[t, i, b]
-                U[t, i, a] = acc
-            continue
-        if not _fused_product(t, i, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
-                              eps, Outs, FP[t, i], Es, FQ[t, i], Flam[t, i], FT[t, i], Tis, W, PA, Lam, FL[t, i],
-                              r, Fmean[t, i], Fv[t, i], tmp):
-            return False
         for a in range(du):
-            U[t, i, a] = Fmean[t, i, a] + Fv[t, i, a]
+            e_t[a, i] = eps[t, i, a]
+    L = FL[t]
+    if kind == 0:
+        Om = O[:Outs[0].shape[2]]
+        _heads_batch(Outs[0], t, Om)
+        Ed = E[:du, :du]
+        _entries_batch(Om, du, rows[0], cols[0], Ed)
+        if expm_flags[0]:  # S = D chol(expm(E))
+            Q, lam = FQ[t, 0, :du, :du], Flam[t, 0, :du]
+            _eigh_batch(Ed, Q, lam, W[:du, :du], c, s)
+            _expm_from_eigh_batch(Q, lam, 1.0, K[:du, :du], c)
+            _cholesky_batch(K[:du, :du], L)
+        else:
+            _triangular_factor_batch(Ed, L)
+        osc = out_scale[0]
+        for a in range(du):
+            for b in range(du):
+                for i in range(N):
+                    L[a, b, i] *= osc[a]
+        for a in range(du):
+            for i in range(N):
+                tmp[a, i] = osc[a] * Om[a, i]
+            for b in range(a + 1):
+                for i in range(N):
+                    tmp[a, i] += L[a, b, i] * e_t[b, i]
+    else:
+        for a in range(du):
+            for b in range(du):
+                for i in range(N):
+                    Lam[a, b, i] = prior_precision if a == b else 0.0
+            for i in range(N):
+                r[a, i] = 0.0
+        for p in range(len(dims)):
+            dp = dims[p]
+            Om = O[:Outs[p].shape[2]]
+            _heads_batch(Outs[p], t, Om)
+            Pp = FP[t, p, :dp, :dp]
+            _expert_precision_batch(Om, dp, rows[p], cols[p], expm_flags[p], out_scale[p], Pp, E[:dp, :dp],
+                                    FQ[t, p, :dp, :dp], Flam[t, p, :dp], W[:dp, :dp], FT[t, p, :dp, :dp],
+                                    K[:dp, :dp], c, s)
+            J = JsT[p]
+            PAp = PA[:dp]
+            _matmul_batch(Pp, J, PAp)  # P_p J_p; A_p = scale · J_p
+            osc = out_scale[p]
+            for a in range(du):
+                for b in range(du):
+                    for k in range(dp):
+                        for i in range(N):
+                            Lam[a, b, i] += control_scale * control_scale * J[k, a, i] * PAp[k, b, i]
+                for k in range(dp):
+                    for i in range(N):
+                        r[a, i] += control_scale * PAp[k, a, i] * osc[k] * Om[k, i]
+        if not _cholesky_batch(Lam, L):
+            return False
+        mean, v = Fmean[t], Fv[t]
+        _solve_lower_batch(L, r, tmp)
+        _solve_upper_t_batch(L, tmp, mean)
+        _solve_upper_t_batch(L, e_t, v)
+        for a in range(du):
+            for i in range(N):
+                tmp[a, i] = mean[a, i] + v[a, i]
+    for i in range(N):
+        for a in range(du):
+            U[t, i, a] = tmp[a, i]
     if t + 1 < T:
         for i in range(N):
             _linear_step(A, B, X[t, i], U[t, i], sigma[i], eta[t, i], X[t + 1, i])
     return True
 
 
-@numba.njit(cache=True)
-def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, Js, control_scale, prior_precision,
+@numba.njit(cache=True, fastmath=FAST)
+def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
                    A, B, eps, GX, GU, lam_next, Outs, factors, out_bars, lam_t):
     """The adjoint of step t's algebra: dL/d(head outputs) of each expert into out_bars[p][t] (N, m_p),
     from ū_t = dL/dU[t] + Bᵀ λ_{t+1}; lam_t = dL/dX[t] + Aᵀ λ_{t+1} (the networks' part is added
     by _add_input_adjoint)."""
     T, N, du = eps.shape
-    P = len(dims)
-    dmax = factors[0].shape[-1]
-    W, V, K = np.empty((dmax, dmax)), np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Pbar, Ebar = np.empty((dmax, dmax)), np.empty((dmax, dmax))
-    Lbar = np.empty((du, du))
-    Lambar, Wu, Vu = np.empty((du, du)), np.empty((du, du)), np.empty((du, du))
-    rbar, a_vec, ubar = np.empty(du), np.empty(du), np.empty(du)
-    Ar, PAr = np.empty(dmax), np.empty(dmax)
     FP, FQ, Flam, FT, FL, Fmean, Fv = factors
+    dmax = FP.shape[2]
+    m_max = 0
+    for p in range(len(dims)):
+        m_max = max(m_max, Outs[p].shape[2])
+    O, ob = np.empty((m_max, N)), np.empty((m_max, N))
+    W, V, Ebar, Pbar = (np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)),
+                        np.empty((dmax, dmax, N)))
+    JL = np.empty((dmax, du, N))
+    Lbar, Lambar, Wu, Vu = np.empty((du, du, N)), np.empty((du, du, N)), np.empty((du, du, N)), np.empty((du, du, N))
+    ubar, a_vec, rbar, e_t = np.empty((du, N)), np.empty((du, N)), np.empty((du, N)), np.empty((du, N))
+    Ar, PAr = np.empty((dmax, N)), np.empty((dmax, N))
+    g, ubar_i = np.empty(N), np.empty(du)
     last = t + 1 >= T
     for i in range(N):
-        _costate(A, B, GX[t, i], GU[t, i], lam_next[i], last, lam_t[i], ubar)
-        if kind == 0:  # the factor S = L of Σ and expm's eigendecomposition, as the forward left them
-            out_row = Outs[0][t, i]
-            ob = out_bars[0][t, i]
-            L, Q, lam_ = FL[t, i], FQ[t, i, 0, :du, :du], Flam[t, i, 0, :du]
-            for a in range(du):
-                ob[a] = out_scale[0][a] * ubar[a]
-                for b in range(du):  # C̄ = D S̄ with S̄ = ū εᵀ (lower)
-                    Lbar[a, b] = out_scale[0][a] * ubar[a] * eps[t, i, b] if b <= a else 0.0
-            if expm_flags[0]:
-                for a in range(du):  # C = D⁻¹ S
-                    for b in range(du):
-                        Wu[a, b] = L[a, b] / out_scale[0][a]
-                _cholesky_adjoint(Wu, Lbar, Lambar, Vu, K[:du, :du])
-                _expm_adjoint(Q, lam_, 1.0, Lambar, Ebar[:du, :du], W[:du, :du])
-                for k in range(rows[0].shape[0]):
-                    rr, cc = rows[0][k], cols[0][k]
-                    ob[du + k] = Ebar[rr, cc] if rr == cc else Ebar[rr, cc] + Ebar[cc, rr]
-            else:
-                for k in range(rows[0].shape[0]):
-                    rr, cc = rows[0][k], cols[0][k]
-                    ob[du + k] = Lbar[rr, cc] * L[rr, cc] / out_scale[0][rr] if rr == cc else Lbar[rr, cc]
-            continue
-        # The product: each expert's precision and the fused Gaussian, as the forward left them.
-        _product_sample_adjoint(FL[t, i], Fv[t, i], Fmean[t, i], ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
-        for p in range(P):
-            dp = dims[p]
-            out_row = Outs[p][t, i]
-            ob = out_bars[p][t, i]
-            J = Js[p][i]
-            for a in range(dp):  # A r̄ and P A r̄ (A = scale · J)
-                acc = 0.0
+        _costate(A, B, GX[t, i], GU[t, i], lam_next[i], last, lam_t[i], ubar_i)
+        for a in range(du):
+            ubar[a, i] = ubar_i[a]
+            e_t[a, i] = eps[t, i, a]
+    L = FL[t]
+    if kind == 0:  # the factor S = L of Σ and expm's eigendecomposition, as the forward left them
+        m = Outs[0].shape[2]
+        osc = out_scale[0]
+        for a in range(du):
+            for i in range(N):
+                ob[a, i] = osc[a] * ubar[a, i]
+            for b in range(du):  # C̄ = D S̄ with S̄ = ū εᵀ (lower)
+                for i in range(N):
+                    Lbar[a, b, i] = osc[a] * ubar[a, i] * e_t[b, i] if b <= a else 0.0
+        if expm_flags[0]:
+            for a in range(du):  # C = D⁻¹ S
                 for b in range(du):
-                    acc += control_scale * J[a, b] * rbar[b]
-                Ar[a] = acc
-            for a in range(dp):
-                acc = 0.0
-                for k in range(dp):
-                    acc += FP[t, i, p, a, k] * Ar[k]
-                PAr[a] = acc
-                ob[a] = out_scale[p][a] * PAr[a]
-            for a in range(dp):  # P̄ = A Λ̄ Aᵀ + sym((A r̄) μ_pᵀ)
-                for b in range(dp):
-                    acc = 0.0
-                    for k in range(du):
-                        for l in range(du):
-                            acc += J[a, k] * Lambar[k, l] * J[b, l]
-                    mu_a = out_scale[p][a] * out_row[a]
-                    mu_b = out_scale[p][b] * out_row[b]
-                    Pbar[a, b] = control_scale * control_scale * acc + 0.5 * (Ar[a] * mu_b + mu_a * Ar[b])
-            _expert_precision_adjoint(Pbar[:dp, :dp], dp, expm_flags[p], out_scale[p], FQ[t, i, p, :dp, :dp],
-                                      Flam[t, i, p, :dp], W[:dp, :dp], FT[t, i, p, :dp, :dp], FP[t, i, p, :dp, :dp],
-                                      Ebar[:dp, :dp], ob, rows[p], cols[p], V[:dp, :dp])
+                    for i in range(N):
+                        Wu[a, b, i] = L[a, b, i] / osc[a]
+            _cholesky_adjoint_batch(Wu, Lbar, Lambar, Vu, Pbar[:du, :du])
+            _expm_adjoint_batch(FQ[t, 0, :du, :du], Flam[t, 0, :du], 1.0, Lambar, Ebar[:du, :du], W[:du, :du], g)
+            for k in range(rows[0].shape[0]):
+                rr, cc = rows[0][k], cols[0][k]
+                for i in range(N):
+                    ob[du + k, i] = Ebar[rr, cc, i] if rr == cc else Ebar[rr, cc, i] + Ebar[cc, rr, i]
+        else:
+            for k in range(rows[0].shape[0]):
+                rr, cc = rows[0][k], cols[0][k]
+                for i in range(N):
+                    ob[du + k, i] = Lbar[rr, cc, i] * L[rr, cc, i] / osc[rr] if rr == cc else Lbar[rr, cc, i]
+        for i in range(N):
+            for k in range(m):
+                out_bars[0][t, i, k] = ob[k, i]
+        return
+    # The product: r̄ = Λ⁻¹ ū, Λ̄ = −sym(r̄ μᵀ) + the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ.
+    mean, v = Fmean[t], Fv[t]
+    _solve_lower_batch(L, ubar, a_vec)
+    _solve_upper_t_batch(L, a_vec, rbar)
+    for a in range(du):
+        for b in range(du):
+            for i in range(N):
+                Lbar[a, b, i] = -v[a, i] * a_vec[b, i] if b <= a else 0.0
+    _cholesky_adjoint_batch(L, Lbar, Lambar, Wu, Vu)
+    for a in range(du):
+        for b in range(du):
+            for i in range(N):
+                Lambar[a, b, i] -= 0.5 * (rbar[a, i] * mean[b, i] + mean[a, i] * rbar[b, i])
+    for p in range(len(dims)):
+        dp = dims[p]
+        m = Outs[p].shape[2]
+        Om = O[:m]
+        _heads_batch(Outs[p], t, Om)
+        J = JsT[p]
+        osc = out_scale[p]
+        Pp = FP[t, p, :dp, :dp]
+        for a in range(dp):  # A r̄ and P A r̄ (A = scale · J)
+            for i in range(N):
+                Ar[a, i] = 0.0
+            for b in range(du):
+                for i in range(N):
+                    Ar[a, i] += control_scale * J[a, b, i] * rbar[b, i]
+        for a in range(dp):
+            for i in range(N):
+                PAr[a, i] = 0.0
+            for k in range(dp):
+                for i in range(N):
+                    PAr[a, i] += Pp[a, k, i] * Ar[k, i]
+            for i in range(N):
+                ob[a, i] = osc[a] * PAr[a, i]
+        _matmul_batch(J, Lambar, JL[:dp])  # P̄ = A Λ̄ Aᵀ + sym((A r̄) μ_pᵀ)
+        Pb = Pbar[:dp, :dp]
+        _matmul_batch(JL[:dp], J, Pb, transpose_b=True)
+        for a in range(dp):
+            for b in range(dp):
+                for i in range(N):
+                    Pb[a, b, i] = (control_scale * control_scale * Pb[a, b, i]
+                                   + 0.5 * (Ar[a, i] * osc[b] * Om[b, i] + osc[a] * Om[a, i] * Ar[b, i]))
+        _expert_precision_adjoint_batch(Pb, dp, expm_flags[p], osc, FQ[t, p, :dp, :dp], Flam[t, p, :dp],
+                                        FT[t, p, :dp, :dp], Pp, ob, rows[p], cols[p], V[:dp, :dp], W[:dp, :dp],
+                                        Ebar[:dp, :dp], g)
+        for i in range(N):
+            for k in range(m):
+                out_bars[p][t, i, k] = ob[k, i]
 
 
 @numba.njit(cache=True)
@@ -742,6 +893,7 @@ class _CompiledRollout(torch.autograd.Function):
         dtype = arrays.network_dtype
         layers = arrays.layers()  # per group: [(W, Wᵀ, b)]
         Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
+        JsT = tuple(np.ascontiguousarray(J.transpose(1, 2, 0)) for J in Js)  # samples last, for the algebra
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
         groups = arrays.groups
@@ -780,18 +932,18 @@ class _CompiledRollout(torch.autograd.Function):
                 else:
                     out_steps[g][t].copy_(torch.baddbmm(bias, h, WT, out=heads[g]))
             if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
-                                 Js, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
+                                 JsT, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
                                  factors):
                 ok = False
                 break
         if not ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
-        ctx.saved = (arrays, layers, A, B, Js, eps, H, Outs, Zin, factors, member)
+        ctx.saved = (arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member)
         return torch.from_numpy(X), torch.from_numpy(U)
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
-        arrays, layers, A, B, Js, eps, H, Outs, Zin, factors, member = ctx.saved
+        arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member = ctx.saved
         T, N, du = eps.shape
         n = A.shape[0]
         GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
@@ -808,7 +960,7 @@ class _CompiledRollout(torch.autograd.Function):
         expert_zbars = tuple(zbars[g][j] for g, j in member)
         lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
         for t in range(T - 1, -1, -1):
-            _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js,
+            _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, JsT,
                            arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
                            factors, head_deltas, lam_t)
             for g, group in enumerate(layers):
