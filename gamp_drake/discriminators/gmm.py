@@ -14,12 +14,13 @@ from .time_gaussian import _precision_kernel
 # Reassociation (vectorized sums) but not the no-NaN/no-inf assumptions, and numpy's division (1/0 is
 # inf): an overflowing quadratic form must come out non-finite, for the trainers to reject the step.
 _FAST = {"contract", "reassoc", "arcp", "nsz"}
+_FAR_GAP = -36.0  # components this many nats below a point's best carry < 3e-16 of its mass: dropped
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, logp, top, total):
+def _shifted_log_densities(xb, log_w, precision, precision_mean, const, logp, top):
     """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
-    exp(log p_k(x) − top), top (N) the best component's log-density, total (N) = Σ_k of logp."""
+    log w_k + log N(x; μ_k, Σ_k) − top, top (N) the best component's."""
     D, N = xb.shape
     K = log_w.shape[0]
     for k in range(K):
@@ -39,89 +40,132 @@ def _unnormalized_responsibilities(xb, log_w, precision, precision_mean, const, 
     for k in range(1, K):
         for n in range(N):
             top[n] = max(top[n], logp[k, n])
+    for k in range(K):
+        for n in range(N):
+            # Clamped where numpy's exp is fast (its underflow path costs 10× more); below the
+            # cut, _drop_far_components zeroes them.
+            logp[k, n] = max(logp[k, n] - top[n], _FAR_GAP - 1.0)
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _drop_far_components(r, total):
+    """r (K, N) ← 0 where a component is more than _FAR_GAP nats below the best (< 3e-16 of the
+    mass); total (N) ← Σ_k r."""
+    K, N = r.shape
+    cut = np.exp(_FAR_GAP)
     total[:] = 0.0
     for k in range(K):
         for n in range(N):
-            # Components 36 nats below the best carry < 3e-16 of the mass: skipping their exp
-            # (most of the K per point once EM has separated the components) saves about half
-            # of the E-step.
-            gap = logp[k, n] - top[n]
-            r = np.exp(gap) if gap > -36.0 else 0.0
-            logp[k, n] = r
-            total[n] += r
+            r[k, n] = r[k, n] if r[k, n] > cut else 0.0
+            total[n] += r[k, n]
+
+
+def _responsibilities(model, b: int, xb):
+    """Unnormalized responsibilities r (K, N) = exp(log w_k p_k(x) − top), top (N) and Σ_k r (N)
+    of mixture b for points xb (D, N). The exponentials are numpy's (vectorized; numba's exp is
+    scalar and cost most of an E-step)."""
+    K, N = model.log_weights.shape[1], xb.shape[1]
+    r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
+    _shifted_log_densities(xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
+                           r, top)
+    np.exp(r, out=r)
+    _drop_far_components(r, total)
+    return r, top, total
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _statistics_kernel(x, log_w, precision, precision_mean, const, s0, s1, s2):
-    """E-step and sufficient statistics over x (B, N, D): responsibilities in log space
-    (max-shifted), s0 = Σ r / N, s1 = Σ r x / N, s2 = Σ r x xᵀ / N; returns the mean
-    log-likelihood of each batch (B,)."""
-    B, N, D = x.shape
-    K = log_w.shape[1]
-    ll = np.zeros(B)
-    logp = np.empty((K, N))
-    top = np.empty(N)
-    total = np.empty(N)
-    for b in range(B):
-        xb = x[b].T.copy()  # (D, N): points innermost
-        _unnormalized_responsibilities(xb, log_w[b], precision[b], precision_mean[b], const[b], logp, top, total)
-        acc = 0.0
+def _statistics_kernel(xb, r, top, total, s0, s1, s2):
+    """From the unnormalized responsibilities r (K, N) of points xb (D, N): s0 = Σ r / N,
+    s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place); returns the mean
+    log-likelihood."""
+    D, N = xb.shape
+    K = r.shape[0]
+    acc = 0.0
+    scale = np.empty(N)
+    for n in range(N):
+        acc += top[n] + np.log(total[n])
+        scale[n] = 1.0 / (total[n] * N)
+    for k in range(K):
+        r0 = 0.0
         for n in range(N):
-            acc += top[n] + np.log(total[n])
-            total[n] = 1.0 / (total[n] * N)
-        ll[b] = acc / N
-        for k in range(K):
-            r0 = 0.0
+            r[k, n] *= scale[n]  # now r_nk / N
+            r0 += r[k, n]
+        s0[k] = r0
+        for i in range(D):
+            r1 = 0.0
             for n in range(N):
-                logp[k, n] *= total[n]  # now r_nk / N
-                r0 += logp[k, n]
-            s0[b, k] = r0
-            for i in range(D):
-                r1 = 0.0
+                r1 += r[k, n] * xb[i, n]
+            s1[k, i] = r1
+            for j in range(i + 1):
+                r2 = 0.0
                 for n in range(N):
-                    r1 += logp[k, n] * xb[i, n]
-                s1[b, k, i] = r1
-                for j in range(i + 1):
-                    r2 = 0.0
-                    for n in range(N):
-                        r2 += logp[k, n] * xb[i, n] * xb[j, n]
-                    s2[b, k, i, j] = r2
-                    s2[b, k, j, i] = r2
-    return ll
+                    r2 += r[k, n] * xb[i, n] * xb[j, n]
+                s2[k, i, j] = r2
+                s2[k, j, i] = r2
+    return acc / N
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _log_prob_kernel(x, log_w, precision, precision_mean, const, out, grad):
-    """log q(x) = logsumexp_k [log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x] into out (B, N), and its
-    gradient Σ_k r_k (P_k μ_k − P_k x) (r: the responsibilities) into grad (B, N, D)."""
-    B, N, D = x.shape
-    K = log_w.shape[1]
-    logp = np.empty((K, N))
-    top = np.empty(N)
-    total = np.empty(N)
-    g = np.empty((D, N))
+def _log_prob_kernel(xb, r, top, total, precision, precision_mean, out, grad):
+    """log q(x) = top + log Σ_k r_k into out (N,) and its gradient Σ_k r_k (P_k μ_k − P_k x) / Σ_k r_k
+    into grad (N, D), from the unnormalized responsibilities r (K, N) of points xb (D, N)."""
+    D, N = xb.shape
+    K = r.shape[0]
+    g = np.zeros((D, N))
     Px = np.empty(N)
+    for k in range(K):
+        for i in range(D):
+            pm = precision_mean[k, i]
+            for n in range(N):
+                Px[n] = pm
+            for j in range(D):
+                pij = precision[k, i, j]
+                for n in range(N):
+                    Px[n] -= pij * xb[j, n]
+            for n in range(N):
+                g[i, n] += r[k, n] * Px[n]
+    for n in range(N):
+        out[n] = top[n] + np.log(total[n])
+        inv = 1.0 / total[n]
+        for i in range(D):
+            grad[n, i] = g[i, n] * inv
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _m_step_kernel(s0, s1, s2, reg, log_weights, means, covs):
+    """The M-step from Σr, Σr x, Σr x xᵀ (B, K, ·) (normalized per point): weights, means and
+    covariances (symmetrized, + diag(reg)) into log_weights (B, K), means (B, K, D), covs (B, K, D, D)."""
+    B, K, D = s1.shape
     for b in range(B):
-        xb = x[b].T.copy()  # (D, N): points innermost
-        _unnormalized_responsibilities(xb, log_w[b], precision[b], precision_mean[b], const[b], logp, top, total)
-        for n in range(N):
-            out[b, n] = top[n] + np.log(total[n])
-            total[n] = 1.0 / total[n]
-        g[:] = 0.0
+        total = 0.0
         for k in range(K):
+            total += max(s0[b, k], 1e-12)
+        for k in range(K):
+            n = max(s0[b, k], 1e-12)
+            log_weights[b, k] = np.log(n / total)
             for i in range(D):
-                pm = precision_mean[b, k, i]
-                for n in range(N):
-                    Px[n] = pm
+                means[b, k, i] = s1[b, k, i] / n
+            for i in range(D):
                 for j in range(D):
-                    pij = precision[b, k, i, j]
-                    for n in range(N):
-                        Px[n] -= pij * xb[j, n]
-                for n in range(N):
-                    g[i, n] += logp[k, n] * Px[n]
-        for n in range(N):
+                    covs[b, k, i, j] = (0.5 * (s2[b, k, i, j] + s2[b, k, j, i]) / n - means[b, k, i] * means[b, k, j]
+                                        + (reg[i] if i == j else 0.0))
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _density_terms_kernel(precision, means, half_logdet, precision_mean, const):
+    """P_k μ_k into precision_mean (B, K, D) and c_k = −½ μ_kᵀ P_k μ_k − ½ log|Σ_k| − (D/2) log 2π
+    into const (B, K)."""
+    B, K, D = means.shape
+    for b in range(B):
+        for k in range(K):
+            quad = 0.0
             for i in range(D):
-                grad[b, n, i] = g[i, n] * total[n]
+                acc = 0.0
+                for j in range(D):
+                    acc += precision[b, k, i, j] * means[b, k, j]
+                precision_mean[b, k, i] = acc
+                quad += means[b, k, i] * acc
+            const[b, k] = -0.5 * quad - half_logdet[b, k] - 0.5 * D * LOG_2PI
 
 
 class _CompiledLogProb(torch.autograd.Function):
@@ -132,9 +176,12 @@ class _CompiledLogProb(torch.autograd.Function):
         B, _, D = model.means.shape
         if x.ndim != 3 or x.shape[0] != B or x.shape[2] != D:
             raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
-        xs = np.ascontiguousarray(x.detach().numpy())
+        xs = x.detach().numpy()
         out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
-        _log_prob_kernel(xs, model.log_weights, model._precision, model._precision_mean, model._const, out, grad)
+        for b in range(B):
+            xb = np.ascontiguousarray(xs[b].T)  # (D, N): points innermost
+            r, top, total = _responsibilities(model, b, xb)
+            _log_prob_kernel(xb, r, top, total, model._precision[b], model._precision_mean[b], out[b], grad[b])
         ctx.grad = grad
         return torch.from_numpy(out)
 
@@ -167,9 +214,8 @@ class BatchedGMM:
         if not _precision_kernel(self.covs.reshape(B * K, D, D), self._precision.reshape(B * K, D, D),
                                  half_logdet.reshape(B * K)):
             raise np.linalg.LinAlgError("covs: a component covariance is not positive definite; raise reg")
-        self._precision_mean = np.einsum("bkij,bkj->bki", self._precision, self.means)
-        self._const = (-0.5 * (self.means * self._precision_mean).sum(-1) - half_logdet
-                       - 0.5 * D * LOG_2PI)
+        self._precision_mean, self._const = np.empty((B, K, D)), np.empty((B, K))
+        _density_terms_kernel(self._precision, self.means, half_logdet, self._precision_mean, self._const)
 
     # Construction --------------------------------------------------------------------------
     @classmethod
@@ -206,8 +252,11 @@ class BatchedGMM:
         B, N, D = x.shape
         K = self.means.shape[1]
         s0, s1, s2 = np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))
-        ll = _statistics_kernel(x, self.log_weights, self._precision, self._precision_mean,
-                                self._const, s0, s1, s2)
+        ll = np.empty(B)
+        for b in range(B):
+            xb = np.ascontiguousarray(x[b].T)  # (D, N): points innermost
+            r, top, total = _responsibilities(self, b, xb)
+            ll[b] = _statistics_kernel(xb, r, top, total, s0[b], s1[b], s2[b])
         return (s0, s1, s2), ll
 
     def em_step(self, x) -> np.ndarray:
@@ -231,12 +280,12 @@ class BatchedGMM:
 
     def _from_statistics(self, s0, s1, s2):
         """Weights, means and covariances from Σr, Σr x, Σr x xᵀ (normalized per point)."""
-        n = np.maximum(s0, 1e-12)
-        means = s1 / n[..., None]
-        covs = s2 / n[..., None, None] - means[..., :, None] * means[..., None, :]
-        D = means.shape[-1]
-        covs = 0.5 * (covs + np.swapaxes(covs, -1, -2)) + np.diag(np.broadcast_to(self.reg, (D,)))
-        return np.log(n / n.sum(-1, keepdims=True)), means, covs
+        B, K, D = s1.shape
+        log_weights, means, covs = np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))
+        reg = np.ascontiguousarray(np.broadcast_to(self.reg, (D,)), dtype=float)
+        _m_step_kernel(np.ascontiguousarray(s0), np.ascontiguousarray(s1), np.ascontiguousarray(s2), reg,
+                       log_weights, means, covs)
+        return log_weights, means, covs
 
     # Densities -----------------------------------------------------------------------------
     def component_log_prob(self, x):
