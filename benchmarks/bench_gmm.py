@@ -13,6 +13,11 @@ pogp_iteration_ms_float64: the same with float64 layers; pogp_iteration_ms_torch
 through the per-step torch graph. pogp_paper_iteration_ms: the paper's discriminator setting
 (K = 20 per space, 10 EM steps on 1,000 of the samples' states before every policy step). Needs the letters data
 ($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
+
+Each figure's timings are interleaved with the reference's, in rounds (a block of alg1 steps, then a
+block of the figure's), so that both see the same machine: on this 2-core VM sequential blocks gave
+pogp ratios from 2.2 to 3.6 within minutes. Each *_over_alg1 is the ratio of the two medians of
+that interleaving; alg1_iteration_ms is the median over all of them.
 """
 
 from __future__ import annotations
@@ -38,6 +43,25 @@ def median_ms(step, iterations: int, warmup: int = 3) -> float:
     return round(1e3 * float(np.median(times)), 2)
 
 
+def interleaved_ms(step, reference, rounds: int = 10, block: int = 3, reference_block: int = 8,
+                   warmup: int = 3) -> tuple[float, list[float]]:
+    """Median ms of step, timed in rounds alternating with the reference step: (median, the
+    reference's per-step times)."""
+    for _ in range(warmup):
+        step()
+    times, reference_times = [], []
+    for _ in range(rounds):
+        for _ in range(reference_block):
+            start = time.perf_counter()
+            reference()
+            reference_times.append(time.perf_counter() - start)
+        for _ in range(block):
+            start = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - start)
+    return round(1e3 * float(np.median(times)), 2), reference_times
+
+
 def main() -> None:
     torch.set_num_threads(1)
     from gamp_drake.discriminators.gmm import BatchedGMM
@@ -50,13 +74,20 @@ def main() -> None:
     def em10():
         for _ in range(10):
             model.em_step(points)
-    figures = {"em10_ms": median_ms(em10, 30), "alg1_iteration_ms": alg1_iteration_ms()}
-    figures.update(pogp_figures())
-    alg1 = figures["alg1_iteration_ms"]
-    for key in ("em10_ms", "pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch",
-                "pogp_paper_iteration_ms"):
-        if figures.get(key) is not None:
-            figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / alg1, 2)
+    reference = alg1_trainer().step
+    for _ in range(30):  # warm-up: compiled kernels, allocator
+        reference()
+    steps = {"em10_ms": em10, **pogp_steps()}
+    figures, all_reference = {}, []
+    for key, step in steps.items():
+        if step is None:
+            figures[key] = None
+            continue
+        figures[key], reference_times = interleaved_ms(step, reference, rounds=10 if key != "em10_ms" else 20)
+        all_reference += reference_times
+        figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / (1e3 * float(np.median(reference_times))),
+                                                              2)
+    figures["alg1_iteration_ms"] = round(1e3 * float(np.median(all_reference)), 2)
     figures.update({"em10": {"points": 1000, "K": 20, "D": 2},
                     "pogp_batch": {"chunks": 64, "chunk_length": 25, "task_spaces": 2, "K": 10,
                                    "hidden": [150, 150], "covariance": "expm"},
@@ -69,19 +100,24 @@ def data_dir():
     return data if (Path(data) / "letters2d").is_dir() else None
 
 
-def alg1_iteration_ms(iterations: int = 200) -> float:
+def alg1_trainer(iterations: int = 200):
+    """The reference: gd.fit's trainer on letter G (LASA's GShape without the letters data)."""
     import gamp_drake as gd
     from gamp_drake.data import load_lasa, load_letters
     from gamp_drake.primitives.fit import build_time_feedback_trainer
     demos = load_letters(data_dir(), "G")["G"] if data_dir() else load_lasa(["GShape"])["GShape"]
-    trainer = build_time_feedback_trainer(demos, gd.FitConfig(iterations=iterations))
-    return median_ms(trainer.step, iterations, warmup=30)
+    return build_time_feedback_trainer(demos, gd.FitConfig(iterations=iterations))
 
 
-def pogp_figures(iterations: int = 20) -> dict:
+def alg1_iteration_ms(iterations: int = 200) -> float:
+    return median_ms(alg1_trainer(iterations).step, iterations, warmup=30)
+
+
+def pogp_steps() -> dict:
+    """The step function of each pogp figure's trainer (None without the letters data)."""
+    keys = ("pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch", "pogp_paper_iteration_ms")
     if data_dir() is None:
-        return {key: None for key in ("pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch",
-                                      "pogp_paper_iteration_ms")}
+        return dict.fromkeys(keys)
     import gamp_drake as gd
     from gamp_drake.data import build_moving_object_dataset, load_letters
     from gamp_drake.primitives.fit import chunk_config, discriminator_maps, time_independent_policy
@@ -95,13 +131,13 @@ def pogp_figures(iterations: int = 20) -> dict:
                 "pogp_iteration_ms_torch": {"compiled": False},
                 "pogp_paper_iteration_ms": {"n_components": 20, "q_samples_em_steps": 10,
                                             "q_samples_points": 1000, "memory": 0.0}}
-    figures = {}
+    steps = {}
     for key, changes in settings.items():
         torch.manual_seed(0)
         trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
                                             train, discriminator_maps(train), replace(chunk_config(config), **changes))
-        figures[key] = median_ms(trainer.step, iterations)
-    return figures
+        steps[key] = trainer.step
+    return steps
 
 
 if __name__ == "__main__":
