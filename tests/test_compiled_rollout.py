@@ -49,6 +49,7 @@ def cases():
     yield "mlp expm 3-D, 3 layers", MLPGaussianPolicy(6, 3, hidden=(6, 5, 4)), DoubleIntegrator(3, 0.05, mass=2.0), None
     yield "mlp 4-D cholesky", MLPGaussianPolicy(8, 4, hidden=(7,), covariance="cholesky"), DoubleIntegrator(4, 0.05), None
     yield "mlp velocity control", MLPGaussianPolicy(2, 2, hidden=(8, 8)), SimpleIntegrator(2, 0.05), None
+    yield "mlp without a hidden layer", MLPGaussianPolicy(4, 2, hidden=()), DoubleIntegrator(2, 0.05), None
     yield ("product expm, object frame", ProductOfPolicies.with_mlp_experts([fixed, ObjectFrameMap(2)], 2, context_dim=6,
                                                                            hidden=(9, 7)), DoubleIntegrator(2, 0.05), ctx2)
     yield ("product cholesky, force control", ProductOfPolicies.with_mlp_experts(
@@ -63,11 +64,12 @@ def cases():
         SimpleIntegrator(2, 0.05), ctx2)
     yield ("product without context", ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2, hidden=(5, 5)),
            DoubleIntegrator(2, 0.05), None)
-    # Two experts of one shape (one batched product per layer) beside one of another.
+    # Two experts of one shape (one batched product per layer) beside one of another and a linear one.
     mixed = [MLPGaussianPolicy(4, 2, hidden=(6, 5)), MLPGaussianPolicy(4, 2, hidden=(7,), covariance="cholesky"),
-             MLPGaussianPolicy(4, 2, hidden=(6, 5))]
-    yield ("product of experts of two shapes", ProductOfPolicies([IdentityMap(2), ObjectFrameMap(2), fixed], mixed, 4,
-                                                                 context_dim=6), DoubleIntegrator(2, 0.05), ctx2)
+             MLPGaussianPolicy(4, 2, hidden=(6, 5)), MLPGaussianPolicy(4, 2, hidden=())]
+    yield ("product of experts of three shapes", ProductOfPolicies([IdentityMap(2), ObjectFrameMap(2), fixed,
+                                                                    IdentityMap(2)], mixed, 4, context_dim=6),
+           DoubleIntegrator(2, 0.05), ctx2)
 
 
 @pytest.mark.parametrize("name, policy, dynamics, context", list(cases()), ids=[c[0] for c in cases()])
@@ -210,12 +212,12 @@ def test_float32_layers_err_far_below_the_gradients_sampling_noise(name, policy,
 
 
 def test_float32_layers_batch_the_experts_of_one_shape():
-    """The mixed product's float32 layers run as two batched groups (experts 0 and 2 share their
+    """The mixed product's float32 layers run as three batched groups (experts 0 and 2 share their
     shapes; the float32 test above checks their gradients' order), float64 one expert each."""
     from gamp_drake.dynamics.policy_rollout import _PolicyArrays
-    policy = next(c[1] for c in cases() if c[0] == "product of experts of two shapes")
-    assert _PolicyArrays(policy, "float32").groups == [[0, 2], [1]]
-    assert _PolicyArrays(policy, "float64").groups == [[0], [1], [2]]
+    policy = next(c[1] for c in cases() if c[0] == "product of experts of three shapes")
+    assert _PolicyArrays(policy, "float32").groups == [[0, 2], [1], [3]]
+    assert _PolicyArrays(policy, "float64").groups == [[0], [1], [2], [3]]
 
 
 def test_network_precision_is_checked():
