@@ -167,6 +167,16 @@ def _rotation_batch(W, p, q, c, s):
 
 
 @numba.njit(cache=True, fastmath=FAST)
+def _rotate_pair(x, y, c, s):
+    """(x, y) ← (c x − s y, s x + c y) for two rows or columns x, y (d, N) of a batch of matrices."""
+    for k in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            xk, yk = x[k, i], y[k, i]
+            x[k, i] = c[i] * xk - s[i] * yk
+            y[k, i] = s[i] * xk + c[i] * yk
+
+
+@numba.njit(cache=True, fastmath=FAST)
 def _eigh_batch(A, Q, lam, W, c, s):
     """Eigenvalues lam (d, N) and eigenvectors Q (d, d, N) (columns) of the symmetric A (d, d, N)
     by cyclic Jacobi rotations, exact in one rotation for d = 2; W (d, d, N), c and s (N,)
@@ -193,21 +203,9 @@ def _eigh_batch(A, Q, lam, W, c, s):
         for p in range(d):
             for q in range(p + 1, d):
                 _rotation_batch(W, p, q, c, s)
-                for k in range(d):  # W ← Jᵀ W J, Q ← Q J
-                    for i in range(N):
-                        wkp, wkq = W[k, p, i], W[k, q, i]
-                        W[k, p, i] = c[i] * wkp - s[i] * wkq
-                        W[k, q, i] = s[i] * wkp + c[i] * wkq
-                for k in range(d):
-                    for i in range(N):
-                        wpk, wqk = W[p, k, i], W[q, k, i]
-                        W[p, k, i] = c[i] * wpk - s[i] * wqk
-                        W[q, k, i] = s[i] * wpk + c[i] * wqk
-                for k in range(d):
-                    for i in range(N):
-                        qkp, qkq = Q[k, p, i], Q[k, q, i]
-                        Q[k, p, i] = c[i] * qkp - s[i] * qkq
-                        Q[k, q, i] = s[i] * qkp + c[i] * qkq
+                _rotate_pair(W[:, p], W[:, q], c, s)  # W ← Jᵀ W J, Q ← Q J
+                _rotate_pair(W[p], W[q], c, s)
+                _rotate_pair(Q[:, p], Q[:, q], c, s)
     for a in range(d):
         for i in range(N):
             lam[a, i] = W[a, a, i]
@@ -290,22 +288,19 @@ def _cholesky_batch(A, L):
     d, N = A.shape[0], A.shape[2]
     bad = 0
     for j in range(d):
-        for i in range(N):
-            L[j, j, i] = A[j, j, i]
-        for k in range(j):
-            for i in range(N):
-                L[j, j, i] -= L[j, k, i] * L[j, k, i]
-        for i in range(N):
-            bad += 0 if L[j, j, i] > 0.0 else 1
-            L[j, j, i] = math.sqrt(L[j, j, i])
-        for r in range(j + 1, d):
+        for r in range(j, d):  # A[r, j] − Σ_k L[r, k] L[j, k], the diagonal first
             for i in range(N):
                 L[r, j, i] = A[r, j, i]
             for k in range(j):
                 for i in range(N):
                     L[r, j, i] -= L[r, k, i] * L[j, k, i]
-            for i in range(N):
-                L[r, j, i] /= L[j, j, i]
+            if r == j:
+                for i in range(N):
+                    bad += 0 if L[j, j, i] > 0.0 else 1
+                    L[j, j, i] = math.sqrt(L[j, j, i])
+            else:
+                for i in range(N):
+                    L[r, j, i] /= L[j, j, i]
         for r in range(j):
             for i in range(N):
                 L[r, j, i] = 0.0
