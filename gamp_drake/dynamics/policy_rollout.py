@@ -242,10 +242,19 @@ def _matmul_batch(A, B, out, transpose_a=False, transpose_b=False):
             for i in range(N):
                 out[r, c, i] = 0.0
             for k in range(inner):
-                for i in range(N):
-                    a = A[k, r, i] if transpose_a else A[r, k, i]
-                    b = B[c, k, i] if transpose_b else B[k, c, i]
-                    out[r, c, i] += a * b
+                # one loop per layout: a test inside the loop over samples would keep it scalar
+                if transpose_a and transpose_b:
+                    for i in range(N):
+                        out[r, c, i] += A[k, r, i] * B[c, k, i]
+                elif transpose_a:
+                    for i in range(N):
+                        out[r, c, i] += A[k, r, i] * B[k, c, i]
+                elif transpose_b:
+                    for i in range(N):
+                        out[r, c, i] += A[r, k, i] * B[c, k, i]
+                else:
+                    for i in range(N):
+                        out[r, c, i] += A[r, k, i] * B[k, c, i]
 
 
 @numba.njit(cache=True, fastmath=FAST)
