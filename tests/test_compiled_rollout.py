@@ -50,6 +50,16 @@ def cases():
     yield "mlp 4-D cholesky", MLPGaussianPolicy(8, 4, hidden=(7,), covariance="cholesky"), DoubleIntegrator(4, 0.05), None
     yield "mlp velocity control", MLPGaussianPolicy(2, 2, hidden=(8, 8)), SimpleIntegrator(2, 0.05), None
     yield "mlp without a hidden layer", MLPGaussianPolicy(4, 2, hidden=()), DoubleIntegrator(2, 0.05), None
+    yield "mlp 1-D", MLPGaussianPolicy(2, 1, hidden=(5,)), DoubleIntegrator(1, 0.05), None
+    yield "mlp expm 5-D (Jacobi sweeps)", MLPGaussianPolicy(10, 5, hidden=(6,)), DoubleIntegrator(5, 0.05), None
+    yield ("product 1-D, cholesky", ProductOfPolicies.with_mlp_experts([IdentityMap(1), IdentityMap(1)], 1, hidden=(5,),
+                                                                       covariance="cholesky"),
+           DoubleIntegrator(1, 0.05), None)
+    yield ("product 3-D cholesky, force control", ProductOfPolicies.with_mlp_experts(
+        [IdentityMap(3), ObjectFrameMap(3)], 3, context_dim=12, hidden=(6,), covariance="cholesky", control="force",
+        mass=1.5), DoubleIntegrator(3, 0.05, mass=1.5), ctx3)
+    yield ("product 4-D expm, velocity control", ProductOfPolicies.with_mlp_experts(
+        [IdentityMap(4), IdentityMap(4)], 4, hidden=(6,), control="velocity"), SimpleIntegrator(4, 0.05), None)
     yield ("product expm, object frame", ProductOfPolicies.with_mlp_experts([fixed, ObjectFrameMap(2)], 2, context_dim=6,
                                                                            hidden=(9, 7)), DoubleIntegrator(2, 0.05), ctx2)
     yield ("product cholesky, force control", ProductOfPolicies.with_mlp_experts(
@@ -140,13 +150,42 @@ def test_unsupported_policies_and_dynamics_take_the_torch_graph():
     assert not compiled_rollout_supports(TimeFeedbackPolicy(4, 2, n_basis=5), DoubleIntegrator(2, 0.05))
 
 
-def test_a_non_finite_policy_gives_non_finite_states_not_a_crash():
+@pytest.mark.parametrize("kind", ["mlp", "product"])
+@pytest.mark.parametrize("covariance", ["expm", "cholesky"])
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), -1e6])
+def test_a_non_finite_or_underflowing_covariance_gives_non_finite_states_not_a_crash(kind, covariance, d, value):
+    """A covariance entry of the head at NaN, ±inf or far below exp's range: the rollout and its
+    backward pass return, never raise (numba's default error model raised on a division by zero);
+    a NaN comes out as non-finite states and gradients, which the trainers reject."""
+    if kind == "mlp":
+        policy = MLPGaussianPolicy(2 * d, d, hidden=(4,), covariance=covariance)
+    else:
+        policy = ProductOfPolicies.with_mlp_experts([IdentityMap(d), IdentityMap(d)], d, hidden=(4,),
+                                                    covariance=covariance)
+    policy = perturbed(policy, 1)
+    experts = policy.experts if kind == "product" else [policy]
+    with torch.no_grad():
+        experts[0].head.bias[-1] = value  # the last covariance entry: a diagonal one
+    g = torch.Generator().manual_seed(3)
+    X, U = rollout_compiled(policy, DoubleIntegrator(d, 0.05), torch.randn(3, 2 * d, generator=g, dtype=torch.float64),
+                            torch.randn(4, 3, d, generator=g, dtype=torch.float64), torch.zeros(3),
+                            torch.randn(4, 3, d, generator=g, dtype=torch.float64))
+    grads = torch.autograd.grad(X.nan_to_num().sum() + U.nan_to_num().sum(), list(policy.parameters()))
+    if value != value:
+        assert not torch.isfinite(X).all()
+        assert not all(bool(torch.isfinite(grad).all()) for grad in grads)
+
+
+def test_a_non_finite_policy_gives_non_finite_gradients_after_a_stopped_forward():
     policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(4,))
     with torch.no_grad():
         policy.experts[0].head.bias.fill_(float("nan"))
     X, U = rollout_compiled(policy, DoubleIntegrator(2, 0.05), np.zeros((3, 4)), torch.randn(4, 3, 2),
                             torch.zeros(3), torch.randn(4, 3, 2))
     assert not torch.isfinite(X).all()
+    grads = torch.autograd.grad(X.nan_to_num().sum(), list(policy.parameters()))
+    assert all(not torch.isfinite(grad).any() for grad in grads)
 
 
 def test_the_chunked_trainer_takes_the_same_steps_compiled_and_in_torch(data_dir):

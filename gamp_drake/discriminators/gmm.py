@@ -20,7 +20,7 @@ _FAR_GAP = -36.0  # components this many nats below a point's best carry < 3e-16
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _shifted_log_densities(xb, log_w, precision, precision_mean, const, logp, top):
     """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
-    log w_k + log N(x; μ_k, Σ_k) − top, top (N) the best component's."""
+    log w_k + log N(x; μ_k, Σ_k) − top, at least _FAR_GAP − 1, top (N) the best component's."""
     D, N = xb.shape
     K = log_w.shape[0]
     for k in range(K):

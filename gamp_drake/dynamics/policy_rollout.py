@@ -29,7 +29,7 @@ import torch
 # One sample's small symmetric-matrix algebra (d ≤ ~7), on preallocated scratch.
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cholesky(A, L):
     """Lower Cholesky factor L of the symmetric positive definite A; False if not."""
     d = A.shape[0]
@@ -50,7 +50,7 @@ def _cholesky(A, L):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _solve_lower(L, b, out):
     """out = L⁻¹ b."""
     d = L.shape[0]
@@ -61,7 +61,7 @@ def _solve_lower(L, b, out):
         out[i] = acc / L[i, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _solve_upper_t(L, b, out):
     """out = L⁻ᵀ b."""
     d = L.shape[0]
@@ -72,7 +72,7 @@ def _solve_upper_t(L, b, out):
         out[i] = acc / L[i, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _cholesky_adjoint(L, Lbar, Abar, W, V):
     """Ā (symmetric) of A = L Lᵀ from L̄ (lower part used): Ā = ½ sym(L⁻ᵀ Φ(Lᵀ L̄) L⁻¹), Φ the
     lower triangle with a halved diagonal. W, V scratch (d, d)."""
@@ -96,7 +96,7 @@ def _cholesky_adjoint(L, Lbar, Abar, W, V):
             Abar[i, j] = 0.5 * (W[i, j] + W[j, i])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _linear_step(A, B, x, u, sigma, eta, out):
     """out = A x + B (u + σ η): the linear dynamics' step under a command and its force noise."""
     for j in range(A.shape[0]):
@@ -108,7 +108,7 @@ def _linear_step(A, B, x, u, sigma, eta, out):
         out[j] = acc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _costate(A, B, gx, gu, lam_next, last, lam, ubar):
     """λ_t = ∂L/∂ξ_t + Aᵀ λ_{t+1} and ū_t = ∂L/∂u_t + Bᵀ λ_{t+1} (no λ_{t+1} at the last step),
     before the policy's own part of λ_t."""
@@ -127,7 +127,7 @@ def _costate(A, B, gx, gu, lam_next, last, lam, ubar):
         ubar[a] = acc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu):
     """For u = Λ⁻¹ r + L⁻ᵀ ε (Λ = L Lᵀ, mean = Λ⁻¹ r, v = L⁻ᵀ ε): r̄ = Λ⁻¹ ū and Λ̄ = −sym(r̄ μᵀ) +
     the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ, into rbar and Lambar (a_vec, Lbar, Wu, Vu scratch)."""
@@ -149,11 +149,13 @@ def _product_sample_adjoint(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
 # of divisions, square roots and exponentials, each waiting on the one before; N of them side by
 # side are not.
 
-# fastmath without the finite-values flags: a non-finite network must still show as non-finite.
+# fastmath without the finite-values flags, and numpy's division (x/0 is ±inf or NaN, not an
+# exception, and the loops keep no test per division that would stop them vectorizing): a
+# non-finite network must show as non-finite states, for the trainers to reject the step.
 FAST = {"nsz", "contract", "reassoc"}
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _rotation_batch(W, p, q, c, s):
     """The Jacobi rotation (c, s) per sample that zeroes W[p, q] of the symmetric W (d, d, N)."""
     for i in range(W.shape[2]):
@@ -166,7 +168,7 @@ def _rotation_batch(W, p, q, c, s):
         s[i] = t * c[i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _rotate_pair(x, y, c, s):
     """(x, y) ← (c x − s y, s x + c y) for two rows or columns x, y (d, N) of a batch of matrices."""
     for k in range(x.shape[0]):
@@ -176,7 +178,7 @@ def _rotate_pair(x, y, c, s):
             y[k, i] = s[i] * xk + c[i] * yk
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _eigh_batch(A, Q, lam, W, c, s):
     """Eigenvalues lam (d, N) and eigenvectors Q (d, d, N) (columns) of the symmetric A (d, d, N)
     by cyclic Jacobi rotations, exact in one rotation for d = 2; W (d, d, N), c and s (N,)
@@ -187,7 +189,7 @@ def _eigh_batch(A, Q, lam, W, c, s):
             for i in range(N):
                 W[a, b, i] = A[a, b, i]
                 Q[a, b, i] = 1.0 if a == b else 0.0
-    for sweep in range(1 if d == 2 else 50):
+    for sweep in range(0 if d < 2 else 1 if d == 2 else 50):
         if d > 2:
             converged = True
             for i in range(N):
@@ -196,7 +198,7 @@ def _eigh_batch(A, Q, lam, W, c, s):
                     scale += W[a, a, i] * W[a, a, i]
                     for b in range(a + 1, d):
                         off += W[a, b, i] * W[a, b, i]
-                if not off <= 1e-32 * (scale + 1e-300):
+                if off > 1e-32 * (scale + 1e-300):  # a NaN sample counts as converged: it stays NaN
                     converged = False
             if converged:
                 break
@@ -211,7 +213,7 @@ def _eigh_batch(A, Q, lam, W, c, s):
             lam[a, i] = W[a, a, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _expm_from_eigh_batch(Q, lam, scale, out, e):
     """out = Q diag(exp(scale · λ)) Qᵀ per sample; e (N,) scratch."""
     d, N = lam.shape
@@ -232,7 +234,7 @@ def _expm_from_eigh_batch(Q, lam, scale, out, e):
                 out[b, a, i] = out[a, b, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _matmul_batch(A, B, out, transpose_a=False, transpose_b=False):
     """out = op(A) op(B) per sample (op: the transpose where asked)."""
     rows, cols, N = out.shape
@@ -257,7 +259,7 @@ def _matmul_batch(A, B, out, transpose_a=False, transpose_b=False):
                         out[r, c, i] += A[r, k, i] * B[k, c, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _expm_adjoint_batch(Q, lam, scale, Kbar, Fbar, W, g):
     """For K = expm(scale · F) with F = Q diag(λ) Qᵀ: Fbar = scale · Q ((Qᵀ sym(K̄) Q) ∘ G) Qᵀ with
     G_ij = (e^{s λ_i} − e^{s λ_j}) / (s λ_i − s λ_j) (e^{s λ_i} on ties), per sample. Kbar is
@@ -274,10 +276,11 @@ def _expm_adjoint_batch(Q, lam, scale, Kbar, Fbar, W, g):
     for r in range(d):  # G is symmetric: each pair once
         for j in range(r + 1):
             for i in range(N):
+                # e^{max} (1 − e^{−δ}) / δ with δ = |Δ| ≥ 0: no overflow beyond e^{max} itself
                 lr, lj = scale * lam[r, i], scale * lam[j, i]
-                delta = lr - lj
+                delta = abs(lr - lj)
                 tie = delta == 0.0
-                g[i] = math.exp(lj) * (1.0 if tie else math.expm1(delta) / (delta if not tie else 1.0))
+                g[i] = math.exp(max(lr, lj)) * (1.0 if tie else -math.expm1(-delta) / (delta if not tie else 1.0))
                 W[r, j, i] *= g[i]
             if j < r:
                 for i in range(N):
@@ -290,7 +293,7 @@ def _expm_adjoint_batch(Q, lam, scale, Kbar, Fbar, W, g):
                 Fbar[a, b, i] *= scale
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _cholesky_batch(A, L):
     """Lower Cholesky factors L (d, d, N) of the symmetric positive definite A (d, d, N); False if
     one is not."""
@@ -316,7 +319,7 @@ def _cholesky_batch(A, L):
     return bad == 0
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _solve_lower_batch(L, b, out):
     """out = L⁻¹ b per sample, b and out (d, N)."""
     d, N = b.shape
@@ -330,7 +333,7 @@ def _solve_lower_batch(L, b, out):
             out[r, i] /= L[r, r, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _solve_upper_t_batch(L, b, out):
     """out = L⁻ᵀ b per sample, b and out (d, N)."""
     d, N = b.shape
@@ -344,7 +347,7 @@ def _solve_upper_t_batch(L, b, out):
             out[r, i] /= L[r, r, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _cholesky_adjoint_batch(L, Lbar, Abar, W, V):
     """Ā (symmetric) of A = L Lᵀ from L̄ (lower part used), per sample: Ā = ½ sym(L⁻ᵀ Φ(Lᵀ L̄) L⁻¹),
     Φ the lower triangle with a halved diagonal. W, V scratch (d, d, N)."""
@@ -372,7 +375,7 @@ def _cholesky_adjoint_batch(L, Lbar, Abar, W, V):
                 Abar[r, j, i] = 0.5 * (W[r, j, i] + W[j, r, i])
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _entries_batch(O, d, rows, cols, E):
     """The symmetric (expm) or lower-triangular (cholesky) matrices (d, d, N) of the heads'
     entries O[d:] (m, N)."""
@@ -387,7 +390,7 @@ def _entries_batch(O, d, rows, cols, E):
             E[cols[k], rows[k], i] = O[d + k, i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _triangular_factor_batch(E, T):
     """T = tril(E) with an exp'd diagonal (the cholesky parametrization's factor)."""
     d, N = E.shape[0], E.shape[2]
@@ -397,7 +400,7 @@ def _triangular_factor_batch(E, T):
                 T[a, b, i] = 0.0 if b > a else (math.exp(E[a, a, i]) if a == b else E[a, b, i])
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _expert_precision_batch(O, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, Tinv, c, s):
     """Precisions P = Σ⁻¹ (d, d, N) of one expert: D⁻¹ expm(−E) D⁻¹, or (S Sᵀ)⁻¹ with S = D T (T
     lower, exp'd diagonal). Leaves the eigendecomposition of E (expm) or T (cholesky) for the
@@ -426,7 +429,7 @@ def _expert_precision_batch(O, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, 
                 P[a, b, i] *= f
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _expert_precision_adjoint_batch(Pbar, d, expm, oscale, Q, lam, T, P, ob, rows, cols, V, W, Ebar, g):
     """dL/d(head entries) of one expert from P̄ (d, d, N), into ob[d:] (m, N); P its precisions."""
     N = Pbar.shape[2]
@@ -469,7 +472,7 @@ def _expert_precision_adjoint_batch(Pbar, d, expm, oscale, Q, lam, T, P, ob, row
             ob[d + k, i] = g[i] * T[r, c, i] if r == c else g[i]
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _heads_batch(out_steps_p, t, O):
     """O (m, N) = expert p's head outputs at step t (T, N, m), transposed."""
     N, m = out_steps_p.shape[1], out_steps_p.shape[2]
@@ -482,7 +485,7 @@ def _heads_batch(out_steps_p, t, O):
 # The rollout.
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
     """The network input of expert p (normalized): [J x + o, J ẋ] (product), J x + o (product
     under velocity control, ξ = x) or [ξ, c] (MLP)."""
@@ -520,7 +523,7 @@ def _inputs(kind, p, X_t, Js, offsets, context, dims, in_mean, in_scale, Zin):
             Zin[i, dp + a] = (yd - m[dp + a]) / s[dp + a]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins):
     """Every expert's input at step t into Zins[p][t] (one call per step, not one per expert)."""
     for p in range(len(Zins)):
@@ -537,7 +540,7 @@ def _sample_factors(T, N, dims, du):
             np.empty((T, P, dmax, dmax, N)), np.empty((T, du, du, N)), np.empty((T, du, N)), np.empty((T, du, N)))
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
                   A, B, eps, eta, sigma, X, U, Outs, factors):
     """From the experts' head outputs at step t: U[t] (the policy's samples with ε_t) and
@@ -568,6 +571,8 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control
             Q, lam = FQ[t, 0, :du, :du], Flam[t, 0, :du]
             _eigh_batch(Ed, Q, lam, W[:du, :du], c, s)
             _expm_from_eigh_batch(Q, lam, 1.0, K[:du, :du], c)
+            # expm of a symmetric matrix is positive definite: a failure here is a non-finite or
+            # underflowed network, whose NaN states the trainer rejects
             _cholesky_batch(K[:du, :du], L)
         else:
             _triangular_factor_batch(Ed, L)
@@ -627,7 +632,7 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control
     return True
 
 
-@numba.njit(cache=True, fastmath=FAST)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
                    A, B, eps, GX, GU, lam_next, Outs, factors, out_bars, lam_t):
     """The adjoint of step t's algebra: dL/d(head outputs) of each expert into out_bars[p][t] (N, m_p),
@@ -734,7 +739,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, contro
                 out_bars[p][t, i, k] = ob[k, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _add_input_adjoint(kind, p, dims, in_scale, Js, zbar, lam_t):
     """lam_t += dL/dX[t] through expert p's (normalized) input, from dL/d(input) zbar (N, in_p)."""
     N, n = lam_t.shape
@@ -765,7 +770,7 @@ def _add_input_adjoint(kind, p, dims, in_scale, Js, zbar, lam_t):
                 lam_t[i, d + j] += J[i, a, j] * gyd
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t):
     """lam_t += dL/dX[t] through every expert's input, from zbars[p] (N, in_p)."""
     for p in range(len(zbars)):
@@ -864,7 +869,7 @@ class _PolicyArrays:
         return Js, offsets
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _times_tanh_derivative(delta, h, t):
     """delta[:, t] *= 1 − h[:, t]² (tanh' at the layer's output h), in place; (G, T, N, M) C-contiguous
     arrays (a strided (G, N, M) view would not vectorize)."""
@@ -886,8 +891,8 @@ def _steps(array):
 class _CompiledRollout(torch.autograd.Function):
     """One call for the whole rollout: per step, each group of experts' layers as one batched
     BLAS product over all samples and torch's vectorized tanh (numba's scalar tanh costs 10× more),
-    and the compiled per-sample algebra; backwards, the compiled adjoint of that algebra and the
-    layers' products."""
+    and the compiled algebra of all samples; backwards, the compiled adjoint of that algebra and
+    the layers' products."""
 
     @staticmethod
     def forward(ctx, arrays, dynamics, xi0, eps, eta, sigma, context, *parameters):
@@ -942,12 +947,15 @@ class _CompiledRollout(torch.autograd.Function):
                 break
         if not ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
+        ctx.ok = ok
         ctx.saved = (arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member)
         return torch.from_numpy(X), torch.from_numpy(U)
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
         arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member = ctx.saved
+        if not ctx.ok:  # the forward stopped: its later steps hold no factorization to run back through
+            return (None,) * 7 + tuple(torch.full_like(p, float("nan")) for p in arrays.parameters)
         T, N, du = eps.shape
         n = A.shape[0]
         GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
