@@ -62,6 +62,14 @@ def test_metadata_round_trip_is_typed(tmp_path):
     assert loaded.metadata == demos.metadata
 
 
+def test_a_file_without_the_json_name_still_loads_its_name(tmp_path):
+    """Files written before name_json hold the name as a plain numpy string."""
+    path = tmp_path / "old.npz"
+    np.savez(path, format_version=np.int64(1), state=STATE, control=CONTROL, dt=np.float64(0.01), name=np.str_("G"),
+             metadata_json=np.str_("{}"))
+    assert Demonstrations.load(path).name == "G"
+
+
 @pytest.mark.parametrize("content", [b"", b"PK\x03\x04 truncated", b"not a zip at all"])
 def test_unreadable_demonstration_files_name_the_path(tmp_path, content):
     path = tmp_path / "bad.npz"

@@ -376,6 +376,24 @@ def _cholesky_adjoint_batch(L, Lbar, Abar, W, V):
 
 
 @numba.njit(cache=True, fastmath=FAST, error_model="numpy")
+def _product_adjoint_batch(L, v, mean, ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu):
+    """_product_sample_adjoint for all samples: for u = Λ⁻¹ r + L⁻ᵀ ε, r̄ = Λ⁻¹ ū and Λ̄ = −sym(r̄ μᵀ) +
+    the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ into rbar (d, N) and Lambar (d, d, N)."""
+    du, N = v.shape
+    _solve_lower_batch(L, ubar, a_vec)
+    _solve_upper_t_batch(L, a_vec, rbar)
+    for a in range(du):
+        for b in range(du):
+            for i in range(N):
+                Lbar[a, b, i] = -v[a, i] * a_vec[b, i] if b <= a else 0.0
+    _cholesky_adjoint_batch(L, Lbar, Lambar, Wu, Vu)
+    for a in range(du):
+        for b in range(du):
+            for i in range(N):
+                Lambar[a, b, i] -= 0.5 * (rbar[a, i] * mean[b, i] + mean[a, i] * rbar[b, i])
+
+
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _entries_batch(O, d, rows, cols, E):
     """The symmetric (expm) or lower-triangular (cholesky) matrices (d, d, N) of the heads'
     entries O[d:] (m, N)."""
@@ -688,19 +706,8 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, contro
             for k in range(m):
                 out_bars[0][t, i, k] = ob[k, i]
         return
-    # The product: r̄ = Λ⁻¹ ū, Λ̄ = −sym(r̄ μᵀ) + the Cholesky adjoint of L̄ = −v (L⁻¹ ū)ᵀ.
-    mean, v = Fmean[t], Fv[t]
-    _solve_lower_batch(L, ubar, a_vec)
-    _solve_upper_t_batch(L, a_vec, rbar)
-    for a in range(du):
-        for b in range(du):
-            for i in range(N):
-                Lbar[a, b, i] = -v[a, i] * a_vec[b, i] if b <= a else 0.0
-    _cholesky_adjoint_batch(L, Lbar, Lambar, Wu, Vu)
-    for a in range(du):
-        for b in range(du):
-            for i in range(N):
-                Lambar[a, b, i] -= 0.5 * (rbar[a, i] * mean[b, i] + mean[a, i] * rbar[b, i])
+    # The product, as the forward left it.
+    _product_adjoint_batch(L, Fv[t], Fmean[t], ubar, a_vec, rbar, Lbar, Lambar, Wu, Vu)
     for p in range(len(dims)):
         dp = dims[p]
         m = Outs[p].shape[2]
