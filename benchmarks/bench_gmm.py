@@ -32,17 +32,6 @@ import numpy as np
 import torch
 
 
-def median_ms(step, iterations: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(iterations):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return round(1e3 * float(np.median(times)), 2)
-
-
 def interleaved_ms(step, reference, rounds: int = 10, block: int = 3, reference_block: int = 8,
                    warmup: int = 3) -> tuple[float, list[float]]:
     """Median ms of step, timed in rounds alternating with the reference step: (median, the
@@ -107,10 +96,6 @@ def alg1_trainer(iterations: int = 200):
     from gamp_drake.primitives.fit import build_time_feedback_trainer
     demos = load_letters(data_dir(), "G")["G"] if data_dir() else load_lasa(["GShape"])["GShape"]
     return build_time_feedback_trainer(demos, gd.FitConfig(iterations=iterations))
-
-
-def alg1_iteration_ms(iterations: int = 200) -> float:
-    return median_ms(alg1_trainer(iterations).step, iterations, warmup=30)
 
 
 def pogp_steps() -> dict:

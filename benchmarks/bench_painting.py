@@ -6,8 +6,8 @@ through the product, the block-diagonal discriminator, backward) with the compil
 adjoint and each space's command in its discriminator (features="state_control", the default),
 gamp_iteration_ms_state the same with states only (features="state"), gamp_iteration_ms_torch the
 default through the per-step torch graph, all with
-alg1_iteration_ms (the letters core, benchmarks/bench_gmm.py) measured in the same run and their
-ratios to it; rollout_ms / backward_ms: the compiled iteration's parts;
+alg1_iteration_ms (the letters core, benchmarks/bench_gmm.py) timed in rounds alternating with
+each of them, and their ratios to it; rollout_ms / backward_ms: the compiled iteration's parts;
 execution_s: one 4.5 s execution of the product in the painting diagram (inverse dynamics, 2 ms
 plant; the diagram reused across executions, as the evaluation does) and promp_execution_s the
 same for a ProMP tracker; train_seconds_estimate_90s_budget: bc_seconds + the 90 s adversarial
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_gmm import alg1_iteration_ms, median_ms  # noqa: E402  (the same reference in every benchmark)
+from bench_gmm import alg1_trainer, interleaved_ms  # noqa: E402  (the same reference in every benchmark)
 
 
 def main() -> None:
@@ -41,18 +41,25 @@ def main() -> None:
     trainer, _ = build_time_product_trainer(demos, painting_task_maps(), cfg)
     policy, generator = trainer.policy, trainer.generator
     figures = {"bc_seconds": round(time.perf_counter() - start, 2)}
-    figures["gamp_iteration_ms"] = median_ms(trainer.step, 15, warmup=2)
     states_only, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, features="state",
                                                                                    bc_iterations=0))
     states_only.policy.load_state_dict(policy.state_dict())
-    figures["gamp_iteration_ms_state"] = median_ms(states_only.step, 15, warmup=2)
-    reference, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, compiled=False,
-                                                                                bc_iterations=0))
-    reference.policy.load_state_dict(policy.state_dict())  # the same policy on both paths
-    figures["gamp_iteration_ms_torch"] = median_ms(reference.step, 3, warmup=1)
-    figures["alg1_iteration_ms"] = alg1_iteration_ms()
-    for key in ("gamp_iteration_ms", "gamp_iteration_ms_state", "gamp_iteration_ms_torch"):
-        figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / figures["alg1_iteration_ms"], 1)
+    torch_graph, _ = build_time_product_trainer(demos, painting_task_maps(), replace(cfg, compiled=False,
+                                                                                  bc_iterations=0))
+    torch_graph.policy.load_state_dict(policy.state_dict())  # the same policy on both paths
+    alg1_step = alg1_trainer().step
+    for _ in range(30):  # the reference's warm-up: compiled kernels, allocator
+        alg1_step()
+    all_reference = []
+    # Each figure timed in rounds alternating with the reference (bench_gmm.py: ratios survive this VM's noise).
+    for key, step, rounds, block, warmup in (("gamp_iteration_ms", trainer.step, 5, 3, 2),
+                                             ("gamp_iteration_ms_state", states_only.step, 5, 3, 2),
+                                             ("gamp_iteration_ms_torch", torch_graph.step, 3, 1, 1)):
+        figures[key], reference_times = interleaved_ms(step, alg1_step, rounds, block, warmup=warmup)
+        all_reference += reference_times
+        figures[key.replace("_ms", "") + "_over_alg1"] = round(figures[key] / (1e3 * float(np.median(reference_times))),
+                                                              1)
+    figures["alg1_iteration_ms"] = round(1e3 * float(np.median(all_reference)), 2)
     noise = generator.noise(1, cfg.n_samples, torch.Generator().manual_seed(0))
     start = time.perf_counter()
     trajectory = generator.rollout_time_major([DynamicsParameters()], noise)
