@@ -178,8 +178,7 @@ class _CompiledLogProb(torch.autograd.Function):
             raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
         xs = x.detach().numpy()
         out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
-        for b in range(B):
-            xb = np.ascontiguousarray(xs[b].T)  # (D, N): points innermost
+        for b, xb in enumerate(_points_innermost(xs)):
             r, top, total = _responsibilities(model, b, xb)
             _log_prob_kernel(xb, r, top, total, model._precision[b], model._precision_mean[b], out[b], grad[b])
         ctx.grad = grad
@@ -226,8 +225,9 @@ class BatchedGMM:
         model = cls.__new__(cls)
         model.reg = np.asarray(reg, float)
         model._init_by_kmeans(x, int(n_components), generator)
+        points = _points_innermost(x)
         for _ in range(iterations):
-            model.em_step(x)
+            model._em_step(points)
         return model
 
     def reinitialize(self, x, generator: torch.Generator | None = None) -> "BatchedGMM":
@@ -248,20 +248,25 @@ class BatchedGMM:
     def statistics(self, x):
         """Sufficient statistics of x (B, N, D) under the current model, and its mean
         log-likelihood (B,)."""
-        x = _batched(x)
-        B, N, D = x.shape
+        return self._statistics(_points_innermost(_batched(x)))
+
+    def _statistics(self, points):
+        """statistics() of each mixture's points (D, N) (_points_innermost)."""
+        B, (D, N) = len(points), points[0].shape
         K = self.means.shape[1]
         s0, s1, s2 = np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))
         ll = np.empty(B)
-        for b in range(B):
-            xb = np.ascontiguousarray(x[b].T)  # (D, N): points innermost
+        for b, xb in enumerate(points):
             r, top, total = _responsibilities(self, b, xb)
             ll[b] = _statistics_kernel(xb, r, top, total, s0[b], s1[b], s2[b])
         return (s0, s1, s2), ll
 
     def em_step(self, x) -> np.ndarray:
         """One EM step on x (B, N, D); returns the mean log-likelihood before the step (B,)."""
-        stats, ll = self.statistics(x)
+        return self._em_step(_points_innermost(_batched(x)))
+
+    def _em_step(self, points) -> np.ndarray:
+        stats, ll = self._statistics(points)
         self._set(*self._from_statistics(*stats))
         return ll
 
@@ -270,8 +275,9 @@ class BatchedGMM:
         blended as memory · (previous) + (1 − memory) · (new)."""
         if not 0.0 <= memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {memory}")
+        points = _points_innermost(_batched(x))  # checked and laid out once for all the steps
         for _ in range(iterations):
-            stats, _ = self.statistics(x)
+            stats, _ = self._statistics(points)
             if self._stats is not None and memory > 0:
                 stats = tuple(memory * old + (1 - memory) * new for old, new in zip(self._stats, stats))
             self._stats = stats
@@ -338,6 +344,11 @@ def kmeans(x, k: int, iterations: int = 50, generator: torch.Generator | None = 
         sums = onehot.transpose(1, 2) @ x
         centres = torch.where(counts.unsqueeze(-1) > 0, sums / counts.clamp_min(1).unsqueeze(-1), centres)
     return centres, onehot
+
+
+def _points_innermost(x) -> list[np.ndarray]:
+    """Each mixture's points of x (B, N, D) as a contiguous (D, N) array: the kernels' layout."""
+    return [np.ascontiguousarray(xb.T) for xb in x]
 
 
 def _batched(x) -> np.ndarray:

@@ -430,15 +430,12 @@ def _expert_precision_batch(O, d, rows, cols, expm, oscale, P, E, Q, lam, W, T, 
         _expm_from_eigh_batch(Q, lam, -1.0, P, c)
     else:
         _triangular_factor_batch(E, T)
-        for b in range(d):  # T⁻¹ by forward substitution, column by column
-            for r in range(d):
+        for a in range(d):  # E, read into T, now holds the identity: T⁻¹ column by column
+            for b in range(d):
                 for i in range(N):
-                    Tinv[r, b, i] = 1.0 if r == b else 0.0
-                for k in range(r):
-                    for i in range(N):
-                        Tinv[r, b, i] -= T[r, k, i] * Tinv[k, b, i]
-                for i in range(N):
-                    Tinv[r, b, i] /= T[r, r, i]
+                    E[a, b, i] = 1.0 if a == b else 0.0
+        for b in range(d):
+            _solve_lower_batch(T, E[:, b], Tinv[:, b])
         _matmul_batch(Tinv, Tinv, P, transpose_a=True)  # T⁻ᵀ T⁻¹
     for a in range(d):
         for b in range(d):
@@ -548,6 +545,15 @@ def _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins)
         _inputs(kind, p, X[t], Js, offsets, context, dims, in_mean, in_scale, Zins[p][t])
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _widest_head(Outs):
+    """The largest head width m_p of the experts' outputs (T, N, m_p): one scratch fits them all."""
+    m_max = 0
+    for out in Outs:
+        m_max = max(m_max, out.shape[2])
+    return m_max
+
+
 def _sample_factors(T, N, dims, du):
     """Storage of the samples' factorizations, per step, that the forward leaves for the adjoint
     (which would otherwise refactorize), samples last: the experts' precisions P_p,
@@ -568,9 +574,7 @@ def _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control
     T, N, du = eps.shape
     FP, FQ, Flam, FT, FL, Fmean, Fv = factors
     dmax = FP.shape[2]
-    m_max = 0
-    for p in range(len(dims)):
-        m_max = max(m_max, Outs[p].shape[2])
+    m_max = _widest_head(Outs)
     O = np.empty((m_max, N))
     E, W, K = np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N))
     PA = np.empty((dmax, du, N))
@@ -659,9 +663,7 @@ def _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, contro
     T, N, du = eps.shape
     FP, FQ, Flam, FT, FL, Fmean, Fv = factors
     dmax = FP.shape[2]
-    m_max = 0
-    for p in range(len(dims)):
-        m_max = max(m_max, Outs[p].shape[2])
+    m_max = _widest_head(Outs)
     O, ob = np.empty((m_max, N)), np.empty((m_max, N))
     W, V, Ebar, Pbar = (np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)), np.empty((dmax, dmax, N)),
                         np.empty((dmax, dmax, N)))

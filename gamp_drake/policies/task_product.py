@@ -16,7 +16,7 @@ from torch import nn
 from ..taskspaces.maps import task_space_accelerations, task_space_states
 from .mlp import MLPGaussianPolicy
 from .product import GaussianExpert, control_map, product_log_prob, product_of_experts, sample_product
-from .time_feedback import TimeFeedbackPolicy
+from .time_feedback import TimeFeedbackPolicy, latent_size
 
 
 class ProductOfPolicies(nn.Module):
@@ -220,8 +220,8 @@ class TimeProductOfPolicies(nn.Module):
         for i, (m, e) in enumerate(zip(task_maps, experts)):
             if e.dim != m.dim:
                 raise ValueError(f"experts[{i}]: width {e.dim} does not match task_maps[{i}].dim = {m.dim}")
-            if getattr(e, "n_latent", 0):  # the product fuses per-step Gaussians (square factors)
-                raise ValueError(f"experts[{i}]: expected n_latent = 0 in a product, got {e.n_latent}")
+            if latent_size(e):  # the product fuses per-step Gaussians (square factors)
+                raise ValueError(f"experts[{i}]: expected n_latent = 0 in a product, got {latent_size(e)}")
         durations = {round(e.duration, 9) for e in experts}
         if len(durations) != 1:
             raise ValueError(f"experts: expected one duration, got {sorted(durations)}")

@@ -21,6 +21,11 @@ def check_latent_size(value, name: str = "n_latent") -> int:
     return int(value)
 
 
+def latent_size(policy) -> int:
+    """The trajectory latent's size of a policy, a FrozenPolicy or a snapshot (0: none)."""
+    return int(getattr(policy, "latent_dim", getattr(policy, "n_latent", 0)))
+
+
 class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
     """π(u | ξ, t) = N(u; −K_p(t) x − K_v(t) ẋ + d(t), Σ(t)) for state ξ = [x, ẋ] (eq. 15).
 

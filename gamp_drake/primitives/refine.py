@@ -12,6 +12,7 @@ from tqdm.auto import tqdm
 
 from ..data import as_execution_records
 from ..metrics import distribution_metrics
+from ..policies.time_feedback import latent_size
 from ..training import Algorithm2, Algorithm2Config
 from ..training.algorithm2 import mark_diverged
 from .model import GampModel
@@ -132,7 +133,7 @@ def _config(model: GampModel, executions: int, seed: int, config, options) -> Al
     unknown = sorted(set(options) - fields)
     if unknown:
         raise TypeError(f"refine: unknown option(s) {unknown}; see gamp_drake.Algorithm2Config")
-    base["n_latent"] = getattr(model.policy, "n_latent", 0)  # the policy refined is the model's
+    base["n_latent"] = latent_size(model.policy)  # the policy refined is the model's
     base.update(options)
     if config is None:
         base.update(n_executions=int(executions), seed=int(seed))

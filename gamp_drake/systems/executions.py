@@ -18,7 +18,8 @@ from pydrake.systems.framework import LeafSystem
 from ..data import ExecutionRecord
 from ..parallel import TaskFailure, as_executor
 from .hardware import build_hardware_diagram, remember, run_hardware
-from .policy_system import FrozenPolicy, latent_size
+from ..policies.time_feedback import latent_size
+from .policy_system import FrozenPolicy
 from .panda import Q_LOWER, Q_REFERENCE, Q_UPPER, VELOCITY_LIMIT, add_panda
 
 PEN_DOWN = RotationMatrix(RollPitchYaw(np.pi, 0.0, 0.0))

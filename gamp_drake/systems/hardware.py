@@ -21,7 +21,8 @@ from ..policies import LinearGaussianController
 from .controllers import CartesianForceController, TaskSpaceState
 from .panda import Q_REFERENCE, add_panda, add_scene_model, filter_self_collisions
 from .diagrams import add_policy
-from .policy_system import FrozenPolicy, PolicySystem, latent_size
+from ..policies.time_feedback import latent_size
+from .policy_system import FrozenPolicy, PolicySystem
 
 PEN_TIP_RADIUS = 0.005
 TABLE_OFFSET = 0.1  # table centre in front of the reference tip (m)

@@ -8,11 +8,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..dynamics.parameters import per_axis_std
-
-
-def latent_size(policy) -> int:
-    """The trajectory latent's size of a policy, a FrozenPolicy or a snapshot (0: none)."""
-    return int(getattr(policy, "latent_dim", getattr(policy, "n_latent", 0)))
+from ..policies.time_feedback import latent_size
 
 
 class FrozenPolicy:

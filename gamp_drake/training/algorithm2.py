@@ -16,7 +16,7 @@ from ..discriminators import NeuralDiscriminatorConfig, TimeGaussian, trajectory
 from ..dynamics import DynamicsParameters, FixedParameterSets, GaussianInitialState, PerturbedPointMassEnsemble
 from ..metrics import bhattacharyya_distance, distribution_metrics
 from ..policies import TimeFeedbackPolicy
-from ..policies.time_feedback import check_latent_size
+from ..policies.time_feedback import check_latent_size, latent_size
 from .algorithm1 import Algorithm1Config, RobustTrainer
 from .generator import EnsembleTrajectoryGenerator
 
@@ -139,8 +139,8 @@ class Algorithm2:
                                                    reference_commands=demos.control, learn_mass=cfg.learn_mass,
                                                    mass_spread=cfg.mass_spread, mass_axes=self.mass_axes(demos),
                                                    seed=cfg.seed)
-        if policy is not None and getattr(policy, "n_latent", 0) != cfg.n_latent:
-            raise ValueError(f"n_latent: the given policy has a trajectory latent of {getattr(policy, 'n_latent', 0)}, "
+        if policy is not None and latent_size(policy) != cfg.n_latent:
+            raise ValueError(f"n_latent: the given policy has a trajectory latent of {latent_size(policy)}, "
                              f"the config says {cfg.n_latent}")
         self.policy = policy if policy is not None else TimeFeedbackPolicy.from_demonstrations(
             demos, n_basis=cfg.n_basis, kp_init=cfg.kp_init, n_latent=cfg.n_latent)

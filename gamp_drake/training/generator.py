@@ -7,6 +7,7 @@ import torch
 
 from ..dynamics import (RolloutNoise, batch_major, rollout_linear_gaussian, split_trajectory,
                         stack_parameters)
+from ..policies.time_feedback import latent_size
 
 
 class TrajectoryGenerator:
@@ -25,7 +26,7 @@ class TrajectoryGenerator:
     def noise(self, n_dynamics: int, n_samples: int, generator: torch.Generator) -> RolloutNoise:
         return RolloutNoise.sample(n_dynamics, n_samples, self.n_steps, self.dynamics.state_dim,
                                    self.dynamics.control_dim, generator,
-                                   latent_dim=getattr(self.policy, "n_latent", 0))
+                                   latent_dim=latent_size(self.policy))
 
     def initial_states(self, params, noise: RolloutNoise, initial_states=None):
         """ξ1 (L, M, n) of a batch: drawn from p(ξ1) with each θ_f's extra position noise, or the
