@@ -336,15 +336,21 @@ def test_simulation_in_the_loop_tutorial_runs_top_to_bottom(monkeypatch, tmp_pat
 def test_panda_draw_commands_in_the_discriminator_on_the_paper(tmp_path, data_dir):
     """features="state_control": the policy update and the executions' monitor score [ξ, u] (the
     monitor follows the models' width) and every iteration reports the mean command per axis
-    beside the demos' (on the paper the demos press with 8 N)."""
+    beside the demos' (on the paper the demos press with 8 N); a policy with a trajectory latent
+    and the summed loss run through the same loop."""
     import json
     from gamp_drake.experiments.cli import main
     out = tmp_path / "pd"
     assert main(["panda-draw", "--out", str(out), "--data-dir", str(data_dir), "--env", "paper",
                  "--iterations", "1", "--ensemble", "2", "--executions", "3", "--heldout-executions", "0",
                  "--policy-iterations", "3", "--dynamics-iterations", "3", "--single-inits", "0", "--no-html",
-                 "--no-progress", "--features", "state_control"]) == 0
+                 "--no-progress", "--features", "state_control", "--n-latent", "2", "--time-reduction", "sum"]) == 0
     it = json.loads((out / "results.json").read_text())["iterations"][0]
+    # The latent and the loss's reduction reach the policy Algorithm 2 trains and executes.
+    from gamp_drake.policies.time_feedback import latent_size
+    from gamp_drake.training import load_checkpoint
+    policy, config, _ = load_checkpoint(out / "paper_checkpoint.pt")
+    assert latent_size(policy) == 2 and config["n_latent"] == 2 and config["time_reduction"] == "sum"
     assert len(it["mean_command"]) == 3 and len(it["demo_mean_command"]) == 3
     assert abs(it["demo_mean_command"][2] + 8.0) < 0.5  # the press, added to the demos' commands
     assert len(it["log_dq"]) == 3 and all(np.isfinite(it["log_dq"]))

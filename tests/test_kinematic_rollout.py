@@ -196,6 +196,22 @@ def test_painting_trainer_takes_the_same_steps_on_both_paths(demos, maps, featur
     assert len(losses[0][0]) == 3
 
 
+def test_painting_trainer_reduces_the_steps_as_configured(demos, maps):
+    """time_reduction reaches the painting's loss: a temperature of one step is the sum, one of
+    n_steps the mean, and the two differ."""
+    def first_loss(reduction):
+        cfg = TimeProductConfig(n_basis=6, bc_iterations=5, n_samples=4, seed=2, time_reduction=reduction)
+        trainer, _ = build_time_product_trainer(demos, maps, cfg)
+        trainer.train(iterations=1, progress=False)
+        return trainer.history["loss"][0]
+    total, mean = first_loss("sum"), first_loss("mean")
+    np.testing.assert_allclose(first_loss(1.0), total, rtol=1e-12)
+    np.testing.assert_allclose(first_loss(float(demos.n_steps)), mean, rtol=1e-12)
+    assert abs(total - mean) > 1e-3 * abs(mean)
+    with pytest.raises(ValueError, match="time_reduction"):
+        TimeProductConfig(time_reduction=0.0)
+
+
 def test_rotation_log_at_the_reference_and_without_contexts(maps, demos):
     """A start where the tool's rotation equals the map's reference (the rotation vector's
     small-angle branch at the first step), a world-pose map only (no context): the same values

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 
@@ -95,7 +96,8 @@ def _panda_draw(args) -> int:
                              policy_iterations=args.policy_iterations,
                              dynamics_iterations=args.dynamics_iterations,
                              record_html=not args.no_html, model_inputs=args.model_inputs,
-                             features=args.features, neural_discriminator=args.neural_discriminator,
+                             features=args.features, time_reduction=args.time_reduction,
+                             n_latent=args.n_latent, neural_discriminator=args.neural_discriminator,
                              learn_mass=not args.fixed_mass, push_force=args.push_force,
                              push_duration=args.push_duration, push_control=args.push_control, seed=args.seed)
     with _executor(args) as executor:
@@ -135,6 +137,19 @@ def _numbers(text: str, kind, option: str) -> list:
 
 def _range_or_auto(text: str):
     return "auto" if text == "auto" else _range(text)
+
+
+def _time_reduction(text: str):
+    """"mean", "sum" or a temperature in steps (> 0) for argparse."""
+    if text in ("mean", "sum"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected mean, sum or a temperature > 0 in steps, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a temperature > 0 in steps, got {text!r}")
+    return value
 
 
 def _range(text: str) -> tuple[float, float]:
@@ -203,7 +218,8 @@ def _painting(args) -> int:
     config = PaintingConfig(seed=args.seed, n_test_contexts=args.test_contexts, n_executions=args.executions,
                             gamp_seconds=args.gamp_seconds, gamp_iterations=args.gamp_iterations,
                             bc_iterations=args.bc_iterations, neural_discriminator=args.neural_discriminator,
-                            features=args.features or PaintingConfig.features, record_html=not args.no_html,
+                            features=args.features or PaintingConfig.features, time_reduction=args.time_reduction,
+                            record_html=not args.no_html,
                             evaluate_imitation=not args.no_imitation,
                             evaluate_promp=not args.no_promp)
     with _executor(args) as executor:
@@ -416,6 +432,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the learned perturbation's inputs (state: the paper's model)")
     p.add_argument("--features", default="state", choices=["state", "state_control"],
                    help="the policy update's discriminator features: states, or states and commands (eq. 5)")
+    p.add_argument("--time-reduction", type=_time_reduction, default="mean", metavar="mean|sum|STEPS",
+                   help="eq. 8's per-step log-densities in the policy update: their mean, their sum, or a "
+                        "temperature in steps")
+    p.add_argument("--n-latent", type=int, default=0,
+                   help="the policy's trajectory latent size (a force P(t) w, w ~ N(0, I) drawn per execution)")
     p.add_argument("--neural-discriminator", action="store_true",
                    help="policy updates with D_q · D_φ (eq. 8): D_q alone first, then the classifier too, in "
                         "each update's budget")
@@ -449,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=["state", "state_control"], default=None,
                    help="each task space's discriminator features: [y, ẏ], or with its command ÿ = J q̈ + J̇ q̇ "
                         "(eq. 7); default: PaintingConfig's, the measured state_control")
+    p.add_argument("--time-reduction", type=_time_reduction, default="mean", metavar="mean|sum|STEPS",
+                   help="eq. 8's per-step log-densities in the loss: their mean over the steps, their sum, or a "
+                        "temperature in steps")
     p.add_argument("--no-html", action="store_true", help="skip the Meshcat recordings")
     p.add_argument("--resume", action="store_true", help="keep the units (training, each method's evaluation) "
                    "an earlier run of the same settings finished in --out")

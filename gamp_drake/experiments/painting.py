@@ -63,6 +63,7 @@ class PaintingConfig:
     q_reg: float = TimeProductConfig.q_reg
     q_data_shrinkage: float = TimeProductConfig.q_data_shrinkage
     features: str = TimeProductConfig.features  # "state_control": each space's command in its discriminator
+    time_reduction: str | float = TimeProductConfig.time_reduction  # eq. 8's steps: "mean", "sum", a temperature
     compiled: bool = TimeProductConfig.compiled  # False: the per-step torch graph (the reference)
     neural_discriminator: bool = False  # D_q · D_φ (eq. 8) on the paper's schedule within the budget
     neural: NeuralDiscriminatorConfig = field(default_factory=NeuralDiscriminatorConfig)

@@ -56,6 +56,9 @@ class PandaDrawConfig:
     # The policy update's discriminator features: "state" ξ_t, or "state_control" [ξ_t, u_t]
     # (eq. 5: the commands too, e.g. the press force on the paper, which no state shows).
     features: str = "state"
+    # Eq. 8's per-step log-densities in the policy update: "mean", "sum" or a temperature in steps.
+    time_reduction: str | float = "mean"
+    n_latent: int = 0               # the eq.-15 policy's trajectory latent (TimeFeedbackPolicy)
     neural_discriminator: bool = False  # the policy updates with D_q · D_φ (eq. 8, the paper's schedule)
     learn_mass: bool = True         # each member learns its apparent mass per axis (the arm's
     mass_spread: float = 0.3        # task-space inertia), prior std of the log mass ratios
@@ -99,7 +102,9 @@ class PandaDrawConfig:
 
     def algorithm(self, n_members: int, seed: int, surface=None) -> Algorithm2Config:
         return Algorithm2Config(n_members=n_members, surface=surface, perturbation_inputs=self.model_inputs,
-                                policy=replace(Algorithm2Config().policy, features=self.features),
+                                policy=replace(Algorithm2Config().policy, features=self.features,
+                                               time_reduction=self.time_reduction),
+                                n_latent=self.n_latent,
                                 neural_discriminator=self.neural_discriminator,
                                 learn_mass=self.learn_mass, mass_spread=self.mass_spread if self.learn_mass else 0.0,
                                 n_executions=self.n_executions, n_heldout_executions=self.heldout_executions,

@@ -35,6 +35,9 @@ class TimeProductConfig:
     # feed-forward that states leave free (painting, 450 iterations, seeds 0 and 1: lower BD than
     # "state", [y_p, ẏ_p], in every column, docs/experiments.md).
     features: str = "state_control"
+    # Eq. 8's per-step log-densities: averaged over the 225 steps ("mean"), summed ("sum") or a
+    # temperature in steps (Algorithm1Config.time_reduction).
+    time_reduction: str | float = "mean"
     compiled: bool = True             # the compiled rollout and adjoint (False: the torch graph)
     seed: int = 0
 
@@ -50,6 +53,8 @@ class TimeProductConfig:
         from .algorithm1 import FEATURES
         if self.features not in FEATURES:
             raise ValueError(f"features: expected one of {FEATURES}, got {self.features!r}")
+        from ..discriminators.loss import time_scale
+        time_scale(self.time_reduction, 1)  # validates: "sum", "mean" or a temperature > 0
 
 
 def build_time_product_trainer(demos, task_maps, config: TimeProductConfig | None = None):
@@ -69,7 +74,8 @@ def build_time_product_trainer(demos, task_maps, config: TimeProductConfig | Non
                                            compiled=cfg.compiled, features=cfg.features)
     trainer = RobustTrainer(policy, dynamics, initial, FixedParameterSets([DynamicsParameters()]), demos,
                             Algorithm1Config(n_dynamics=1, n_samples=cfg.n_samples, learning_rate=cfg.learning_rate,
-                                             q_reg=cfg.q_reg, q_data_shrinkage=cfg.q_data_shrinkage, seed=cfg.seed),
+                                             q_reg=cfg.q_reg, q_data_shrinkage=cfg.q_data_shrinkage, seed=cfg.seed,
+                                             time_reduction=cfg.time_reduction),
                             generator=generator)
     trainer.progress_label = "GAMP (time-dependent product)"
     return trainer, nll
