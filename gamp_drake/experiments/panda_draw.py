@@ -56,9 +56,11 @@ class PandaDrawConfig:
     # The policy update's discriminator features: "state" ξ_t, or "state_control" [ξ_t, u_t]
     # (eq. 5: the commands too, e.g. the press force on the paper, which no state shows).
     features: str = "state"
-    # Eq. 8's per-step log-densities in the policy update: "mean", "sum" or a temperature in steps.
+    # Eq. 8's per-step log-densities in the policy update ("mean", "sum" or a temperature in
+    # steps) and the policy's trajectory latent: the letters' "sum" and 2 measured no better here
+    # (docs/experiments.md).
     time_reduction: str | float = "mean"
-    n_latent: int = 0               # the eq.-15 policy's trajectory latent (TimeFeedbackPolicy)
+    n_latent: int = 0
     neural_discriminator: bool = False  # the policy updates with D_q · D_φ (eq. 8, the paper's schedule)
     learn_mass: bool = True         # each member learns its apparent mass per axis (the arm's
     mass_spread: float = 0.3        # task-space inertia), prior std of the log mass ratios
