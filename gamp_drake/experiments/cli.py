@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 
@@ -140,15 +139,16 @@ def _range_or_auto(text: str):
 
 
 def _time_reduction(text: str):
-    """"mean", "sum" or a temperature in steps (> 0) for argparse."""
-    if text in ("mean", "sum"):
-        return text
+    """"mean", "sum" or a temperature in steps for argparse, checked by the loss's own time_scale."""
+    from ..discriminators.loss import TIME_REDUCTIONS, time_scale
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected mean, sum or a temperature > 0 in steps, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a temperature > 0 in steps, got {text!r}")
+        value = float(text) if text not in TIME_REDUCTIONS else text
+    except ValueError:  # neither a name nor a number: time_scale's message names the choices
+        value = text
+    try:
+        time_scale(value, 1)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return value
 
 
