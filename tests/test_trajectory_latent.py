@@ -79,7 +79,7 @@ def test_latent_draws_leave_the_other_streams_alone():
 
 def test_a_zero_latent_is_eq15_and_behaviour_cloning_leaves_it_at_zero(synthetic_demos):
     demos = synthetic_demos
-    with_latent = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12, n_latent=2)
+    with_latent = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12, n_latent=2, latent_init="zero")
     plain = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=12)
     with torch.no_grad():
         plain.weights.add_(0.2 * torch.randn_like(plain.weights))
@@ -253,3 +253,59 @@ def test_noise_shapes_are_checked_before_any_work(synthetic_demos):
     from gamp_drake.taskspaces import IdentityMap
     with pytest.raises(ValueError, match="experts\\[0\\]: expected n_latent = 0"):
         TimeProductOfPolicies([IdentityMap(2)], [policy], 4)
+
+
+def rank_two_demos(n_demos=9, n_steps=80, n_basis=10, seed=0):
+    """Demos whose deviations from their mean are two basis-spanned profiles with random
+    coefficients: δx_i = Φ (a_i C_x + b_i D_x), likewise δẋ and δu (consistency with the dynamics
+    does not matter to the latent's initialization)."""
+    from gamp_drake.data import Demonstrations
+    from gamp_drake.policies.basis import NormalizedGaussianBasis, phase_of_steps
+    rng = np.random.default_rng(seed)
+    Phi = NormalizedGaussianBasis(n_basis, 1.0)(phase_of_steps(n_steps))
+    t = np.linspace(0, 1, n_steps)[:, None]
+    mean = {"x": np.c_[np.sin(3 * t), t ** 2], "v": np.c_[3 * np.cos(3 * t), 2 * t], "u": np.c_[-9 * np.sin(3 * t), 2 + 0 * t]}
+    profiles = {k: [Phi @ rng.standard_normal((n_basis, 2)) * s for _ in range(2)]
+                for k, s in (("x", 0.01), ("v", 0.05), ("u", 0.5))}
+    coeffs = rng.standard_normal((n_demos, 2))
+    part = lambda k: mean[k][None] + np.einsum("nj,jtd->ntd", coeffs, np.array(profiles[k]))
+    state = np.concatenate([part("x"), part("v")], -1)
+    return Demonstrations(state=state, control=part("u"), dt=0.01), Phi
+
+
+@pytest.mark.parametrize("n_latent", [2, 4])
+def test_the_latent_starts_with_the_demos_covariance_of_holding_forces(n_latent):
+    """P(t) P(t)ᵀ equals the demos' covariance of δf = δu + K_p δx + K_v δẋ at every step when
+    their deviations have rank 2 and lie in the basis; a larger latent's extra columns are zero."""
+    demos, Phi = rank_two_demos()
+    policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=Phi.shape[1], kp_init=80.0, n_latent=n_latent,
+                                                    latent_init="demos")
+    phase = policy.step_phase(demos.n_steps)
+    with torch.no_grad():
+        P = policy.latent_factor(policy.basis_matrix(phase)).numpy()  # (T, d, n_latent)
+        kp, kv, *_ = (x.numpy() for x in policy.terms(phase))
+    assert np.allclose(kp, 80.0) and np.allclose(kv, 2 * np.sqrt(80.0))
+    dev = lambda a: a - a.mean(0)
+    forces = dev(demos.control) + kp * dev(demos.positions) + kv * dev(demos.velocities)
+    expected = np.einsum("ntd,nte->tde", forces, forces) / demos.n_demos
+    np.testing.assert_allclose(np.einsum("tdj,tej->tde", P, P), expected, atol=1e-6 * np.abs(expected).max())
+    if n_latent > 2:
+        assert np.abs(P[..., 2:]).max() < 1e-6 * np.abs(P).max()
+    stds = policy.initialize_latent(demos)  # idempotent, and it reports the components' stds
+    assert stds[2] < 1e-9 * stds[0] and stds[1] > 0.1 * stds[0]
+    np.testing.assert_allclose(policy.latent_factor(policy.basis_matrix(phase)).detach().numpy(), P, atol=1e-12)
+
+
+def test_latent_init_zero_and_bad_values(synthetic_demos):
+    from gamp_drake import FitConfig
+    zero = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2, latent_init="zero")
+    demos_init = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2, latent_init="demos")
+    default = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2)
+    assert float(zero.latent_weights.abs().max()) == 0.0 == float(default.latent_weights.abs().max())
+    assert float(demos_init.latent_weights.abs().max()) > 0.0
+    with pytest.raises(ValueError, match="latent_init"):
+        TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_latent=2, latent_init="pca")
+    with pytest.raises(ValueError, match="latent_init"):
+        FitConfig(iterations=1, latent_init="random")
+    with pytest.raises(ValueError, match="n_latent"):
+        TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12).initialize_latent(synthetic_demos)

@@ -144,6 +144,24 @@ def test_several_seeds_give_their_mean_and_each_run(tmp_path, data_dir):
                  "--out", str(tmp_path / "x.json")]) == 2
 
 
+def test_letters_cli_starts_the_latent_as_asked(tmp_path, data_dir):
+    import json
+    from gamp_drake.experiments.cli import main
+    bd = {}
+    for init in ("zero", "demos"):
+        out = tmp_path / f"{init}.json"
+        assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "20", "--methods", "gamp",
+                     "--eval-samples", "5", "--latent-init", init, "--out", str(out), "--no-progress"]) == 0
+        result = json.loads(out.read_text())
+        assert result["config"]["latent_init"] == init
+        bd[init] = result["letters"]["G"]["gamp"]["theta1"]["bd"]
+    assert bd["zero"] != bd["demos"]
+    with pytest.raises(SystemExit) as exit_code:  # argparse's choices, before any work
+        main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "5",
+              "--latent-init", "pca", "--out", str(tmp_path / "x.json")])
+    assert exit_code.value.code == 2
+
+
 def test_mean_over_seeds_keeps_the_structure():
     from gamp_drake.experiments.common import mean_over_seeds
     runs = [{"a": 1.0, "b": [1, 2], "c": "x", "d": {"e": None, "f": 2}, "g": [1], "flag": True},

@@ -19,6 +19,8 @@ def _executor(args, local_workers: int = 2):
 #: The eq.-15 policy's trajectory latent, one help text for the commands that train it.
 N_LATENT_HELP = ("size of the eq.-15 policy's trajectory latent w (a force P(t) w, w drawn once per "
                  "trajectory; 0: white per-step noise only; default: FitConfig's)")
+LATENT_INIT_HELP = ("the latent's start: zero (eq. 15, the default) or demos (the demos' leading "
+                    "whole-trajectory variations)")
 
 
 def _letters(args) -> int:
@@ -28,7 +30,7 @@ def _letters(args) -> int:
                            letters=args.letters.split(",") if args.letters else None,
                            seconds=args.seconds, iterations=args.iterations, seed=args.seed,
                            n_eval_samples=args.eval_samples, methods=args.methods.split(","),
-                           curve_iterations=args.curve,
+                           curve_iterations=args.curve, latent_init=args.latent_init,
                            **({} if args.n_latent is None else {"n_latent": args.n_latent}))
     checkpoints = args.checkpoints
     if checkpoints is None and args.out:
@@ -184,7 +186,8 @@ def _train(args) -> int:
     if args.seconds is None and args.iterations is None:
         raise ValueError("--seconds/--iterations: give a training budget or an iteration count")
     options = {"policy": args.policy, "mass": args.mass, "progress": not args.no_progress,
-               "force_noise_std": args.force_noise_std, "init_position_noise_std": args.init_position_noise_std}
+               "force_noise_std": args.force_noise_std, "init_position_noise_std": args.init_position_noise_std,
+               "latent_init": args.latent_init}
     if args.n_latent is not None:
         options["n_latent"] = args.n_latent
     train(args.demos, args.out, seconds=args.seconds, iterations=args.iterations, seed=args.seed, **options)
@@ -308,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-position-noise-std", type=_range, default=(0.0, 0.035), metavar="LOW,HIGH",
                    help="p(θ_f): extra initial-position noise std range (m), uniform in variance")
     p.add_argument("--n-latent", type=int, default=None, help=N_LATENT_HELP)
+    p.add_argument("--latent-init", default="zero", choices=["demos", "zero"], help=LATENT_INIT_HELP)
     p.add_argument("--out", required=True, help="output folder (model.gamp, summary.json, samples.png, loss.png)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_train)
@@ -352,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
                    help="comma-separated subset of gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc")
     p.add_argument("--n-latent", type=int, default=None, help=N_LATENT_HELP)
+    p.add_argument("--latent-init", default="zero", choices=["demos", "zero"], help=LATENT_INIT_HELP)
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")

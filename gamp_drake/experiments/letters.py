@@ -60,6 +60,7 @@ class LettersConfig:
     bc_init: bool = False                # start Algorithm 1 from the behaviour-cloning fit
     full_noise: bool = True
     n_latent: int = DEFAULT_N_LATENT     # GAMP's trajectory latent (TimeFeedbackPolicy)
+    latent_init: str = "zero"            # its start: zero (eq. 15) or "demos" (initialize_latent)
     # p(θ_f) for robust training: independent ranges that cover the test environments with a
     # margin on the force noise (14 N for a 10 N test), drawn uniformly in variance, the quantity
     # the noise adds to the spread (see UniformParameterDistribution). Measured on the 14 letters
@@ -79,6 +80,7 @@ class LettersConfig:
                          init_position_noise_std=self.init_position_noise_range,
                          noise_uniform_in=self.noise_uniform_in, n_basis=self.n_basis, kp_init=self.kp_init,
                          noise_std_init=self.noise_std_init, full_noise=self.full_noise, n_latent=self.n_latent,
+                         latent_init=self.latent_init,
                          algorithm=self.algorithm)
 
     def __post_init__(self):

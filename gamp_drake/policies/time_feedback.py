@@ -43,7 +43,8 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
     P(t) = Φ(s) W_latent (d × n_latent): a force correlated over the whole movement. White noise
     redrawn every step through a stable loop cannot produce the demonstrations' whole-trajectory
     variations (their position-velocity covariance at each step); the latent can. W_latent starts
-    at zero, so the policy starts as eq. 15. The noise input is then [ε_t; w] (d + n_latent) and
+    at zero, so the policy starts as eq. 15 (or at the demos' leading whole-trajectory variations:
+    initialize_latent). The noise input is then [ε_t; w] (d + n_latent) and
     linear_gaussian's S is [S(t) | P(t)] (d × (d + n_latent)).
     """
 
@@ -65,15 +66,19 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
             self.latent_weights = nn.Parameter(torch.zeros(n_basis, dim * self.n_latent, dtype=torch.float64))
 
     TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
+    LATENT_INITS = ("demos", "zero")
 
     @classmethod
     def from_demonstrations(cls, demos, n_basis: int = 30, kp_init: float = 100.0,
                             kv_init: float | None = None, std_init: float | None = None,
-                            **kwargs) -> "TimeFeedbackPolicy":
+                            latent_init: str = "zero", **kwargs) -> "TimeFeedbackPolicy":
         """Initialize from demonstrations: x*, v*, f fit (least squares on the basis) the mean
         demonstrated position, velocity and control, so that the mean command reproduces the mean
         demo; moderate constant gains (kv defaults to critical damping 2√kp at unit mass); Σ from
-        the demos' control spread (std_init overrides)."""
+        the demos' control spread (std_init overrides). latent_init: "zero" starts a trajectory
+        latent at eq. 15, "demos" at the demos' leading variations (initialize_latent)."""
+        if latent_init not in cls.LATENT_INITS:
+            raise ValueError(f"latent_init: expected one of {cls.LATENT_INITS}, got {latent_init!r}")
         dim = demos.state_dim // 2
         policy = cls(dim, demos.time_span, n_basis=n_basis, **kwargs)
         phase = phase_of_steps(demos.n_steps)
@@ -90,7 +95,35 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
             policy.weight("kp").fill_(_logit(kp_init / policy.kp_max))
             policy.weight("kv").fill_(_logit(kv_init / policy.kv_max))
             policy.weight("log_std").fill_(np.log(std_init))
+        if policy.n_latent and latent_init == "demos":
+            policy.initialize_latent(demos)
         return policy
+
+    def initialize_latent(self, demos) -> np.ndarray:
+        """Set P(t) to the demos' leading whole-trajectory variations under the current gains:
+        demo i's deviation from the mean motion is held by the force δf_i(t) = δu_i(t) + K_p(t)
+        δx_i(t) + K_v(t) δẋ_i(t); the principal components of the δf_i over the demos, each scaled
+        to its std, fitted on the basis, are P's columns, so that w ~ N(0, I) draws forces with
+        the demos' leading covariance. Returns the stds of all components, largest first."""
+        if not self.n_latent:
+            raise ValueError("n_latent: this policy has no trajectory latent to initialize")
+        if demos.state_dim != 2 * self.dim:
+            raise ValueError(f"demos: expected states of width {2 * self.dim}, got {demos.state_dim}")
+        phase = self.step_phase(demos.n_steps)
+        with torch.no_grad():
+            kp, kv, *_ = (x.numpy() for x in self.terms(phase))
+        deviation = lambda a: a - a.mean(0)
+        forces = (deviation(demos.control) + kp * deviation(demos.positions)
+                  + kv * deviation(demos.velocities))  # (n, T, d)
+        n, T, d = forces.shape
+        _, stds, components = np.linalg.svd(forces.reshape(n, T * d), full_matrices=False)
+        stds = stds / np.sqrt(n)
+        W = np.zeros((self.basis.n_basis, d, self.n_latent))
+        for j in range(min(self.n_latent, len(stds))):
+            W[:, :, j] = self.basis.fit(phase, stds[j] * components[j].reshape(T, d))
+        with torch.no_grad():
+            self.latent_weights.copy_(torch.as_tensor(W.reshape(self.basis.n_basis, d * self.n_latent)))
+        return stds
 
     def weight(self, term: str) -> torch.Tensor:
         """The (n_basis, d) weights of one term (a view into `weights`)."""

@@ -89,6 +89,7 @@ class FitConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     full_noise: bool = True
     n_latent: int | None = None         # trajectory latent's size (None: 2 for eq. 15, else 0)
+    latent_init: str = "zero"           # the latent's start: zero (eq. 15) or "demos" (measured: no gain)
     kp_max_factor: float = 0.1
     kv_max_factor: float = 1.5
     algorithm: Algorithm1Config = field(default_factory=measured_algorithm_config)
@@ -150,6 +151,8 @@ class FitConfig:
             _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
         if self.n_latent is not None:
             check_latent_size(self.n_latent)
+        if self.latent_init not in TimeFeedbackPolicy.LATENT_INITS:
+            raise ValueError(f"latent_init: expected one of {TimeFeedbackPolicy.LATENT_INITS}, got {self.latent_init!r}")
         if self.n_latent and self.policy != "time_feedback":
             raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)
@@ -310,7 +313,8 @@ def build_time_feedback_trainer(demos, cfg: FitConfig, dynamics=None, initial_st
     policy = TimeFeedbackPolicy.from_demonstrations(demos, n_basis=cfg.n_basis, kp_init=kp_init,
                                                     kv_init=2.0 * np.sqrt(kp_init * cfg.mass),
                                                     std_init=cfg.noise_std_init, full_noise=cfg.full_noise,
-                                                    kp_max=kp_max, kv_max=kv_max, n_latent=cfg.latent_size)
+                                                    kp_max=kp_max, kv_max=kv_max, n_latent=cfg.latent_size,
+                                                    latent_init=cfg.latent_init)
     return RobustTrainer(policy, dynamics, initial_state or GaussianInitialState.fit(demos),
                          cfg.parameter_distribution(), demos, replace(cfg.algorithm, seed=cfg.seed))
 
