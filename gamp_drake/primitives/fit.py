@@ -89,7 +89,7 @@ class FitConfig:
     noise_std_init: float | None = None  # None: the demos' control spread
     full_noise: bool = True
     n_latent: int | None = None         # trajectory latent's size (None: 2 for eq. 15, else 0)
-    latent_init: str = "zero"           # the latent's start: zero (eq. 15) or "demos" (measured: no gain)
+    latent_init: str = "zero"           # the latent's start: zero (eq. 15) or "demos" (initialize_latent)
     kp_max_factor: float = 0.1
     kv_max_factor: float = 1.5
     algorithm: Algorithm1Config = field(default_factory=measured_algorithm_config)
