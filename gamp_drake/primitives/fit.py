@@ -72,7 +72,9 @@ class FitConfig:
     w ~ N(0, I) drawn once per trajectory, beside the white per-step noise. Measured on the 14
     letters × 3 seeds at 3,000 iterations: BD θ1 / θ2 / θ3 0.204 / 0.384 / 0.243 with 2 against
     0.317 / 0.465 / 0.347 without, lower in every one of the 42 units and environments (the
-    mean's MSE 0.0021 against 0.0015).
+    mean's MSE 0.0021 against 0.0015). latent_init="demos" starts P(t) at the demos' leading
+    whole-trajectory variations instead of zero (TimeFeedbackPolicy.initialize_latent; compared
+    in docs/experiments.md).
     """
 
     policy: str = "time_feedback"
