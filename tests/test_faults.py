@@ -194,6 +194,9 @@ def test_outputs_checked_before_training(tmp_path):
         assert main(["train", "--demos", str(demos), "--seconds", "30", "--out", str(tmp_path / "ro" / "x")]) == 2
     (tmp_path / "file").write_text("x")
     assert main(["train", "--demos", str(demos), "--seconds", "30", "--out", str(tmp_path / "file" / "x")]) == 2
+    for bad in (["--latent-init", "pca"], ["--latent-init", "demos", "--policy", "mlp"]):  # reaches FitConfig
+        assert main(["train", "--demos", str(demos), "--seconds", "30", "--out", str(tmp_path / "o"), *bad]) == 2
+    assert not (tmp_path / "o" / "model.gamp").exists()
     assert time.perf_counter() - start < 10
 
 

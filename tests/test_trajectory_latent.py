@@ -294,6 +294,19 @@ def test_the_latent_starts_with_the_demos_covariance_of_holding_forces(n_latent)
     stds = policy.initialize_latent(demos)  # idempotent, and it reports the components' stds
     assert stds[2] < 1e-9 * stds[0] and stds[1] > 0.1 * stds[0]
     np.testing.assert_allclose(policy.latent_factor(policy.basis_matrix(phase)).detach().numpy(), P, atol=1e-12)
+    # Under gains that vary in time (as after training), the forces are those of K_p(t), K_v(t).
+    with torch.no_grad():
+        policy.weight("kp").add_(torch.linspace(-1.0, 1.0, Phi.shape[1], dtype=torch.float64)[:, None])
+        policy.weight("kv").add_(torch.linspace(0.5, -0.5, Phi.shape[1], dtype=torch.float64)[:, None])
+        policy.initialize_latent(demos)
+        P = policy.latent_factor(policy.basis_matrix(phase)).numpy()
+        kp, kv, *_ = (x.numpy() for x in policy.terms(phase))
+    assert np.ptp(kp) > 20.0 and np.ptp(kv) > 2.0
+    forces = dev(demos.control) + kp * dev(demos.positions) + kv * dev(demos.velocities)
+    expected = np.einsum("ntd,nte->tde", forces, forces) / demos.n_demos
+    covariance = np.einsum("tdj,tej->tde", P, P)
+    # kp(t) leaves the basis' span, so the fit is close rather than exact
+    assert np.abs(covariance - expected).max() < 0.02 * np.abs(expected).max()
 
 
 def test_latent_init_zero_and_bad_values(synthetic_demos):
@@ -301,11 +314,16 @@ def test_latent_init_zero_and_bad_values(synthetic_demos):
     zero = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2, latent_init="zero")
     demos_init = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2, latent_init="demos")
     default = TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12, n_latent=2)
-    assert float(zero.latent_weights.abs().max()) == 0.0 == float(default.latent_weights.abs().max())
-    assert float(demos_init.latent_weights.abs().max()) > 0.0
+    assert float(zero.latent_weights.detach().abs().max()) == 0.0 == float(default.latent_weights.detach().abs().max())
+    assert float(demos_init.latent_weights.detach().abs().max()) > 0.0
     with pytest.raises(ValueError, match="latent_init"):
         TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_latent=2, latent_init="pca")
     with pytest.raises(ValueError, match="latent_init"):
         FitConfig(iterations=1, latent_init="random")
+    for no_latent in ({"n_latent": 0}, {"policy": "mlp"}):  # nothing to start: an error, not a silent no-op
+        with pytest.raises(ValueError, match="latent_init"):
+            FitConfig(iterations=1, latent_init="demos", **no_latent)
+    with pytest.raises(ValueError, match="latent_init"):
+        TimeFeedbackPolicy.from_demonstrations(synthetic_demos, latent_init="demos")
     with pytest.raises(ValueError, match="n_latent"):
         TimeFeedbackPolicy.from_demonstrations(synthetic_demos, n_basis=12).initialize_latent(synthetic_demos)

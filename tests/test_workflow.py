@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 import gamp_drake as gd
 from gamp_drake.experiments.cli import build_parser, main
@@ -144,22 +145,31 @@ def test_several_seeds_give_their_mean_and_each_run(tmp_path, data_dir):
                  "--out", str(tmp_path / "x.json")]) == 2
 
 
-def test_letters_cli_starts_the_latent_as_asked(tmp_path, data_dir):
+def test_letters_cli_starts_the_latent_as_asked(tmp_path, data_dir, capsys):
     import json
     from gamp_drake.experiments.cli import main
-    bd = {}
+    from gamp_drake.experiments.letters import LettersConfig, build_gamp, load_dataset
+    out = tmp_path / "demos.json"
+    assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "5", "--methods", "gamp",
+                 "--eval-samples", "5", "--latent-init", "demos", "--out", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["config"]["latent_init"] == "demos"
+    demos = load_dataset(LettersConfig(data_dir=str(data_dir), letters=["G"]))["G"]
+    weights = {}
     for init in ("zero", "demos"):
-        out = tmp_path / f"{init}.json"
-        assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "20", "--methods", "gamp",
-                     "--eval-samples", "5", "--latent-init", init, "--out", str(out), "--no-progress"]) == 0
-        result = json.loads(out.read_text())
-        assert result["config"]["latent_init"] == init
-        bd[init] = result["letters"]["G"]["gamp"]["theta1"]["bd"]
-    assert bd["zero"] != bd["demos"]
-    with pytest.raises(SystemExit) as exit_code:  # argparse's choices, before any work
-        main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "5",
-              "--latent-init", "pca", "--out", str(tmp_path / "x.json")])
-    assert exit_code.value.code == 2
+        config = LettersConfig(data_dir=str(data_dir), letters=["G"], iterations=5, latent_init=init)
+        weights[init] = float(build_gamp(demos, config).policy.latent_weights.detach().abs().max())
+    assert weights["zero"] == 0.0 < weights["demos"]
+    # after behaviour cloning the latent is the one its gains hold, not the initial gains'
+    policy = build_gamp(demos, LettersConfig(data_dir=str(data_dir), letters=["G"], iterations=5, latent_init="demos",
+                                             bc_init=True)).policy
+    after_bc = policy.latent_weights.detach().clone()
+    policy.initialize_latent(demos)
+    torch.testing.assert_close(policy.latent_weights.detach(), after_bc, rtol=0, atol=1e-12)
+    assert LettersConfig(letters=["G"], iterations=5).latent_init == "zero"
+    # the config is the one validator: exit 2 and the field's name, before any work
+    assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "5",
+                 "--latent-init", "pca", "--out", str(tmp_path / "x.json")]) == 2
+    assert "latent_init" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
 
 
 def test_mean_over_seeds_keeps_the_structure():

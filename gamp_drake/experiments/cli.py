@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-position-noise-std", type=_range, default=(0.0, 0.035), metavar="LOW,HIGH",
                    help="p(θ_f): extra initial-position noise std range (m), uniform in variance")
     p.add_argument("--n-latent", type=int, default=None, help=N_LATENT_HELP)
-    p.add_argument("--latent-init", default="zero", choices=["demos", "zero"], help=LATENT_INIT_HELP)
+    p.add_argument("--latent-init", default="zero", metavar="zero|demos", help=LATENT_INIT_HELP)
     p.add_argument("--out", required=True, help="output folder (model.gamp, summary.json, samples.png, loss.png)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_train)
@@ -356,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc",
                    help="comma-separated subset of gamp,gamp_nn,promp,promp_pd,gmr_lqt,hmm_lqt,bc")
     p.add_argument("--n-latent", type=int, default=None, help=N_LATENT_HELP)
-    p.add_argument("--latent-init", default="zero", choices=["demos", "zero"], help=LATENT_INIT_HELP)
+    p.add_argument("--latent-init", default="zero", metavar="zero|demos", help=LATENT_INIT_HELP)
     p.add_argument("--out", help="results JSON path")
     p.add_argument("--plots", help="folder for the PNG plots")
     p.add_argument("--checkpoints", help="folder for policy checkpoints (default: beside --out)")

@@ -79,6 +79,8 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         latent at eq. 15, "demos" at the demos' leading variations (initialize_latent)."""
         if latent_init not in cls.LATENT_INITS:
             raise ValueError(f"latent_init: expected one of {cls.LATENT_INITS}, got {latent_init!r}")
+        if latent_init == "demos" and not kwargs.get("n_latent"):
+            raise ValueError("latent_init: 'demos' starts a trajectory latent; give n_latent > 0")
         dim = demos.state_dim // 2
         policy = cls(dim, demos.time_span, n_basis=n_basis, **kwargs)
         phase = phase_of_steps(demos.n_steps)
@@ -107,8 +109,9 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         the demos' leading covariance. Returns the stds of all components, largest first."""
         if not self.n_latent:
             raise ValueError("n_latent: this policy has no trajectory latent to initialize")
-        if demos.state_dim != 2 * self.dim:
-            raise ValueError(f"demos: expected states of width {2 * self.dim}, got {demos.state_dim}")
+        if demos.state_dim != 2 * self.dim or demos.control_dim != self.dim:
+            raise ValueError(f"demos: expected states of width {2 * self.dim} and controls of width {self.dim}, "
+                             f"got {demos.state_dim} and {demos.control_dim}")
         phase = self.step_phase(demos.n_steps)
         with torch.no_grad():
             kp, kv, *_ = (x.numpy() for x in self.terms(phase))

@@ -155,6 +155,9 @@ class FitConfig:
             check_latent_size(self.n_latent)
         if self.latent_init not in TimeFeedbackPolicy.LATENT_INITS:
             raise ValueError(f"latent_init: expected one of {TimeFeedbackPolicy.LATENT_INITS}, got {self.latent_init!r}")
+        if self.latent_init == "demos" and self.latent_size == 0:
+            raise ValueError(f"latent_init: 'demos' starts a trajectory latent; got n_latent={self.n_latent!r} "
+                             f"with policy={self.policy!r}")
         if self.n_latent and self.policy != "time_feedback":
             raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)
