@@ -146,8 +146,6 @@ def test_several_seeds_give_their_mean_and_each_run(tmp_path, data_dir):
 
 
 def test_letters_cli_starts_the_latent_as_asked(tmp_path, data_dir, capsys):
-    import json
-    from gamp_drake.experiments.cli import main
     from gamp_drake.experiments.letters import LettersConfig, build_gamp, load_dataset
     out = tmp_path / "demos.json"
     assert main(["letters", "--data-dir", str(data_dir), "--letters", "G", "--iterations", "5", "--methods", "gamp",

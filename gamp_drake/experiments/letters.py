@@ -132,7 +132,7 @@ def build_gamp(demos, config: LettersConfig) -> RobustTrainer:
     trainer = build_time_feedback_trainer(demos, config.fit_config())
     if config.bc_init:
         fit_behaviour_cloning(trainer.policy, demos)
-        if config.latent_init == "demos" and config.n_latent:  # the forces BC's gains need, not the initial gains'
+        if config.latent_init == "demos":  # the forces BC's gains need, not the initial gains'
             trainer.policy.initialize_latent(demos)
     return trainer
 

@@ -21,6 +21,20 @@ def check_latent_size(value, name: str = "n_latent") -> int:
     return int(value)
 
 
+#: How a trajectory latent starts: zero (eq. 15) or the demos' leading variations (initialize_latent).
+LATENT_INITS = ("demos", "zero")
+
+
+def check_latent_init(value, n_latent: int) -> str:
+    """A latent's start: one of LATENT_INITS; "demos" needs a latent (n_latent > 0)."""
+    if value not in LATENT_INITS:
+        raise ValueError(f"latent_init: expected one of {LATENT_INITS}, got {value!r}")
+    if value == "demos" and not n_latent:
+        raise ValueError(f"latent_init: 'demos' starts a trajectory latent (an eq.-15 policy with n_latent > 0); "
+                         f"got n_latent={n_latent!r}")
+    return value
+
+
 def latent_size(policy) -> int:
     """The trajectory latent's size of a policy, a FrozenPolicy or a snapshot (0: none)."""
     return int(getattr(policy, "latent_dim", getattr(policy, "n_latent", 0)))
@@ -66,7 +80,6 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
             self.latent_weights = nn.Parameter(torch.zeros(n_basis, dim * self.n_latent, dtype=torch.float64))
 
     TERMS = ("kp", "kv", "target_pos", "target_vel", "feedforward", "log_std")
-    LATENT_INITS = ("demos", "zero")
 
     @classmethod
     def from_demonstrations(cls, demos, n_basis: int = 30, kp_init: float = 100.0,
@@ -77,10 +90,7 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
         demo; moderate constant gains (kv defaults to critical damping 2√kp at unit mass); Σ from
         the demos' control spread (std_init overrides). latent_init: "zero" starts a trajectory
         latent at eq. 15, "demos" at the demos' leading variations (initialize_latent)."""
-        if latent_init not in cls.LATENT_INITS:
-            raise ValueError(f"latent_init: expected one of {cls.LATENT_INITS}, got {latent_init!r}")
-        if latent_init == "demos" and not kwargs.get("n_latent"):
-            raise ValueError("latent_init: 'demos' starts a trajectory latent; give n_latent > 0")
+        check_latent_init(latent_init, kwargs.get("n_latent", 0))
         dim = demos.state_dim // 2
         policy = cls(dim, demos.time_span, n_basis=n_basis, **kwargs)
         phase = phase_of_steps(demos.n_steps)
@@ -97,7 +107,7 @@ class TimeFeedbackPolicy(PositionVelocityDimensions, nn.Module):
             policy.weight("kp").fill_(_logit(kp_init / policy.kp_max))
             policy.weight("kv").fill_(_logit(kv_init / policy.kv_max))
             policy.weight("log_std").fill_(np.log(std_init))
-        if policy.n_latent and latent_init == "demos":
+        if latent_init == "demos":
             policy.initialize_latent(demos)
         return policy
 

@@ -16,7 +16,7 @@ from ..data import Demonstrations
 from ..discriminators import NeuralDiscriminatorConfig
 from ..dynamics import DoubleIntegrator, GaussianInitialState, UniformParameterDistribution
 from ..policies import MLPGaussianPolicy, ProductOfPolicies, TimeFeedbackPolicy
-from ..policies.time_feedback import check_latent_size
+from ..policies.time_feedback import check_latent_init, check_latent_size
 from ..taskspaces import FixedFrameMap, ObjectFrameMap
 from ..training import (Algorithm1Config, ChunkedAdversarialTrainer, ChunkedConfig, RobustTrainer,
                         fit_behaviour_cloning)
@@ -153,11 +153,7 @@ class FitConfig:
             _check_number(self.noise_std_init, "noise_std_init", low=0.0, open_low=True)
         if self.n_latent is not None:
             check_latent_size(self.n_latent)
-        if self.latent_init not in TimeFeedbackPolicy.LATENT_INITS:
-            raise ValueError(f"latent_init: expected one of {TimeFeedbackPolicy.LATENT_INITS}, got {self.latent_init!r}")
-        if self.latent_init == "demos" and self.latent_size == 0:
-            raise ValueError(f"latent_init: 'demos' starts a trajectory latent; got n_latent={self.n_latent!r} "
-                             f"with policy={self.policy!r}")
+        check_latent_init(self.latent_init, self.latent_size)  # 0 for the time-independent kinds
         if self.n_latent and self.policy != "time_feedback":
             raise ValueError(f"n_latent: a trajectory latent is a time_feedback policy's; got policy={self.policy!r}")
         _check_int(self.n_basis, "n_basis", 2)
