@@ -250,15 +250,6 @@ def test_float32_layers_err_far_below_the_gradients_sampling_noise(name, policy,
     assert error <= 1e-3 * float((other - reference).norm())
 
 
-def test_float32_layers_batch_the_experts_of_one_shape():
-    """The mixed product's float32 layers run as three batched groups (experts 0 and 2 share their
-    shapes; the float32 test above checks their gradients' order), float64 one expert each."""
-    from gamp_drake.dynamics.policy_rollout import _PolicyArrays
-    policy = next(c[1] for c in cases() if c[0] == "product of experts of three shapes")
-    assert _PolicyArrays(policy, "float32").groups == [[0, 2], [1], [3]]
-    assert _PolicyArrays(policy, "float64").groups == [[0], [1], [2], [3]]
-
-
 def test_network_precision_is_checked():
     policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(4,))
     with pytest.raises(ValueError, match="network_precision"):

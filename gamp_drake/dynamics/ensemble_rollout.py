@@ -12,17 +12,9 @@ import numba
 import numpy as np
 import torch
 
+from .native import tanh64
 from .rollout import (_force_adjoint, _linear_step, _np, _policy_command, _policy_gradients, check_noise_shapes,
                       _state_adjoint)
-
-
-@numba.njit(cache=True, fastmath=True, inline="always")
-def _tanh(v):
-    """tanh through one exp (exact to rounding): numba's np.tanh is ~4× slower and was most
-    of the forward pass's time."""
-    e = np.exp(-2.0 * abs(v))
-    t = (1.0 - e) / (1.0 + e)
-    return t if v >= 0.0 else -t
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -61,7 +53,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     for i in range(M):
                         H1[t, h, lo + i] += w * xh[c, i]
                 for i in range(M):
-                    H1[t, h, lo + i] = _tanh(H1[t, h, lo + i])
+                    H1[t, h, lo + i] = tanh64(H1[t, h, lo + i])
             for h in range(h2):
                 for i in range(M):
                     H2[t, h, lo + i] = b2[m, 0, h]
@@ -70,7 +62,7 @@ def _ensemble_forward(K, k, S, A, B, mean, scale, W1, b1, W2, b2, W3, b3, sigma,
                     for i in range(M):
                         H2[t, h, lo + i] += w * H1[t, g, lo + i]
                 for i in range(M):
-                    H2[t, h, lo + i] = _tanh(H2[t, h, lo + i])
+                    H2[t, h, lo + i] = tanh64(H2[t, h, lo + i])
             for a in range(du):
                 for i in range(M):
                     applied[a, lo + i] = Z[t, n + a, lo + i] + b3[m, 0, a] + sigma[m, a] * eta[t, a, lo + i]

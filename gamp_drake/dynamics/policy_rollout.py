@@ -2,8 +2,9 @@
 policy, or a product of MLP experts over affine task spaces) through linear dynamics, with a
 hand-written adjoint.
 
-The torch path (`rollout_policy`) builds a graph of ~60 small ops per step; here a step is one
-compiled pass: the experts' layers as matrix products over all samples (BLAS), the Gaussian
+The torch path (`rollout_policy`) builds a graph of ~60 small ops per step; here the whole rollout
+is one compiled call (and its adjoint another): per step the experts' layers as matrix products
+over all samples (BLAS's gemm called from inside the kernel, dynamics.native), the Gaussian
 algebra of every sample (eqs. 3–4: Λ = Σ_p A_pᵀ Σ_p⁻¹ A_p + λI, μ = Λ⁻¹ Σ_p A_pᵀ Σ_p⁻¹ μ_p,
 u = μ + L⁻ᵀ ε; or u = μ + S ε for one MLP) in loops vectorized over the samples, and the linear
 step. The adjoint runs the steps backwards from the factorizations the forward stored and
@@ -11,10 +12,11 @@ returns the gradients of every weight and bias. Matrix exponentials of the symme
 Jacobi eigendecomposition (exact for 2 × 2 in one rotation) and their adjoint through the
 divided differences of exp on the eigenvalues.
 
-Layout: the algebra's arrays float64 with the samples last, (·, N) per step; the layers' (G, T, N, ·)
-per group of experts of one shape, in the network's dtype (one batched product per layer and
-step). The per-sample helpers below (one sample's Cholesky factor, solves, costate) serve the
-kinematic rollout, whose samples each run their own chain.
+Layout: the algebra's arrays float64 with the samples last, (·, N) per step; the layers' weights,
+outputs and gradients packed in flat arrays of the network's dtype with a table of offsets, so that
+the kernels compile once per dtype and kind of policy, whatever the networks' shapes. The
+per-sample helpers below (one sample's Cholesky factor, solves, costate) serve the kinematic
+rollout, whose samples each run their own chain.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ import math
 import numba
 import numpy as np
 import torch
+
+from . import native
+from .native import bias_tanh, gemm
 
 # ---------------------------------------------------------------------------------------------
 # One sample's small symmetric-matrix algebra (d ≤ ~7), on preallocated scratch.
@@ -815,9 +820,8 @@ def compiled_rollout_supports(policy, dynamics) -> bool:
 
 
 class _PolicyArrays:
-    """The policy's normalizations and covariance layout as numpy, its layers stacked per group
-    of experts (`layers`, copied at each call), and its parameters in a fixed order for the
-    gradients."""
+    """The policy's normalizations and covariance layout as numpy, its layers' weights and biases
+    (`layers`, copied at each call), and its parameters in a fixed order for the gradients."""
 
     def __init__(self, policy, network_precision: str = "float64"):
         self.kind, experts = _experts_of(policy)
@@ -828,6 +832,7 @@ class _PolicyArrays:
             self._linears.append(linears)
             for layer in linears:
                 self.parameters += [layer.weight, layer.bias]
+        self.n_layers = np.array([len(linears) for linears in self._linears], dtype=np.int64)
         self.in_mean = tuple(e.input_mean.numpy() for e in experts)
         self.in_scale = tuple(e.input_scale.numpy() for e in experts)
         self.out_scale = tuple(e.output_scale.numpy() for e in experts)
@@ -835,16 +840,6 @@ class _PolicyArrays:
         self.expm = np.array([e.covariance == "expm" for e in experts])
         self.rows = tuple(np.ascontiguousarray(e._tril[0].numpy()) for e in experts)
         self.cols = tuple(np.ascontiguousarray(e._tril[1].numpy()) for e in experts)
-        self.widths = [(e.input_mean.shape[0], e.control_dim + e._tril.shape[1]) for e in experts]
-        self.hidden = [tuple(e.hidden) for e in experts]
-        # float32: experts of the same layer shapes run as one batched product per layer (one call,
-        # not one per expert). float64 keeps one product per expert, where batched products measured
-        # slower (docs/design.md). Members in expert order.
-        shapes = [(w, h) for w, h in zip(self.widths, self.hidden)]
-        if self.network_dtype == np.float64:
-            self.groups = [[p] for p in range(len(shapes))]
-        else:
-            self.groups = [[p for p, s in enumerate(shapes) if s == shape] for shape in dict.fromkeys(shapes)]
         if self.kind in (1, 2):
             self.maps = policy.task_maps
             self.control_scale = 1.0 / policy.mass if policy.control == "force" else 1.0
@@ -854,18 +849,21 @@ class _PolicyArrays:
         self.context_dim = policy.context_dim
 
     def layers(self):
-        """Per group of experts (`groups`), [(W (G, out, in), Wᵀ (G, in, out) contiguous, b (G, 1, out))]
-        of its layers stacked over the members, as torch tensors of network_dtype."""
-        dtype = getattr(torch, self.network_dtype.name)
-        out = []
-        for members in self.groups:
-            entries = []
-            for l in range(len(self._linears[members[0]])):
-                W = torch.stack([self._linears[p][l].weight.detach() for p in members]).to(dtype)
-                b = torch.stack([self._linears[p][l].bias.detach() for p in members]).to(dtype)
-                entries.append((W, W.transpose(1, 2).contiguous(), b.unsqueeze(1)))
-            out.append(entries)
-        return out
+        """Every layer's weights (out, in) and bias, per expert in order, packed in two flat arrays of
+        network_dtype (a layer's weights row-major), and their table: per layer [offset of its
+        weights, out, in, offset of its bias]. Flat arrays keep the kernels' signatures independent
+        of the networks' shapes (one compilation per dtype, not one per architecture)."""
+        linears = [layer for expert in self._linears for layer in expert]
+        table = np.zeros((len(linears), 4), dtype=np.int64)
+        for k, layer in enumerate(linears):
+            out, inp = layer.weight.shape
+            if k:
+                table[k, 0] = table[k - 1, 0] + table[k - 1, 1] * table[k - 1, 2]
+                table[k, 3] = table[k - 1, 3] + table[k - 1, 1]
+            table[k, 1:3] = out, inp
+        weights = np.concatenate([layer.weight.detach().numpy().ravel() for layer in linears]).astype(self.network_dtype)
+        biases = np.concatenate([layer.bias.detach().numpy() for layer in linears]).astype(self.network_dtype)
+        return weights, biases, table
 
     def affine_maps(self, context, N: int, d: int):
         """Per-sample (J_p (N, d_p, d), offset_p (N, d_p)) of the product's affine maps."""
@@ -878,30 +876,115 @@ class _PolicyArrays:
         return Js, offsets
 
 
+@numba.njit(cache=True, inline="always")
+def _block(flat, offset, rows, cols):
+    """flat[offset:] as a row-major (rows, cols) array."""
+    return flat[offset:offset + rows * cols].reshape(rows, cols)
+
+
+@numba.njit(cache=True, inline="always")
+def _steps_block(flat, offset, T, N, width):
+    """flat[offset:] as a (T, N, width) array."""
+    return flat[offset:offset + T * N * width].reshape(T, N, width)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _times_tanh_derivative(delta, h, t):
-    """delta[:, t] *= 1 − h[:, t]² (tanh' at the layer's output h), in place; (G, T, N, M) C-contiguous
-    arrays (a strided (G, N, M) view would not vectorize)."""
-    G, _, N, M = delta.shape
-    for g in range(G):
-        for i in range(N):
-            for j in range(M):
-                delta[g, t, i, j] *= 1.0 - h[g, t, i, j] * h[g, t, i, j]
+def _rollout_forward(gemm_address, tanh_address, kind, n_layers, weights, biases, table, hidden_offsets, Js, offsets,
+                     context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
+                     prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
+    """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
+    the head's output in float64 into Outs[p][t]) and the step's algebra (_step_forward).
+    weights, biases, table: _PolicyArrays.layers(); hiddens: the tanh outputs (T, N, h) of every
+    hidden layer in order, packed, the k-th layer's at hidden_offsets[k]. False if a precision was
+    not positive definite (the later steps are not run)."""
+    T, N, _ = eps.shape
+    for t in range(T):
+        _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins)
+        layer = 0
+        for p in range(len(Zins)):
+            below = Zins[p][t]
+            for _ in range(n_layers[p] - 1):
+                w_offset, width, inputs, b_offset = table[layer]
+                out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
+                gemm(gemm_address, below, _block(weights, w_offset, width, inputs), out, False, True, 0.0)
+                bias_tanh(tanh_address, out, biases[b_offset:b_offset + width])
+                below = out
+                layer += 1
+            w_offset, width, inputs, b_offset = table[layer]
+            head = np.empty((N, width), below.dtype)
+            gemm(gemm_address, below, _block(weights, w_offset, width, inputs), head, False, True, 0.0)
+            out = Outs[p][t]
+            for i in range(N):
+                for k in range(width):
+                    out[i, k] = head[i, k] + biases[b_offset + k]
+            layer += 1
+        if not _step_forward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
+                             A, B, eps, eta, sigma, X, U, Outs, factors):
+            return False
+    return True
 
 
-def _steps(array):
-    """Torch views of array[:, t] (G, T, …) for every step, made in one call: the layers run
-    through torch's BLAS (MKL: faster than numpy's at these sizes) on the numba kernels' numpy
-    arrays, and a per-step torch.from_numpy costs as much as a small product's overhead. Each
-    member's (T, …) block stays contiguous for the kernels; the step views are strided batches."""
-    return torch.from_numpy(array).unbind(1)
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
+def _times_tanh_derivative(delta, h):
+    """delta *= 1 − h² (tanh' at the layer's output h), in place."""
+    N, M = delta.shape
+    for i in range(N):
+        for j in range(M):
+            delta[i, j] *= 1.0 - h[i, j] * h[i, j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _rollout_backward(gemm_address, kind, n_layers, weights, table, hidden_offsets, out_scale, dims, expm_flags, rows,
+                      cols, Js, JsT, in_scale, control_scale, prior_precision, A, B, eps, GX, GU, Outs, factors, Zins,
+                      hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases):
+    """The adjoint of _rollout_forward: per step backwards, the algebra's adjoint (into each
+    expert's head_deltas[p][t], views of deltas), then dL/d(pre-activation) of every layer below
+    (deltas: (T, N, out) per layer, packed at hidden_offsets' positions), dL/d(input) (zbars[p]) and
+    the costate; then each layer's weight and bias gradients over all steps and samples in one
+    product, into grad_weights and grad_biases (laid out as weights and biases)."""
+    T, N, _ = eps.shape
+    n = A.shape[0]
+    lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
+    for t in range(T - 1, -1, -1):
+        _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
+                       A, B, eps, GX, GU, lam_next, Outs, factors, head_deltas, lam_t)
+        first = 0
+        for p in range(len(Zins)):
+            for layer in range(first + n_layers[p] - 1, first - 1, -1):
+                w_offset, width, inputs, _ = table[layer]
+                delta = _steps_block(deltas, hidden_offsets[layer], T, N, width)[t]
+                W = _block(weights, w_offset, width, inputs)
+                if layer == first:
+                    gemm(gemm_address, delta, W, zbars[p], False, False, 0.0)
+                else:  # into the layer below, times tanh' there
+                    below = _steps_block(deltas, hidden_offsets[layer - 1], T, N, inputs)[t]
+                    gemm(gemm_address, delta, W, below, False, False, 0.0)
+                    _times_tanh_derivative(below, _steps_block(hiddens, hidden_offsets[layer - 1], T, N, inputs)[t])
+            first += n_layers[p]
+        _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t)
+        lam_next, lam_t = lam_t, lam_next
+    first = 0
+    for p in range(len(Zins)):
+        for layer in range(first, first + n_layers[p]):
+            w_offset, width, inputs, b_offset = table[layer]
+            delta = _block(deltas, hidden_offsets[layer], T * N, width)
+            if layer == first:
+                below = Zins[p].reshape(T * N, inputs)
+            else:
+                below = _block(hiddens, hidden_offsets[layer - 1], T * N, inputs)
+            gemm(gemm_address, delta, below, _block(grad_weights, w_offset, width, inputs), True, False, 0.0)
+            for k in range(width):
+                grad_biases[b_offset + k] = 0.0
+            for r in range(T * N):
+                for k in range(width):
+                    grad_biases[b_offset + k] += delta[r, k]
+        first += n_layers[p]
 
 
 class _CompiledRollout(torch.autograd.Function):
-    """One call for the whole rollout: per step, each group of experts' layers as one batched
-    BLAS product over all samples and torch's vectorized tanh (numba's scalar tanh costs 10× more),
-    and the compiled algebra of all samples; backwards, the compiled adjoint of that algebra and
-    the layers' products."""
+    """One compiled call for the whole rollout, forwards (_rollout_forward) and backwards
+    (_rollout_backward): the layers' products through BLAS's gemm called from inside the kernels
+    (native.ROUTINES), the Gaussian algebra of all samples in loops over them."""
 
     @staticmethod
     def forward(ctx, arrays, dynamics, xi0, eps, eta, sigma, context, *parameters):
@@ -909,101 +992,59 @@ class _CompiledRollout(torch.autograd.Function):
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
         dtype = arrays.network_dtype
-        layers = arrays.layers()  # per group: [(W, Wᵀ, b)]
+        weights, biases, table = arrays.layers()
         Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
         JsT = tuple(np.ascontiguousarray(J.transpose(1, 2, 0)) for J in Js)  # samples last, for the algebra
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
-        groups = arrays.groups
-        # Per group (G members, one shape): inputs, hidden outputs and heads as (G, T, N, ·); the
-        # heads in float64 for the algebra (written through a network_dtype buffer otherwise).
-        width = lambda g: arrays.widths[groups[g][0]]
-        Zin = [np.empty((len(ps), T, N, width(g)[0]), dtype) for g, ps in enumerate(groups)]
-        H = [[np.empty((len(ps), T, N, h), dtype) for h in arrays.hidden[ps[0]]] for ps in groups]
-        Out = [np.empty((len(ps), T, N, width(g)[1])) for g, ps in enumerate(groups)]
-        same_dtype = dtype == np.float64
-        heads = [None if same_dtype else torch.empty((len(ps), N, width(g)[1]), dtype=getattr(torch, dtype.name))
-                 for g, ps in enumerate(groups)]
-        # (group, index in the group) of each expert, in expert order
-        member = [gj for _, gj in sorted((p, (g, j)) for g, ps in enumerate(groups) for j, p in enumerate(ps))]
-        Outs = tuple(Out[g][j] for g, j in member)  # per expert (T, N, m)
-        Zins = tuple(Zin[g][j] for g, j in member)
-        in_steps = [_steps(a) for a in Zin]
-        H_steps = [[_steps(a) for a in Hg] for Hg in H]
-        out_steps = [_steps(a) for a in Out]
+        # Per expert: inputs (T, N, in) in network_dtype, the heads' outputs (T, N, m) in float64 for
+        # the algebra; every layer's output (T, N, out) packed in one array (the hidden layers' tanh
+        # forwards, every layer's dL/d(pre-activation) backwards).
+        first = np.cumsum(np.r_[0, arrays.n_layers[:-1]])
+        heads = first + arrays.n_layers - 1
+        Zins = tuple(np.empty((T, N, table[f, 2]), dtype) for f in first)
+        Outs = tuple(np.empty((T, N, table[h, 1])) for h in heads)
+        layer_offsets = np.cumsum(np.r_[0, T * N * table[:-1, 1]])
+        hiddens = np.empty(T * N * int(table[:, 1].sum()), dtype)
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
-        ok = True
-        for t in range(T):
-            _inputs_all(arrays.kind, t, X, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale, Zins)
-            for g, group in enumerate(layers):
-                h = in_steps[g][t]
-                for l, (_, WT, bias) in enumerate(group[:-1]):
-                    out = H_steps[g][l][t]
-                    torch.baddbmm(bias, h, WT, out=out)
-                    out.tanh_()
-                    h = out
-                _, WT, bias = group[-1]
-                if same_dtype:
-                    torch.baddbmm(bias, h, WT, out=out_steps[g][t])
-                else:
-                    out_steps[g][t].copy_(torch.baddbmm(bias, h, WT, out=heads[g]))
-            if not _step_forward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols,
-                                 JsT, arrays.control_scale, arrays.prior_precision, A, B, eps, eta, sigma, X, U, Outs,
-                                 factors):
-                ok = False
-                break
+        routines = native.ROUTINES
+        ok = _rollout_forward(routines.gemm(dtype), routines.tanh64, arrays.kind, arrays.n_layers, weights, biases,
+                              table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
+                              arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
+                              arrays.prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors)
         if not ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
         ctx.ok = ok
-        ctx.saved = (arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member)
+        ctx.saved = (arrays, weights, table, layer_offsets, heads, A, B, Js, JsT, eps, hiddens, Outs, Zins, factors)
         return torch.from_numpy(X), torch.from_numpy(U)
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
-        arrays, layers, A, B, Js, JsT, eps, H, Outs, Zin, factors, member = ctx.saved
+        arrays, weights, table, layer_offsets, heads, A, B, Js, JsT, eps, hiddens, Outs, Zins, factors = ctx.saved
         if not ctx.ok:  # the forward stopped: its later steps hold no factorization to run back through
             return (None,) * 7 + tuple(torch.full_like(p, float("nan")) for p in arrays.parameters)
         T, N, du = eps.shape
         n = A.shape[0]
         GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
         GU = np.ascontiguousarray(grad_commands.numpy()) if grad_commands is not None else np.zeros((T, N, du))
+        dtype = arrays.network_dtype
         # dL/d(pre-activation) of every layer at every step, kept for one weight-gradient product
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
-        dtype = arrays.network_dtype
-        deltas = [[np.empty((W.shape[0], T, N, W.shape[1]), dtype) for W, _, _ in group] for group in layers]
-        delta_steps = [[_steps(a) for a in group] for group in deltas]
-        # The algebra's adjoint writes each expert's head gradient straight into its deltas.
-        head_deltas = tuple(deltas[g][-1][j] for g, j in member)
-        zbars = [np.empty((group[0][0].shape[0], N, group[0][0].shape[2]), dtype) for group in layers]
-        zbars_t = [torch.from_numpy(z) for z in zbars]
-        expert_zbars = tuple(zbars[g][j] for g, j in member)
-        lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
-        for t in range(T - 1, -1, -1):
-            _step_backward(t, arrays.kind, arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, JsT,
-                           arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, lam_next, Outs,
-                           factors, head_deltas, lam_t)
-            for g, group in enumerate(layers):
-                for l in range(len(group) - 1, 0, -1):  # into the layer below, times tanh' there
-                    torch.bmm(delta_steps[g][l][t], group[l][0], out=delta_steps[g][l - 1][t])
-                    _times_tanh_derivative(deltas[g][l - 1], H[g][l - 1], t)
-                torch.bmm(delta_steps[g][0][t], group[0][0], out=zbars_t[g])
-            _input_adjoints_all(arrays.kind, arrays.dims, arrays.in_scale, Js, expert_zbars, lam_t)
-            lam_next, lam_t = lam_t, lam_next
-        grads = {}
-        for g, group in enumerate(layers):
-            for l in range(len(group)):
-                below = Zin[g] if l == 0 else H[g][l - 1]
-                for j, p in enumerate(arrays.groups[g]):  # per member: 2-D products take δᵀ as a transposed view
-                    delta_t = torch.from_numpy(deltas[g][l][j].reshape(T * N, -1)).T
-                    grad_W = delta_t @ torch.from_numpy(below[j].reshape(T * N, -1))
-                    grad_b = torch.mv(delta_t, torch.ones(T * N, dtype=delta_t.dtype))  # one BLAS pass, like grad_W
-                    grads[p, l] = (grad_W.to(torch.float64), grad_b.to(torch.float64))
-        flat = []
-        for p in range(len(arrays.widths)):  # the parameters' order: per expert, per layer, weight then bias
-            for l in range(len(layers[member[p][0]])):
-                flat += list(grads[p, l])
+        deltas = np.empty_like(hiddens)
+        head_deltas = tuple(deltas[layer_offsets[h]:layer_offsets[h] + T * N * table[h, 1]].reshape(T, N, table[h, 1])
+                            for h in heads)
+        zbars = tuple(np.empty((N, z.shape[2]), dtype) for z in Zins)
+        grad_weights, grad_biases = np.empty_like(weights), np.empty(int(table[:, 1].sum()), dtype)
+        _rollout_backward(native.ROUTINES.gemm(dtype), arrays.kind, arrays.n_layers, weights, table, layer_offsets,
+                          arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
+                          arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
+                          factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
+        flat = []  # the parameters' order: per expert, per layer, weight then bias
+        for w_offset, out, inp, b_offset in table:
+            flat += [torch.from_numpy(grad_weights[w_offset:w_offset + out * inp].reshape(out, inp)).to(torch.float64),
+                     torch.from_numpy(grad_biases[b_offset:b_offset + out]).to(torch.float64)]
         return (None,) * 7 + tuple(flat)
 
 

@@ -1,0 +1,94 @@
+"""The compiled kernels' matrix product and tanh (dynamics.native), under both routine sets: torch's
+MKL where this build exports it and the portable one (scipy's BLAS, compiled tanh)."""
+
+import numpy as np
+import pytest
+import torch
+
+from gamp_drake.dynamics import DoubleIntegrator, native
+from gamp_drake.dynamics.policy_rollout import rollout_compiled
+from gamp_drake.policies import ProductOfPolicies
+from gamp_drake.taskspaces.maps import FixedFrameMap, IdentityMap
+
+ROUTINE_SETS = {"found": native.ROUTINES, "portable": native.Routines.portable()}
+
+
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("trans_a", [False, True])
+@pytest.mark.parametrize("trans_b", [False, True])
+def test_gemm_matches_numpy(routines, dtype, trans_a, trans_b):
+    rng = np.random.default_rng(0)
+    M, N, K = 7, 5, 3
+    a = rng.standard_normal((K, M) if trans_a else (M, K)).astype(dtype)
+    b = rng.standard_normal((N, K) if trans_b else (K, N)).astype(dtype)
+    c = rng.standard_normal((M, N)).astype(dtype)
+    expected = (a.T if trans_a else a).astype(float) @ (b.T if trans_b else b).astype(float) + 0.5 * c
+    native.gemm(routines.gemm(dtype), a, b, c, trans_a, trans_b, 0.5)
+    assert np.abs(c - expected).max() <= (2e-6 if dtype == np.float32 else 1e-14) * np.abs(expected).max()
+
+
+def test_gemm_refuses_what_it_cannot_multiply():
+    address = native.ROUTINES.gemm(np.float64)
+    a, c = np.ones((4, 3)), np.zeros((4, 5))
+    with pytest.raises(ValueError, match="shapes"):
+        native.gemm(address, a, np.ones((4, 5)), c, False, False, 0.0)  # inner dimensions 3 and 4
+    with pytest.raises(ValueError, match="row-major"):
+        native.gemm(address, np.ones((6, 4))[::2], np.ones((4, 5)), np.zeros((3, 5)), False, False, 0.0)
+    untouched = c.copy()
+    native.gemm(address, np.ones((4, 0)), np.ones((0, 5)), c, False, False, 1.0)  # an empty inner product
+    assert np.array_equal(c, untouched)
+
+
+def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
+    x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32).reshape(1, -1)
+    x[0, :6] = [0.0, 1e-30, -1e-8, 3e-4, 40.0, -1e4]
+    y = x.copy()
+    native.bias_tanh(0, y, np.zeros(x.shape[1], np.float32))
+    exact = np.tanh(x.astype(np.float64))
+    ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+    assert float(np.max(np.abs(y - exact) / ulp)) <= 5.0
+    assert y[0, 0] == 0.0 and y[0, 2] < 0.0 and 0.0 < y[0, 3]
+    assert np.all(np.abs(y) <= 1.0) and y[0, 4] == -y[0, 5] >= 1.0 - 5 * np.spacing(np.float32(0.5))
+
+
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
+    rng = np.random.default_rng(1)
+    y, bias = 4 * rng.standard_normal((64, 150)), rng.standard_normal(150)
+    expected = np.tanh(y + bias)
+    native.bias_tanh(routines.tanh64, y, bias)
+    assert np.abs(y - expected).max() <= 4e-16
+
+
+def test_found_routines_name_their_provider():
+    assert native.ROUTINES.provider in ("mkl", "scipy")
+    if torch.backends.mkl.is_available() and native.ROUTINES.provider == "mkl":
+        assert native.ROUTINES.tanh64 != 0
+    assert native.Routines.portable().tanh64 == 0
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision):
+    """The compiled rollout's states and gradients do not depend on where gemm and tanh come from
+    (to rounding: the two BLAS sum in different orders)."""
+    torch.manual_seed(0)
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))], 2,
+                                                hidden=(16, 16))
+    dynamics = DoubleIntegrator(2, 0.05)
+    g = torch.Generator().manual_seed(1)
+    xi0 = torch.randn(5, 4, generator=g, dtype=torch.float64).numpy()
+    eps, eta = torch.randn(12, 5, 2, generator=g, dtype=torch.float64), torch.randn(12, 5, 2, generator=g, dtype=torch.float64)
+    sigma = torch.full((5,), 0.1, dtype=torch.float64)
+    results = []
+    for routines in ROUTINE_SETS.values():
+        monkeypatch.setattr(native, "ROUTINES", routines)
+        policy.zero_grad()
+        X, U = rollout_compiled(policy, dynamics, xi0, eps, sigma, eta, network_precision=precision)
+        ((X ** 2).sum() + U.sum()).backward()
+        results.append((X.detach().clone(), torch.cat([p.grad.flatten() for p in policy.parameters()])))
+    (X0, g0), (X1, g1) = results
+    tolerance = 1e-5 if precision == "float32" else 1e-12
+    assert float((X0 - X1).abs().max()) <= tolerance * float(X0.abs().max())
+    assert float((g0 - g1).norm()) <= tolerance * float(g0.norm())
+    assert float(g0.norm()) > 0
