@@ -100,3 +100,24 @@ def test_compiled_log_density_matches_the_torch_graph_with_its_gradient():
     w = torch.randn(compiled.shape, generator=g, dtype=torch.float64)
     (ga,), (gb,) = (torch.autograd.grad((v * w).sum(), y) for v in (compiled, reference))
     assert float((ga - gb).abs().max()) <= 1e-8 * float(gb.abs().max())
+
+
+@pytest.mark.parametrize("portable", [False, True], ids=["found routines", "portable routines"])
+def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monkeypatch, portable):
+    """The E-step's densities and the statistics are products over the points' monomials (one
+    gemm each): against scipy's densities and numpy's weighted sums, with either BLAS."""
+    from gamp_drake.dynamics import native
+    if portable:
+        monkeypatch.setattr(native, "ROUTINES", native.Routines.portable())
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((400, 4)) @ np.diag([1.0, 0.5, 2.0, 0.1]) + np.array([0.0, 1.0, -2.0, 5.0])
+    gmm = BatchedGMM.fit(x, 5, iterations=3, generator=torch.Generator().manual_seed(0))
+    w = np.exp(gmm.log_weights[0])
+    joint = np.stack([w[k] * multivariate_normal(gmm.means[0, k], gmm.covs[0, k]).pdf(x) for k in range(5)], 1)
+    np.testing.assert_allclose(gmm.log_prob(torch.tensor(x)).numpy(), np.log(joint.sum(1)), rtol=0, atol=1e-10)
+    resp = joint / joint.sum(1, keepdims=True) / len(x)
+    (s0, s1, s2), ll = gmm.statistics(x)
+    np.testing.assert_allclose(s0[0], resp.sum(0), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(s1[0], resp.T @ x, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(s2[0], np.einsum("nk,ni,nj->kij", resp, x, x), rtol=1e-11, atol=1e-13)
+    assert float(ll[0]) == pytest.approx(float(np.log(joint.sum(1)).mean()), abs=1e-10)

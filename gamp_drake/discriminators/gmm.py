@@ -7,6 +7,8 @@ import numba
 import numpy as np
 import torch
 
+from ..dynamics import native
+from ..dynamics.native import gemm
 from ..gaussian import LOG_2PI
 from .time_gaussian import _precision_kernel
 
@@ -18,24 +20,44 @@ _FAR_GAP = -36.0  # components this many nats below a point's best carry < 3e-16
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _shifted_log_densities(xb, log_w, precision, precision_mean, const, logp, top):
+def _point_features(xb):
+    """The monomials of points xb (D, N) up to degree two, (1 + D + D(D+1)/2, N): rows 1, x_i, then
+    x_i x_j for j ≤ i. A Gaussian's log-density and a mixture's sufficient statistics are both
+    linear in them, so that each becomes one matrix product over all points and components."""
+    D, N = xb.shape
+    phi = np.empty((1 + D + D * (D + 1) // 2, N))
+    phi[0] = 1.0
+    row = 1 + D
+    for i in range(D):
+        for n in range(N):
+            phi[1 + i, n] = xb[i, n]
+        for j in range(i + 1):
+            for n in range(N):
+                phi[row, n] = xb[i, n] * xb[j, n]
+            row += 1
+    return phi
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _shifted_log_densities(gemm_address, xb, log_w, precision, precision_mean, const, logp, top):
     """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
-    log w_k + log N(x; μ_k, Σ_k) − top, at least _FAR_GAP − 1, top (N) the best component's."""
+    log w_k + log N(x; μ_k, Σ_k) − top, at least _FAR_GAP − 1, top (N) the best component's.
+    log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x is linear in _point_features: one product (K, F) × (F, N)."""
     D, N = xb.shape
     K = log_w.shape[0]
+    phi = _point_features(xb)
+    coef = np.empty((K, phi.shape[0]))
     for k in range(K):
-        c = log_w[k] + const[k]
-        for n in range(N):
-            logp[k, n] = c
-        for i in range(D):  # xᵀ P μ − ½ xᵀ P x over the lower triangle (P symmetric)
-            pm = precision_mean[k, i]
-            h = 0.5 * precision[k, i, i]
-            for n in range(N):
-                logp[k, n] += (pm - h * xb[i, n]) * xb[i, n]
-            for j in range(i):
-                h = 0.5 * (precision[k, i, j] + precision[k, j, i])
-                for n in range(N):
-                    logp[k, n] -= h * xb[i, n] * xb[j, n]
+        coef[k, 0] = log_w[k] + const[k]
+        row = 1 + D
+        for i in range(D):
+            coef[k, 1 + i] = precision_mean[k, i]
+            for j in range(i):  # P symmetric: the lower triangle twice
+                coef[k, row] = -0.5 * (precision[k, i, j] + precision[k, j, i])
+                row += 1
+            coef[k, row] = -0.5 * precision[k, i, i]
+            row += 1
+    gemm(gemm_address, coef, phi, logp, False, False, 0.0)
     top[:] = logp[0]
     for k in range(1, K):
         for n in range(N):
@@ -66,7 +88,7 @@ def _responsibilities(model, b: int, xb):
     scalar and cost most of an E-step)."""
     K, N = model.log_weights.shape[1], xb.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    _shifted_log_densities(xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
+    _shifted_log_densities(native.ROUTINES.dgemm, xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
                            r, top)
     np.exp(r, out=r)
     _drop_far_components(r, total)
@@ -74,10 +96,10 @@ def _responsibilities(model, b: int, xb):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _statistics_kernel(xb, r, top, total, s0, s1, s2):
+def _statistics_kernel(gemm_address, xb, r, top, total, s0, s1, s2):
     """From the unnormalized responsibilities r (K, N) of points xb (D, N): s0 = Σ r / N,
-    s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place); returns the mean
-    log-likelihood."""
+    s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place), all three as one product
+    of r with the points' _point_features; returns the mean log-likelihood."""
     D, N = xb.shape
     K = r.shape[0]
     acc = 0.0
@@ -86,22 +108,20 @@ def _statistics_kernel(xb, r, top, total, s0, s1, s2):
         acc += top[n] + np.log(total[n])
         scale[n] = 1.0 / (total[n] * N)
     for k in range(K):
-        r0 = 0.0
         for n in range(N):
             r[k, n] *= scale[n]  # now r_nk / N
-            r0 += r[k, n]
-        s0[k] = r0
+    phi = _point_features(xb)
+    sums = np.empty((K, phi.shape[0]))
+    gemm(gemm_address, r, phi, sums, False, True, 0.0)
+    for k in range(K):
+        s0[k] = sums[k, 0]
+        row = 1 + D
         for i in range(D):
-            r1 = 0.0
-            for n in range(N):
-                r1 += r[k, n] * xb[i, n]
-            s1[k, i] = r1
+            s1[k, i] = sums[k, 1 + i]
             for j in range(i + 1):
-                r2 = 0.0
-                for n in range(N):
-                    r2 += r[k, n] * xb[i, n] * xb[j, n]
-                s2[k, i, j] = r2
-                s2[k, j, i] = r2
+                s2[k, i, j] = sums[k, row]
+                s2[k, j, i] = sums[k, row]
+                row += 1
     return acc / N
 
 
@@ -258,7 +278,7 @@ class BatchedGMM:
         ll = np.empty(B)
         for b, xb in enumerate(points):
             r, top, total = _responsibilities(self, b, xb)
-            ll[b] = _statistics_kernel(xb, r, top, total, s0[b], s1[b], s2[b])
+            ll[b] = _statistics_kernel(native.ROUTINES.dgemm, xb, r, top, total, s0[b], s1[b], s2[b])
         return (s0, s1, s2), ll
 
     def em_step(self, x) -> np.ndarray:
