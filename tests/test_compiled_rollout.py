@@ -74,7 +74,7 @@ def cases():
         SimpleIntegrator(2, 0.05), ctx2)
     yield ("product without context", ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2, hidden=(5, 5)),
            DoubleIntegrator(2, 0.05), None)
-    # Two experts of one shape (one batched product per layer) beside one of another and a linear one.
+    # Experts of three architectures in one product (their layers packed in one flat array), one linear.
     mixed = [MLPGaussianPolicy(4, 2, hidden=(6, 5)), MLPGaussianPolicy(4, 2, hidden=(7,), covariance="cholesky"),
              MLPGaussianPolicy(4, 2, hidden=(6, 5)), MLPGaussianPolicy(4, 2, hidden=())]
     yield ("product of experts of three shapes", ProductOfPolicies([IdentityMap(2), ObjectFrameMap(2), fixed,

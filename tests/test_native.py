@@ -24,12 +24,12 @@ def test_gemm_matches_numpy(routines, dtype, trans_a, trans_b):
     b = rng.standard_normal((N, K) if trans_b else (K, N)).astype(dtype)
     c = rng.standard_normal((M, N)).astype(dtype)
     expected = (a.T if trans_a else a).astype(float) @ (b.T if trans_b else b).astype(float) + 0.5 * c
-    native.gemm(routines.gemm(dtype), a, b, c, trans_a, trans_b, 0.5)
+    native.gemm(routines.gemms, a, b, c, trans_a, trans_b, 0.5)
     assert np.abs(c - expected).max() <= (2e-6 if dtype == np.float32 else 1e-14) * np.abs(expected).max()
 
 
 def test_gemm_refuses_what_it_cannot_multiply():
-    address = native.ROUTINES.gemm(np.float64)
+    address = native.ROUTINES.gemms
     a, c = np.ones((4, 3)), np.zeros((4, 5))
     with pytest.raises(ValueError, match="shapes"):
         native.gemm(address, a, np.ones((4, 5)), c, False, False, 0.0)  # inner dimensions 3 and 4
@@ -61,11 +61,43 @@ def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
     assert np.abs(y - expected).max() <= 4e-16
 
 
-def test_found_routines_name_their_provider():
-    assert native.ROUTINES.provider in ("mkl", "scipy")
-    if torch.backends.mkl.is_available() and native.ROUTINES.provider == "mkl":
-        assert native.ROUTINES.tanh64 != 0
-    assert native.Routines.portable().tanh64 == 0
+def test_mkl_is_used_where_torch_exports_it():
+    """torch's MKL when its library exports Fortran gemm and VML's tanh (x86-64 wheels), else scipy's
+    BLAS and the compiled tanh; the portable set never carries a tanh address."""
+    import ctypes
+    from pathlib import Path
+    library = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
+    exported = False
+    if torch.backends.mkl.is_available() and library.is_file():
+        lib = ctypes.CDLL(str(library))
+        exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_", "vmdTanh"))
+    assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
+    assert (native.ROUTINES.tanh64 != 0) == exported
+    portable = native.Routines.portable()
+    assert portable.provider == "scipy" and portable.tanh64 == 0 and 0 not in portable.gemms
+
+
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_tanh_passes_nan_and_infinities_through(routines, dtype):
+    """A NaN weight must come out of the layers as NaN (the trainers reject the step on it)."""
+    y = np.array([[np.nan, np.inf, -np.inf, 0.5]], dtype)
+    native.bias_tanh(routines.tanh64, y, np.zeros(4, dtype))
+    assert np.isnan(y[0, 0]) and y[0, 1] == pytest.approx(1.0, abs=1e-6) and y[0, 2] == pytest.approx(-1.0, abs=1e-6)
+    assert y[0, 3] == pytest.approx(np.tanh(0.5), rel=1e-6)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_a_nan_hidden_weight_gives_non_finite_states(precision):
+    torch.manual_seed(0)
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(8, 8))
+    with torch.no_grad():
+        policy.experts[1].body[2].weight[3, 4] = float("nan")  # the second hidden layer
+    g = torch.Generator().manual_seed(1)
+    X, U = rollout_compiled(policy, DoubleIntegrator(2, 0.05), np.zeros((4, 4)),
+                            torch.randn(6, 4, 2, generator=g, dtype=torch.float64), torch.zeros(4, dtype=torch.float64),
+                            torch.randn(6, 4, 2, generator=g, dtype=torch.float64), network_precision=precision)
+    assert not torch.isfinite(X).all() and not torch.isfinite(U).all()
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])

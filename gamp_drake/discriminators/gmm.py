@@ -39,7 +39,7 @@ def _point_features(xb):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _shifted_log_densities(gemm_address, xb, log_w, precision, precision_mean, const, logp, top):
+def _shifted_log_densities(gemm_addresses, xb, log_w, precision, precision_mean, const, logp, top):
     """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
     log w_k + log N(x; μ_k, Σ_k) − top, at least _FAR_GAP − 1, top (N) the best component's.
     log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x is linear in _point_features: one product (K, F) × (F, N)."""
@@ -57,7 +57,7 @@ def _shifted_log_densities(gemm_address, xb, log_w, precision, precision_mean, c
                 row += 1
             coef[k, row] = -0.5 * precision[k, i, i]
             row += 1
-    gemm(gemm_address, coef, phi, logp, False, False, 0.0)
+    gemm(gemm_addresses, coef, phi, logp, False, False, 0.0)
     top[:] = logp[0]
     for k in range(1, K):
         for n in range(N):
@@ -88,7 +88,7 @@ def _responsibilities(model, b: int, xb):
     scalar and cost most of an E-step)."""
     K, N = model.log_weights.shape[1], xb.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    _shifted_log_densities(native.ROUTINES.dgemm, xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
+    _shifted_log_densities(native.ROUTINES.gemms, xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
                            r, top)
     np.exp(r, out=r)
     _drop_far_components(r, total)
@@ -96,7 +96,7 @@ def _responsibilities(model, b: int, xb):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _statistics_kernel(gemm_address, xb, r, top, total, s0, s1, s2):
+def _statistics_kernel(gemm_addresses, xb, r, top, total, s0, s1, s2):
     """From the unnormalized responsibilities r (K, N) of points xb (D, N): s0 = Σ r / N,
     s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place), all three as one product
     of r with the points' _point_features; returns the mean log-likelihood."""
@@ -112,7 +112,7 @@ def _statistics_kernel(gemm_address, xb, r, top, total, s0, s1, s2):
             r[k, n] *= scale[n]  # now r_nk / N
     phi = _point_features(xb)
     sums = np.empty((K, phi.shape[0]))
-    gemm(gemm_address, r, phi, sums, False, True, 0.0)
+    gemm(gemm_addresses, r, phi, sums, False, True, 0.0)
     for k in range(K):
         s0[k] = sums[k, 0]
         row = 1 + D
@@ -278,7 +278,7 @@ class BatchedGMM:
         ll = np.empty(B)
         for b, xb in enumerate(points):
             r, top, total = _responsibilities(self, b, xb)
-            ll[b] = _statistics_kernel(native.ROUTINES.dgemm, xb, r, top, total, s0[b], s1[b], s2[b])
+            ll[b] = _statistics_kernel(native.ROUTINES.gemms, xb, r, top, total, s0[b], s1[b], s2[b])
         return (s0, s1, s2), ll
 
     def em_step(self, x) -> np.ndarray:

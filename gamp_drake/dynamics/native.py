@@ -21,9 +21,13 @@ import numba
 import numpy as np
 from llvmlite import ir
 from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh
+# Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
+# a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
+FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 
 @dataclass(frozen=True)
@@ -36,8 +40,10 @@ class Routines:
     tanh64: int
     provider: str
 
-    def gemm(self, dtype) -> int:
-        return self.sgemm if np.dtype(dtype) == np.float32 else self.dgemm
+    @property
+    def gemms(self) -> tuple[int, int]:
+        """(sgemm, dgemm): what gemm takes, choosing by its arrays' dtype."""
+        return self.sgemm, self.dgemm
 
     @staticmethod
     def portable() -> "Routines":
@@ -65,44 +71,68 @@ class Routines:
 
 
 def _capsule_address(capsule) -> int:
-    get_name = ctypes.pythonapi.PyCapsule_GetName
-    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
-    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
-    get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+    """The function pointer in a Cython capsule (scipy's __pyx_capi__), through prototypes of our own."""
+    get_name = ctypes.PYFUNCTYPE(ctypes.c_char_p, ctypes.py_object)(("PyCapsule_GetName", ctypes.pythonapi))
+    get_pointer = ctypes.PYFUNCTYPE(ctypes.c_void_p, ctypes.py_object, ctypes.c_char_p)(
+        ("PyCapsule_GetPointer", ctypes.pythonapi))
     return get_pointer(capsule, get_name(capsule))
 
 
 ROUTINES = Routines.find()
 
 
+def _by_reference(context, builder, value, from_type, to_type):
+    """A stack slot holding value cast to to_type, as the i8* the Fortran interface takes."""
+    slot = cgutils.alloca_once_value(builder, context.cast(builder, value, from_type, to_type))
+    return builder.bitcast(slot, ir.IntType(8).as_pointer())
+
+
+def _data_pointer(context, builder, value, array_type):
+    return builder.bitcast(context.make_array(array_type)(context, builder, value).data, ir.IntType(8).as_pointer())
+
+
 @intrinsic
-def _call_gemm(typingctx, address, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13):
-    """Calls the Fortran gemm at address with its 13 arguments, integers taken as pointers."""
-    args = (address, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13)
-    if not all(isinstance(a, types.Integer) for a in args):
+def _call_gemm(typingctx, address, trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc):
+    """The Fortran gemm at address on arrays a, b, c of one float dtype: the scalars are stored in
+    stack slots of the call's frame (characters, int32 dimensions, alpha and beta in the dtype) and
+    passed by pointer, the arrays by their data pointers (they stay referenced through the call)."""
+    arrays = (a, b, c)
+    if not (isinstance(address, types.Integer) and all(isinstance(x, types.Array) for x in arrays)
+            and a.dtype == b.dtype == c.dtype and c.dtype in (types.float32, types.float64)):
         return None
+    signature = types.void(address, trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
 
     def codegen(context, builder, sig, llargs):
+        t = sig.args
+        ref = lambda i, to: _by_reference(context, builder, llargs[i], t[i], to)
+        data = lambda i: _data_pointer(context, builder, llargs[i], t[i])
+        i32, char, dtype = types.int32, types.uint8, t[12].dtype
+        values = [ref(1, char), ref(2, char), ref(3, i32), ref(4, i32), ref(5, i32), ref(6, dtype), data(7), ref(8, i32),
+                  data(9), ref(10, i32), ref(11, dtype), data(12), ref(13, i32)]
         pointer = ir.IntType(8).as_pointer()
         function = builder.inttoptr(llargs[0], ir.FunctionType(ir.VoidType(), [pointer] * 13).as_pointer())
-        builder.call(function, [builder.inttoptr(v, pointer) for v in llargs[1:]])
+        builder.call(function, values)
         return context.get_dummy_value()
 
-    return types.void(*args), codegen
+    return signature, codegen
 
 
 @intrinsic
 def _call_vml(typingctx, address, n, source, target, mode):
-    """VML's v?Tanh-style call at address: (int32 n, const T* a, T* r, int64 mode)."""
+    """VML's v?Tanh-style call at address: (int32 n, const T* a, T* r, int64 mode), on arrays."""
+    if not (isinstance(source, types.Array) and isinstance(target, types.Array)):
+        return None
     signature = types.void(address, n, source, target, mode)
 
     def codegen(context, builder, sig, llargs):
+        t = sig.args
         pointer = ir.IntType(8).as_pointer()
         function = builder.inttoptr(llargs[0], ir.FunctionType(
             ir.VoidType(), [ir.IntType(32), pointer, pointer, ir.IntType(64)]).as_pointer())
-        builder.call(function, [builder.trunc(llargs[1], ir.IntType(32)) if llargs[1].type.width > 32 else llargs[1],
-                                builder.inttoptr(llargs[2], pointer), builder.inttoptr(llargs[3], pointer),
-                                builder.sext(llargs[4], ir.IntType(64)) if llargs[4].type.width < 64 else llargs[4]])
+        builder.call(function, [context.cast(builder, llargs[1], t[1], types.int32),
+                                _data_pointer(context, builder, llargs[2], t[2]),
+                                _data_pointer(context, builder, llargs[3], t[3]),
+                                context.cast(builder, llargs[4], t[4], types.int64)])
         return context.get_dummy_value()
 
     return signature, codegen
@@ -114,10 +144,14 @@ def _is_rows(a):
     return a.size == 0 or (a.strides[1] == a.itemsize and (a.shape[0] <= 1 or a.strides[0] == a.shape[1] * a.itemsize))
 
 
+INT32_MAX = 2 ** 31 - 1
+
+
 @numba.njit(cache=True)
-def gemm(address, a, b, c, trans_a, trans_b, beta):
-    """c = op(a) op(b) + beta c for row-major 2-D arrays of one dtype, through the Fortran gemm at
-    address (column-major: cᵀ = op(b)ᵀ op(a)ᵀ). op transposes where trans_*."""
+def gemm(addresses, a, b, c, trans_a, trans_b, beta):
+    """c = op(a) op(b) + beta c for row-major 2-D arrays of one dtype, through the Fortran gemm of
+    that dtype, addresses = (sgemm, dgemm) (Routines.gemms; column-major: cᵀ = op(b)ᵀ op(a)ᵀ).
+    op transposes where trans_*."""
     M, N = c.shape
     K = a.shape[0] if trans_a else a.shape[1]
     if (a.shape[1] if trans_a else a.shape[0]) != M or (b.shape[1] if trans_b else b.shape[0]) != K \
@@ -125,23 +159,16 @@ def gemm(address, a, b, c, trans_a, trans_b, beta):
         raise ValueError("gemm: the shapes of op(a) op(b) do not match c")
     if not (_is_rows(a) and _is_rows(b) and _is_rows(c)):
         raise ValueError("gemm: expected row-major arrays with packed rows")
+    if max(M, N, K, a.shape[1], b.shape[1]) > INT32_MAX:
+        raise ValueError("gemm: a dimension exceeds BLAS's 32-bit integers")
     if M == 0 or N == 0:
         return
-    ints = np.empty(6, np.int32)  # m, n, k, lda, ldb, ldc of the column-major call
-    ints[0], ints[1], ints[2] = N, M, K
-    ints[3], ints[4], ints[5] = max(b.shape[1], 1), max(a.shape[1], 1), max(N, 1)
-    scalars = np.empty(2, c.dtype)
-    scalars[0], scalars[1] = 1.0, beta
-    flags = np.empty(2, np.uint8)
-    flags[0] = 84 if trans_b else 78  # 'T' / 'N'
-    flags[1] = 84 if trans_a else 78
-    i, s, f = ints.ctypes.data, scalars.ctypes.data, flags.ctypes.data
-    w = scalars.itemsize
-    _call_gemm(address, f, f + 1, i, i + 4, i + 8, s, b.ctypes.data, i + 12, a.ctypes.data, i + 16, s + w,
-                   c.ctypes.data, i + 20)
+    address = addresses[0] if c.itemsize == 4 else addresses[1]
+    _call_gemm(address, 84 if trans_b else 78, 84 if trans_a else 78, N, M, K, 1.0, b, max(b.shape[1], 1),
+               a, max(a.shape[1], 1), beta, c, max(N, 1))  # 84, 78: 'T', 'N'
 
 
-@numba.njit(cache=True, fastmath=True, inline="always", error_model="numpy")
+@numba.njit(cache=True, fastmath=FINITE_SAFE, inline="always", error_model="numpy")
 def tanh64(v):
     """tanh through one exp (exact to rounding in absolute terms): numba's np.tanh is ~4× slower."""
     e = np.exp(-2.0 * abs(v))
@@ -149,11 +176,11 @@ def tanh64(v):
     return t if v >= 0.0 else -t
 
 
-@numba.njit(cache=True, fastmath=True, inline="always", error_model="numpy")
+@numba.njit(cache=True, fastmath=FINITE_SAFE, inline="always", error_model="numpy")
 def tanh32(v):
     """float32 tanh as a rational function of odd degree 13 over even degree 6 (Eigen's), within
-    5 ulp, |tanh| ≤ 1; the input is clamped to |v| ≤ 7.9, where tanh is 1 to float32's rounding.
-    Vectorizes, unlike exp."""
+    5 ulp, |tanh| ≤ 1, NaN to NaN; the input is clamped to |v| ≤ 7.9 (tanh there is 1 − 2.7e-7,
+    within 5 ulp of 1). Vectorizes, unlike exp."""
     v = min(max(v, np.float32(-7.90531110763549805)), np.float32(7.90531110763549805))
     v2 = v * v
     p = v2 * np.float32(-2.76076847742355e-16) + np.float32(2.00018790482477e-13)
@@ -168,7 +195,7 @@ def tanh32(v):
     return v * p / q
 
 
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
 def _bias_tanh32(y, b):
     N, M = y.shape
     for i in range(N):
@@ -176,7 +203,7 @@ def _bias_tanh32(y, b):
             y[i, j] = tanh32(y[i, j] + b[j])
 
 
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
 def _bias_tanh64(y, b):
     N, M = y.shape
     for i in range(N):
@@ -184,7 +211,7 @@ def _bias_tanh64(y, b):
             y[i, j] = tanh64(y[i, j] + b[j])
 
 
-@numba.njit(cache=True, fastmath=True, error_model="numpy")
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
 def _add_bias(y, b):
     N, M = y.shape
     for i in range(N):
@@ -198,8 +225,8 @@ def bias_tanh(tanh64_address, y, b):
     rational approximation, float64 through VML at tanh64_address (0: the compiled loop)."""
     if y.itemsize == 4:
         _bias_tanh32(y, b)
-    elif tanh64_address != 0 and _is_rows(y) and y.size > 0:
+    elif tanh64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
         _add_bias(y, b)
-        _call_vml(tanh64_address, np.int32(y.size), y.ctypes.data, y.ctypes.data, np.int64(VML_HIGH_ACCURACY))
+        _call_vml(tanh64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
     else:
         _bias_tanh64(y, b)

@@ -14,7 +14,7 @@ divided differences of exp on the eigenvalues.
 
 Layout: the algebra's arrays float64 with the samples last, (·, N) per step; the layers' weights,
 outputs and gradients packed in flat arrays of the network's dtype with a table of offsets, so that
-the kernels compile once per dtype and kind of policy, whatever the networks' shapes. The
+the kernels compile once per dtype and number of experts, whatever the networks' shapes. The
 per-sample helpers below (one sample's Cholesky factor, solves, costate) serve the kinematic
 rollout, whose samples each run their own chain.
 """
@@ -889,13 +889,14 @@ def _steps_block(flat, offset, T, N, width):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_forward(gemm_address, tanh_address, kind, n_layers, weights, biases, table, hidden_offsets, Js, offsets,
+def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, biases, table, hidden_offsets, Js, offsets,
                      context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
                      prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
     the head's output in float64 into Outs[p][t]) and the step's algebra (_step_forward).
-    weights, biases, table: _PolicyArrays.layers(); hiddens: the tanh outputs (T, N, h) of every
-    hidden layer in order, packed, the k-th layer's at hidden_offsets[k]. False if a precision was
+    weights, biases, table: _PolicyArrays.layers(); hiddens: a (T, N, out) slot for every layer's
+    output in order, packed, the k-th at hidden_offsets[k]: the hidden layers' tanh outputs (the
+    heads' slots go unused here; the adjoint's deltas share the layout). False if a precision was
     not positive definite (the later steps are not run)."""
     T, N, _ = eps.shape
     for t in range(T):
@@ -906,13 +907,13 @@ def _rollout_forward(gemm_address, tanh_address, kind, n_layers, weights, biases
             for _ in range(n_layers[p] - 1):
                 w_offset, width, inputs, b_offset = table[layer]
                 out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
-                gemm(gemm_address, below, _block(weights, w_offset, width, inputs), out, False, True, 0.0)
+                gemm(gemm_addresses, below, _block(weights, w_offset, width, inputs), out, False, True, 0.0)
                 bias_tanh(tanh_address, out, biases[b_offset:b_offset + width])
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
             head = np.empty((N, width), below.dtype)
-            gemm(gemm_address, below, _block(weights, w_offset, width, inputs), head, False, True, 0.0)
+            gemm(gemm_addresses, below, _block(weights, w_offset, width, inputs), head, False, True, 0.0)
             out = Outs[p][t]
             for i in range(N):
                 for k in range(width):
@@ -934,7 +935,7 @@ def _times_tanh_derivative(delta, h):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_backward(gemm_address, kind, n_layers, weights, table, hidden_offsets, out_scale, dims, expm_flags, rows,
+def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_offsets, out_scale, dims, expm_flags, rows,
                       cols, Js, JsT, in_scale, control_scale, prior_precision, A, B, eps, GX, GU, Outs, factors, Zins,
                       hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases):
     """The adjoint of _rollout_forward: per step backwards, the algebra's adjoint (into each
@@ -955,10 +956,10 @@ def _rollout_backward(gemm_address, kind, n_layers, weights, table, hidden_offse
                 delta = _steps_block(deltas, hidden_offsets[layer], T, N, width)[t]
                 W = _block(weights, w_offset, width, inputs)
                 if layer == first:
-                    gemm(gemm_address, delta, W, zbars[p], False, False, 0.0)
+                    gemm(gemm_addresses, delta, W, zbars[p], False, False, 0.0)
                 else:  # into the layer below, times tanh' there
                     below = _steps_block(deltas, hidden_offsets[layer - 1], T, N, inputs)[t]
-                    gemm(gemm_address, delta, W, below, False, False, 0.0)
+                    gemm(gemm_addresses, delta, W, below, False, False, 0.0)
                     _times_tanh_derivative(below, _steps_block(hiddens, hidden_offsets[layer - 1], T, N, inputs)[t])
             first += n_layers[p]
         _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t)
@@ -972,12 +973,13 @@ def _rollout_backward(gemm_address, kind, n_layers, weights, table, hidden_offse
                 below = Zins[p].reshape(T * N, inputs)
             else:
                 below = _block(hiddens, hidden_offsets[layer - 1], T * N, inputs)
-            gemm(gemm_address, delta, below, _block(grad_weights, w_offset, width, inputs), True, False, 0.0)
-            for k in range(width):
-                grad_biases[b_offset + k] = 0.0
+            gemm(gemm_addresses, delta, below, _block(grad_weights, w_offset, width, inputs), True, False, 0.0)
+            grad_b = np.zeros(width)  # summed in float64 over T·N rows, whatever the layers' dtype
             for r in range(T * N):
                 for k in range(width):
-                    grad_biases[b_offset + k] += delta[r, k]
+                    grad_b[k] += delta[r, k]
+            for k in range(width):
+                grad_biases[b_offset + k] = grad_b[k]
         first += n_layers[p]
 
 
@@ -1010,7 +1012,7 @@ class _CompiledRollout(torch.autograd.Function):
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        ok = _rollout_forward(routines.gemm(dtype), routines.tanh64, arrays.kind, arrays.n_layers, weights, biases,
+        ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, weights, biases,
                               table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
                               arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
                               arrays.prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors)
@@ -1037,7 +1039,7 @@ class _CompiledRollout(torch.autograd.Function):
                             for h in heads)
         zbars = tuple(np.empty((N, z.shape[2]), dtype) for z in Zins)
         grad_weights, grad_biases = np.empty_like(weights), np.empty(int(table[:, 1].sum()), dtype)
-        _rollout_backward(native.ROUTINES.gemm(dtype), arrays.kind, arrays.n_layers, weights, table, layer_offsets,
+        _rollout_backward(native.ROUTINES.gemms, arrays.kind, arrays.n_layers, weights, table, layer_offsets,
                           arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
                           arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
                           factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
