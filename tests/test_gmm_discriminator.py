@@ -105,7 +105,8 @@ def test_compiled_log_density_matches_the_torch_graph_with_its_gradient():
 @pytest.mark.parametrize("portable", [False, True], ids=["found routines", "portable routines"])
 def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monkeypatch, portable):
     """The E-step's densities and the statistics are products over the points' monomials (one
-    gemm each): against scipy's densities and numpy's weighted sums, with either BLAS."""
+    gemm each), the log-density's gradient one product over the components: against scipy's
+    densities, numpy's weighted sums and the torch graph's gradient, with either BLAS."""
     from gamp_drake.dynamics import native
     if portable:
         monkeypatch.setattr(native, "ROUTINES", native.Routines.portable())
@@ -121,3 +122,7 @@ def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monk
     np.testing.assert_allclose(s1[0], resp.T @ x, rtol=1e-11, atol=1e-14)
     np.testing.assert_allclose(s2[0], np.einsum("nk,ni,nj->kij", resp, x, x), rtol=1e-11, atol=1e-13)
     assert float(ll[0]) == pytest.approx(float(np.log(joint.sum(1)).mean()), abs=1e-10)
+    compiled, graph = (torch.tensor(x[:60], requires_grad=True) for _ in range(2))
+    gmm.log_prob(compiled).sum().backward()
+    gmm.log_prob(graph, compiled=False).sum().backward()
+    np.testing.assert_allclose(compiled.grad.numpy(), graph.grad.numpy(), rtol=1e-9, atol=1e-11)

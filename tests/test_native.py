@@ -105,12 +105,14 @@ def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision)
     """The compiled rollout's states and gradients do not depend on where gemm and tanh come from
     (to rounding: the two BLAS sum in different orders)."""
     torch.manual_seed(0)
-    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))], 2,
+    fixed = FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2,
                                                 hidden=(16, 16))
     dynamics = DoubleIntegrator(2, 0.05)
     g = torch.Generator().manual_seed(1)
     xi0 = torch.randn(5, 4, generator=g, dtype=torch.float64).numpy()
-    eps, eta = torch.randn(12, 5, 2, generator=g, dtype=torch.float64), torch.randn(12, 5, 2, generator=g, dtype=torch.float64)
+    eps = torch.randn(12, 5, 2, generator=g, dtype=torch.float64)
+    eta = torch.randn(12, 5, 2, generator=g, dtype=torch.float64)
     sigma = torch.full((5,), 0.1, dtype=torch.float64)
     results = []
     for routines in ROUTINE_SETS.values():

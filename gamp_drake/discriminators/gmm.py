@@ -88,8 +88,8 @@ def _responsibilities(model, b: int, xb):
     scalar and cost most of an E-step)."""
     K, N = model.log_weights.shape[1], xb.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    _shifted_log_densities(native.ROUTINES.gemms, xb, model.log_weights[b], model._precision[b], model._precision_mean[b], model._const[b],
-                           r, top)
+    _shifted_log_densities(native.ROUTINES.gemms, xb, model.log_weights[b], model._precision[b],
+                           model._precision_mean[b], model._const[b], r, top)
     np.exp(r, out=r)
     _drop_far_components(r, total)
     return r, top, total
@@ -126,29 +126,29 @@ def _statistics_kernel(gemm_addresses, xb, r, top, total, s0, s1, s2):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _log_prob_kernel(xb, r, top, total, precision, precision_mean, out, grad):
+def _log_prob_kernel(gemm_addresses, xb, r, top, total, precision, precision_mean, out, grad):
     """log q(x) = top + log Σ_k r_k into out (N,) and its gradient Σ_k r_k (P_k μ_k − P_k x) / Σ_k r_k
-    into grad (N, D), from the unnormalized responsibilities r (K, N) of points xb (D, N)."""
+    into grad (N, D), from the unnormalized responsibilities r (K, N) of points xb (D, N): the
+    responsibility-weighted P_k μ_k and P_k of every point in one product (N, K) × (K, D + D²), then
+    one D × D product per point."""
     D, N = xb.shape
     K = r.shape[0]
-    g = np.zeros((D, N))
-    Px = np.empty(N)
+    coef = np.empty((K, D + D * D))
     for k in range(K):
         for i in range(D):
-            pm = precision_mean[k, i]
-            for n in range(N):
-                Px[n] = pm
+            coef[k, i] = precision_mean[k, i]
             for j in range(D):
-                pij = precision[k, i, j]
-                for n in range(N):
-                    Px[n] -= pij * xb[j, n]
-            for n in range(N):
-                g[i, n] += r[k, n] * Px[n]
+                coef[k, D + i * D + j] = precision[k, i, j]
+    mixed = np.empty((N, D + D * D))
+    gemm(gemm_addresses, r, coef, mixed, True, False, 0.0)
     for n in range(N):
         out[n] = top[n] + np.log(total[n])
         inv = 1.0 / total[n]
         for i in range(D):
-            grad[n, i] = g[i, n] * inv
+            g = mixed[n, i]
+            for j in range(D):
+                g -= mixed[n, D + i * D + j] * xb[j, n]
+            grad[n, i] = g * inv
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
@@ -200,7 +200,8 @@ class _CompiledLogProb(torch.autograd.Function):
         out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
         for b, xb in enumerate(_points_innermost(xs)):
             r, top, total = _responsibilities(model, b, xb)
-            _log_prob_kernel(xb, r, top, total, model._precision[b], model._precision_mean[b], out[b], grad[b])
+            _log_prob_kernel(native.ROUTINES.gemms, xb, r, top, total, model._precision[b], model._precision_mean[b],
+                             out[b], grad[b])
         ctx.grad = grad
         return torch.from_numpy(out)
 

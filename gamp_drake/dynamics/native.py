@@ -63,7 +63,8 @@ class Routines:
                     continue
                 try:
                     lib = ctypes.CDLL(str(path))
-                    addresses = [ctypes.cast(getattr(lib, s), ctypes.c_void_p).value for s in ("sgemm_", "dgemm_", "vmdTanh")]
+                    addresses = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value
+                                 for symbol in ("sgemm_", "dgemm_", "vmdTanh")]
                 except (OSError, AttributeError):
                     continue
                 return Routines(*addresses, "mkl")
@@ -107,8 +108,8 @@ def _call_gemm(typingctx, address, trans_a, trans_b, m, n, k, alpha, a, lda, b, 
         ref = lambda i, to: _by_reference(context, builder, llargs[i], t[i], to)
         data = lambda i: _data_pointer(context, builder, llargs[i], t[i])
         i32, char, dtype = types.int32, types.uint8, t[12].dtype
-        values = [ref(1, char), ref(2, char), ref(3, i32), ref(4, i32), ref(5, i32), ref(6, dtype), data(7), ref(8, i32),
-                  data(9), ref(10, i32), ref(11, dtype), data(12), ref(13, i32)]
+        values = [ref(1, char), ref(2, char), ref(3, i32), ref(4, i32), ref(5, i32), ref(6, dtype), data(7),
+                  ref(8, i32), data(9), ref(10, i32), ref(11, dtype), data(12), ref(13, i32)]
         pointer = ir.IntType(8).as_pointer()
         function = builder.inttoptr(llargs[0], ir.FunctionType(ir.VoidType(), [pointer] * 13).as_pointer())
         builder.call(function, values)

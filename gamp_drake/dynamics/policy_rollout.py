@@ -861,7 +861,8 @@ class _PolicyArrays:
                 table[k, 0] = table[k - 1, 0] + table[k - 1, 1] * table[k - 1, 2]
                 table[k, 3] = table[k - 1, 3] + table[k - 1, 1]
             table[k, 1:3] = out, inp
-        weights = np.concatenate([layer.weight.detach().numpy().ravel() for layer in linears]).astype(self.network_dtype)
+        weights = np.concatenate([layer.weight.detach().numpy().ravel() for layer in linears])
+        weights = weights.astype(self.network_dtype)
         biases = np.concatenate([layer.bias.detach().numpy() for layer in linears]).astype(self.network_dtype)
         return weights, biases, table
 
