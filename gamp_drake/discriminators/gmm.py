@@ -20,32 +20,33 @@ _FAR_GAP = -36.0  # components this many nats below a point's best carry < 3e-16
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _point_features(xb):
-    """The monomials of points xb (D, N) up to degree two, (1 + D + D(D+1)/2, N): rows 1, x_i, then
-    x_i x_j for j ≤ i. A Gaussian's log-density and a mixture's sufficient statistics are both
-    linear in them, so that each becomes one matrix product over all points and components."""
-    D, N = xb.shape
+def _point_features(x):
+    """The monomials of points x (N, D) up to degree two, points innermost, (1 + D + D(D+1)/2, N):
+    rows 1, x_i (the points themselves), then x_i x_j for j ≤ i. A Gaussian's log-density and a
+    mixture's sufficient statistics are both linear in them, so that each becomes one matrix
+    product over all points and components; every kernel below reads the points from them."""
+    N, D = x.shape
     phi = np.empty((1 + D + D * (D + 1) // 2, N))
     phi[0] = 1.0
-    row = 1 + D
     for i in range(D):
         for n in range(N):
-            phi[1 + i, n] = xb[i, n]
+            phi[1 + i, n] = x[n, i]
+    row = 1 + D
+    for i in range(D):
         for j in range(i + 1):
             for n in range(N):
-                phi[row, n] = xb[i, n] * xb[j, n]
+                phi[row, n] = phi[1 + i, n] * phi[1 + j, n]
             row += 1
     return phi
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _shifted_log_densities(gemm_addresses, xb, log_w, precision, precision_mean, const, logp, top):
-    """For points xb (D, N) (points innermost: the loops vectorize) of one mixture: logp (K, N) ←
+def _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean, const, logp, top):
+    """For points of monomials phi (_point_features) of one mixture: logp (K, N) ←
     log w_k + log N(x; μ_k, Σ_k) − top, at least _FAR_GAP − 1, top (N) the best component's.
-    log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x is linear in _point_features: one product (K, F) × (F, N)."""
-    D, N = xb.shape
-    K = log_w.shape[0]
-    phi = _point_features(xb)
+    log w_k + c_k + xᵀ P_k μ_k − ½ xᵀ P_k x is linear in them: one product (K, F) × (F, N)."""
+    K, D = precision_mean.shape
+    N = phi.shape[1]
     coef = np.empty((K, phi.shape[0]))
     for k in range(K):
         coef[k, 0] = log_w[k] + const[k]
@@ -82,13 +83,13 @@ def _drop_far_components(r, total):
             total[n] += r[k, n]
 
 
-def _responsibilities(model, b: int, xb):
+def _responsibilities(model, b: int, phi):
     """Unnormalized responsibilities r (K, N) = exp(log w_k p_k(x) − top), top (N) and Σ_k r (N)
-    of mixture b for points xb (D, N). The exponentials are numpy's (vectorized; numba's exp is
+    of mixture b for points of monomials phi (F, N). The exponentials are numpy's (vectorized; numba's exp is
     scalar and cost most of an E-step)."""
-    K, N = model.log_weights.shape[1], xb.shape[1]
+    K, N = model.log_weights.shape[1], phi.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    _shifted_log_densities(native.ROUTINES.gemms, xb, model.log_weights[b], model._precision[b],
+    _shifted_log_densities(native.ROUTINES.gemms, phi, model.log_weights[b], model._precision[b],
                            model._precision_mean[b], model._const[b], r, top)
     np.exp(r, out=r)
     _drop_far_components(r, total)
@@ -96,12 +97,12 @@ def _responsibilities(model, b: int, xb):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _statistics_kernel(gemm_addresses, xb, r, top, total, s0, s1, s2):
-    """From the unnormalized responsibilities r (K, N) of points xb (D, N): s0 = Σ r / N,
+def _statistics_kernel(gemm_addresses, phi, r, top, total, s0, s1, s2):
+    """From the unnormalized responsibilities r (K, N) of points of monomials phi (F, N): s0 = Σ r / N,
     s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place), all three as one product
-    of r with the points' _point_features; returns the mean log-likelihood."""
-    D, N = xb.shape
-    K = r.shape[0]
+    of r with phi; returns the mean log-likelihood."""
+    K, N = r.shape
+    D = s1.shape[1]
     acc = 0.0
     scale = np.empty(N)
     for n in range(N):
@@ -110,7 +111,6 @@ def _statistics_kernel(gemm_addresses, xb, r, top, total, s0, s1, s2):
     for k in range(K):
         for n in range(N):
             r[k, n] *= scale[n]  # now r_nk / N
-    phi = _point_features(xb)
     sums = np.empty((K, phi.shape[0]))
     gemm(gemm_addresses, r, phi, sums, False, True, 0.0)
     for k in range(K):
@@ -126,13 +126,13 @@ def _statistics_kernel(gemm_addresses, xb, r, top, total, s0, s1, s2):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _log_prob_kernel(gemm_addresses, xb, r, top, total, precision, precision_mean, out, grad):
+def _log_prob_kernel(gemm_addresses, phi, r, top, total, precision, precision_mean, out, grad):
     """log q(x) = top + log Σ_k r_k into out (N,) and its gradient Σ_k r_k (P_k μ_k − P_k x) / Σ_k r_k
-    into grad (N, D), from the unnormalized responsibilities r (K, N) of points xb (D, N): the
+    into grad (N, D), from the unnormalized responsibilities r (K, N) of points of monomials phi: the
     responsibility-weighted P_k μ_k and P_k of every point in one product (N, K) × (K, D + D²), then
     one D × D product per point."""
-    D, N = xb.shape
-    K = r.shape[0]
+    K, N = r.shape
+    D = precision_mean.shape[1]
     coef = np.empty((K, D + D * D))
     for k in range(K):
         for i in range(D):
@@ -147,7 +147,7 @@ def _log_prob_kernel(gemm_addresses, xb, r, top, total, precision, precision_mea
         for i in range(D):
             g = mixed[n, i]
             for j in range(D):
-                g -= mixed[n, D + i * D + j] * xb[j, n]
+                g -= mixed[n, D + i * D + j] * phi[1 + j, n]
             grad[n, i] = g * inv
 
 
@@ -198,9 +198,9 @@ class _CompiledLogProb(torch.autograd.Function):
             raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
         xs = x.detach().numpy()
         out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
-        for b, xb in enumerate(_points_innermost(xs)):
-            r, top, total = _responsibilities(model, b, xb)
-            _log_prob_kernel(native.ROUTINES.gemms, xb, r, top, total, model._precision[b], model._precision_mean[b],
+        for b, phi in enumerate(_monomials(xs)):
+            r, top, total = _responsibilities(model, b, phi)
+            _log_prob_kernel(native.ROUTINES.gemms, phi, r, top, total, model._precision[b], model._precision_mean[b],
                              out[b], grad[b])
         ctx.grad = grad
         return torch.from_numpy(out)
@@ -246,9 +246,9 @@ class BatchedGMM:
         model = cls.__new__(cls)
         model.reg = np.asarray(reg, float)
         model._init_by_kmeans(x, int(n_components), generator)
-        points = _points_innermost(x)
+        monomials = _monomials(x)
         for _ in range(iterations):
-            model._em_step(points)
+            model._em_step(monomials)
         return model
 
     def reinitialize(self, x, generator: torch.Generator | None = None) -> "BatchedGMM":
@@ -269,25 +269,24 @@ class BatchedGMM:
     def statistics(self, x):
         """Sufficient statistics of x (B, N, D) under the current model, and its mean
         log-likelihood (B,)."""
-        return self._statistics(_points_innermost(_batched(x)))
+        return self._statistics(_monomials(_batched(x)))
 
-    def _statistics(self, points):
-        """statistics() of each mixture's points (D, N) (_points_innermost)."""
-        B, (D, N) = len(points), points[0].shape
-        K = self.means.shape[1]
+    def _statistics(self, monomials):
+        """statistics() of each mixture's points, given as their monomials (_monomials)."""
+        B, (K, D) = len(monomials), self.means.shape[1:]
         s0, s1, s2 = np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))
         ll = np.empty(B)
-        for b, xb in enumerate(points):
-            r, top, total = _responsibilities(self, b, xb)
-            ll[b] = _statistics_kernel(native.ROUTINES.gemms, xb, r, top, total, s0[b], s1[b], s2[b])
+        for b, phi in enumerate(monomials):
+            r, top, total = _responsibilities(self, b, phi)
+            ll[b] = _statistics_kernel(native.ROUTINES.gemms, phi, r, top, total, s0[b], s1[b], s2[b])
         return (s0, s1, s2), ll
 
     def em_step(self, x) -> np.ndarray:
         """One EM step on x (B, N, D); returns the mean log-likelihood before the step (B,)."""
-        return self._em_step(_points_innermost(_batched(x)))
+        return self._em_step(_monomials(_batched(x)))
 
-    def _em_step(self, points) -> np.ndarray:
-        stats, ll = self._statistics(points)
+    def _em_step(self, monomials) -> np.ndarray:
+        stats, ll = self._statistics(monomials)
         self._set(*self._from_statistics(*stats))
         return ll
 
@@ -296,9 +295,9 @@ class BatchedGMM:
         blended as memory · (previous) + (1 − memory) · (new)."""
         if not 0.0 <= memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {memory}")
-        points = _points_innermost(_batched(x))  # checked and laid out once for all the steps
+        monomials = _monomials(_batched(x))  # checked and laid out once for all the steps
         for _ in range(iterations):
-            stats, _ = self._statistics(points)
+            stats, _ = self._statistics(monomials)
             if self._stats is not None and memory > 0:
                 stats = tuple(memory * old + (1 - memory) * new for old, new in zip(self._stats, stats))
             self._stats = stats
@@ -367,9 +366,10 @@ def kmeans(x, k: int, iterations: int = 50, generator: torch.Generator | None = 
     return centres, onehot
 
 
-def _points_innermost(x) -> list[np.ndarray]:
-    """Each mixture's points of x (B, N, D) as a contiguous (D, N) array: the kernels' layout."""
-    return [np.ascontiguousarray(xb.T) for xb in x]
+def _monomials(x) -> list[np.ndarray]:
+    """Each mixture's points of x (B, N, D) as their monomials (F, N) (_point_features): what the
+    kernels read, computed once for all the EM steps on one set of points."""
+    return [_point_features(xb) for xb in x]
 
 
 def _batched(x) -> np.ndarray:

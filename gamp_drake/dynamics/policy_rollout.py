@@ -896,8 +896,8 @@ def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, bias
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
     the head's output in float64 into Outs[p][t]) and the step's algebra (_step_forward).
     weights, biases, table: _PolicyArrays.layers(); hiddens: a (T, N, out) slot for every layer's
-    output in order, packed, the k-th at hidden_offsets[k]: the hidden layers' tanh outputs (the
-    heads' slots go unused here; the adjoint's deltas share the layout). False if a precision was
+    output in order, packed, the k-th at hidden_offsets[k]: the hidden layers' tanh outputs and the
+    heads' products before their bias (the adjoint's deltas share the layout). False if a precision was
     not positive definite (the later steps are not run)."""
     T, N, _ = eps.shape
     for t in range(T):
@@ -913,7 +913,7 @@ def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, bias
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
-            head = np.empty((N, width), below.dtype)
+            head = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]  # the head's slot, before its bias
             gemm(gemm_addresses, below, _block(weights, w_offset, width, inputs), head, False, True, 0.0)
             out = Outs[p][t]
             for i in range(N):
