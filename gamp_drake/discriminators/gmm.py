@@ -196,13 +196,7 @@ class _CompiledLogProb(torch.autograd.Function):
         B, _, D = model.means.shape
         if x.ndim != 3 or x.shape[0] != B or x.shape[2] != D:
             raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
-        xs = x.detach().numpy()
-        out, grad = np.empty(xs.shape[:2]), np.empty(xs.shape)
-        for b, phi in enumerate(_monomials(xs)):
-            r, top, total = _responsibilities(model, b, phi)
-            _log_prob_kernel(native.ROUTINES.gemms, phi, r, top, total, model._precision[b], model._precision_mean[b],
-                             out[b], grad[b])
-        ctx.grad = grad
+        out, ctx.grad = model.log_prob_and_gradient(x.detach().numpy())
         return torch.from_numpy(out)
 
     @staticmethod
@@ -246,7 +240,7 @@ class BatchedGMM:
         model = cls.__new__(cls)
         model.reg = np.asarray(reg, float)
         model._init_by_kmeans(x, int(n_components), generator)
-        monomials = _monomials(x)
+        monomials = point_monomials(x)
         for _ in range(iterations):
             model._em_step(monomials)
         return model
@@ -269,10 +263,10 @@ class BatchedGMM:
     def statistics(self, x):
         """Sufficient statistics of x (B, N, D) under the current model, and its mean
         log-likelihood (B,)."""
-        return self._statistics(_monomials(_batched(x)))
+        return self._statistics(point_monomials(_batched(x)))
 
     def _statistics(self, monomials):
-        """statistics() of each mixture's points, given as their monomials (_monomials)."""
+        """statistics() of each mixture's points, given as their monomials (point_monomials)."""
         B, (K, D) = len(monomials), self.means.shape[1:]
         s0, s1, s2 = np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))
         ll = np.empty(B)
@@ -283,7 +277,7 @@ class BatchedGMM:
 
     def em_step(self, x) -> np.ndarray:
         """One EM step on x (B, N, D); returns the mean log-likelihood before the step (B,)."""
-        return self._em_step(_monomials(_batched(x)))
+        return self._em_step(point_monomials(_batched(x)))
 
     def _em_step(self, monomials) -> np.ndarray:
         stats, ll = self._statistics(monomials)
@@ -295,7 +289,7 @@ class BatchedGMM:
         blended as memory · (previous) + (1 − memory) · (new)."""
         if not 0.0 <= memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {memory}")
-        monomials = _monomials(_batched(x))  # checked and laid out once for all the steps
+        monomials = point_monomials(_batched(x))  # checked and laid out once for all the steps
         for _ in range(iterations):
             stats, _ = self._statistics(monomials)
             if self._stats is not None and memory > 0:
@@ -324,6 +318,18 @@ class BatchedGMM:
         quad = ((x @ P).reshape(B, N, K, D) * x.unsqueeze(2)).sum(-1)
         return (-0.5 * quad + x @ torch.from_numpy(self._precision_mean).transpose(1, 2)
                 + torch.from_numpy(self._const).unsqueeze(1))
+
+    def log_prob_and_gradient(self, x, monomials=None):
+        """log q(x) (B, N) and its gradient in x (B, N, D), numpy, for points x (B, N, D) in one
+        compiled pass per mixture; monomials: x's, from point_monomials(x) (shared by the
+        mixtures that score the same points)."""
+        x = np.asarray(x, dtype=np.float64)
+        out, grad = np.empty(x.shape[:2]), np.empty(x.shape)
+        for b, phi in enumerate(point_monomials(x) if monomials is None else monomials):
+            r, top, total = _responsibilities(self, b, phi)
+            _log_prob_kernel(native.ROUTINES.gemms, phi, r, top, total, self._precision[b], self._precision_mean[b],
+                             out[b], grad[b])
+        return out, grad
 
     def log_prob(self, x, compiled: bool = True):
         """log q(x) (B, N) (or (N,) for unbatched x), torch, differentiable in x: one compiled
@@ -366,10 +372,10 @@ def kmeans(x, k: int, iterations: int = 50, generator: torch.Generator | None = 
     return centres, onehot
 
 
-def _monomials(x) -> list[np.ndarray]:
+def point_monomials(x) -> list[np.ndarray]:
     """Each mixture's points of x (B, N, D) as their monomials (F, N) (_point_features): what the
-    kernels read, computed once for all the EM steps on one set of points."""
-    return [_point_features(xb) for xb in x]
+    kernels read, computed once per set of points for all the EM steps and mixtures on them."""
+    return [_point_features(np.ascontiguousarray(xb, dtype=np.float64)) for xb in x]
 
 
 def _batched(x) -> np.ndarray:

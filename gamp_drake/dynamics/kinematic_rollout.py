@@ -623,7 +623,7 @@ def kinematic_rollout_supports(policy, dynamics) -> bool:
     subclass may compute something else)."""
     from ..policies.task_product import TimeProductOfPolicies
     from .double_integrator import DoubleIntegrator
-    from .policy_rollout import _affine_map_types
+    from ..taskspaces.affine import is_affine
     if type(policy) is not TimeProductOfPolicies or type(dynamics) is not DoubleIntegrator:
         return False
     n = policy.control_dim
@@ -635,7 +635,7 @@ def kinematic_rollout_supports(policy, dynamics) -> bool:
             if m.velocity != "angular" or m.chain.n_joints != n:
                 return False
             chains.append(m.chain)
-        elif type(m) not in _affine_map_types() or m.dim != n:
+        elif not is_affine(m) or m.dim != n:
             return False
     return all(c is chains[0] or c.config() == chains[0].config() for c in chains)
 
@@ -644,6 +644,7 @@ class _MapArrays:
     """The task maps' per-sample data for the kernels: affine (J, offset), pose (R_l, p_o, R_a)."""
 
     def __init__(self, policy, contexts, n_samples: int):
+        from ..taskspaces.affine import affine_terms
         P, n = len(policy.task_maps), policy.control_dim
         dims = [m.dim for m in policy.task_maps]
         self.dmax = max(dims)
@@ -660,14 +661,8 @@ class _MapArrays:
         pose_chain = None
         for j, m in enumerate(policy.task_maps):
             if self.kinds[j] == AFFINE:
-                cache = {}
-                for i in range(N):
-                    key = None if ctx is None else ctx[i].tobytes()
-                    if key not in cache:
-                        cache[key] = m.affine(None if ctx is None else torch.as_tensor(ctx[i]))
-                    J, offset = cache[key]
-                    self.JA[j, i, :m.dim] = J
-                    self.off[j, i, :m.dim] = offset
+                (J,), (offset,) = affine_terms([m], ctx, N, n)
+                self.JA[j, :, :m.dim], self.off[j, :, :m.dim] = J, offset
                 continue
             pose_chain = m.chain
             R_ref = m.R_ref.numpy()

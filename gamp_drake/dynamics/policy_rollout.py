@@ -795,19 +795,15 @@ def _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t):
 # The torch side.
 
 
-def _affine_map_types():
-    from ..taskspaces.maps import FixedFrameMap, IdentityMap, ObjectFrameMap
-    return (IdentityMap, FixedFrameMap, ObjectFrameMap)
-
-
 def _experts_of(policy):
     """(kind, experts) of a policy the compiled rollout runs, or None. kind: 0 an MLP policy,
     1 a product over [x, ẋ] (acceleration or force control), 2 a product under velocity control."""
     from ..policies import MLPGaussianPolicy, ProductOfPolicies
+    from ..taskspaces.affine import is_affine
     if isinstance(policy, MLPGaussianPolicy):
         return 0, [policy]
     if isinstance(policy, ProductOfPolicies) and all(isinstance(e, MLPGaussianPolicy) for e in policy.experts) \
-            and all(type(m) in _affine_map_types() for m in policy.task_maps):
+            and all(is_affine(m) for m in policy.task_maps):
         return (2 if policy.control == "velocity" else 1), list(policy.experts)
     return None
 
@@ -870,11 +866,8 @@ class _PolicyArrays:
         """Per-sample (J_p (N, d_p, d), offset_p (N, d_p)) of the product's affine maps."""
         if self.kind == 0:
             return (np.zeros((N, 1, 1)),), (np.zeros((N, 1)),)
-        ctx = None if context is None else torch.as_tensor(context, dtype=torch.float64).expand(N, -1)
-        zero = torch.zeros((N, d), dtype=torch.float64)
-        Js = tuple(np.ascontiguousarray(m.jacobian(zero, ctx).numpy()) for m in self.maps)
-        offsets = tuple(np.ascontiguousarray(m(zero, ctx).numpy()) for m in self.maps)
-        return Js, offsets
+        from ..taskspaces.affine import affine_terms
+        return affine_terms(self.maps, context, N, d)
 
 
 @numba.njit(cache=True, inline="always")

@@ -17,8 +17,11 @@ import torch
 
 from ..data.chunks import sample_chunks
 from ..discriminators import BatchedGMM, NeuralDiscriminator, NeuralDiscriminatorConfig, generator_loss
+from ..discriminators.gmm import point_monomials
+from ..discriminators.loss import generator_loss_and_step_weights
 from ..dynamics.policy_rollout import NETWORK_PRECISIONS, compiled_rollout_supports, rollout_compiled
 from ..dynamics.rollout import rollout_policy
+from ..taskspaces.affine import add_affine_features_adjoint, affine_features, affine_terms, is_affine
 from ..taskspaces.maps import IdentityMap, task_space_states
 from .loop import TrainingLoop, adam
 
@@ -45,7 +48,9 @@ class ChunkedConfig:
     learning_rate: float = 1e-3
     grad_clip: float = 10.0
     seed: int = 0
-    compiled: bool = True            # the compiled rollout and adjoint where the policy allows it
+    # The compiled rollout and adjoint where the policy allows it, and the discriminator's side
+    # (features, log-densities, loss and their gradient) compiled where every map is affine.
+    compiled: bool = True
     # The compiled rollout's layers: float32 errs ~1e-7 relative in the gradient, far below its
     # sampling noise, at ~3/4 of float64's iteration time; "float64" matches the torch graph to rounding.
     network_precision: str = "float32"
@@ -133,6 +138,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.policy, self.dynamics, self.demos = policy, dynamics, demos
         self.velocity_control = dynamics.state_dim == dynamics.control_dim
         self.maps = list(discriminator_maps) if discriminator_maps else [IdentityMap(dynamics.dim)]
+        self.feature_layout = "velocity" if self.velocity_control else self.config.features
+        self.compiled_features = self.config.compiled and all(is_affine(m) for m in self.maps)
         self.optimizer = adam(policy.parameters(), self.config.learning_rate)
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)
@@ -197,7 +204,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         """Stochastic EM of each q_samples on the new samples' features (detached); k-means
         re-initialization at the first and every `reinit_every`-th iteration."""
         cfg = self.config
-        points = [z.detach().reshape(-1, z.shape[-1]).numpy() for z in z_samples]
+        points = [np.asarray(z.detach() if isinstance(z, torch.Tensor) else z).reshape(-1, z.shape[-1])
+                  for z in z_samples]
         if cfg.q_samples_points is not None and cfg.q_samples_points < len(points[0]):
             pick = self.rng.choice(len(points[0]), cfg.q_samples_points, replace=False)
             points = [x[pick] for x in points]
@@ -227,23 +235,72 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         states, commands = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
         if not torch.isfinite(states).all():
             return self.reject_step("the rollouts diverged to non-finite states")
-        context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
-            (cfg.chunk_length,) + chunks.context.shape)
-        z = self.features(states, context, commands)  # each (T, N, D_p)
+        if self.compiled_features:
+            Js, offsets = affine_terms(self.maps, chunks.context, cfg.n_chunks, self.dynamics.dim)
+            X, U = states.detach().numpy(), commands.detach().numpy()
+            z = [affine_features(X, U, J, offset, self.feature_layout) for J, offset in zip(Js, offsets)]
+        else:
+            context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
+                (cfg.chunk_length,) + chunks.context.shape)
+            z = self.features(states, context, commands)  # each (T, N, D_p)
         try:
             self.train_discriminator(z)
         except np.linalg.LinAlgError:  # samples so spread (or collapsed) that no GMM fits them
             self.q_samples = None
             return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
+        if self.compiled_features:
+            return self._descend_compiled(chunks, states, commands, z, Js, offsets)
         loss = generator_loss(self.log_densities(z, self.q_data), self.log_densities(z, self.q_samples),
                               "mean", time_axis=0)
         if self.neural is not None:
-            samples = torch.cat(z, -1).transpose(0, 1)  # (N, T, D)
             real = self.features(torch.as_tensor(chunks.state).transpose(0, 1), context,
                                  torch.as_tensor(chunks.control).transpose(0, 1))
             try:
-                self.neural.train_step(torch.cat(real, -1).transpose(0, 1), samples)
+                neural_loss = self._neural_loss(torch.cat(real, -1).transpose(0, 1), torch.cat(z, -1).transpose(0, 1))
             except FloatingPointError as exc:
                 return self.reject_step(str(exc))
-            loss = loss - self.neural.log_d(samples).mean()
+            loss = loss + neural_loss
         return self.descend(loss, list(self.policy.parameters()), cfg.grad_clip)
+
+    def _neural_loss(self, real, samples):
+        """One training step of D_φ on the demo chunks `real` against `samples` (N, T, D), then
+        −mean log D_φ(samples), differentiable in samples (eq. 8's second factor)."""
+        self.neural.train_step(real, samples)
+        return -self.neural.log_d(samples).mean()
+
+    def _descend_compiled(self, chunks, states, commands, z, Js, offsets) -> float:
+        """The rest of step() with the discriminator's side outside autograd: the mixtures'
+        log-densities with their gradients (one compiled pass per space and mixture, the points'
+        monomials shared), the loss's closed form, the features' adjoint; then one backward call
+        from dloss/d(states, commands) into the rollout. The same loss and gradient as the torch
+        graph of the other branch, to rounding."""
+        T, N = states.shape[:2]
+        log_data, log_samples, gradients = np.zeros((T, N)), np.zeros((T, N)), []
+        for zp, data_model, samples_model in zip(z, self.q_data, self.q_samples):
+            points = zp.reshape(1, T * N, zp.shape[-1])
+            monomials = point_monomials(points)
+            a, grad_a = data_model.log_prob_and_gradient(points, monomials)
+            b, grad_b = samples_model.log_prob_and_gradient(points, monomials)
+            log_data += a.reshape(T, N)
+            log_samples += b.reshape(T, N)
+            gradients.append((grad_a.reshape(zp.shape), grad_b.reshape(zp.shape)))
+        loss, w_data, w_samples = generator_loss_and_step_weights(log_data, log_samples, "mean", time_axis=0)
+        grad_z = [w_data[..., None] * grad_a + w_samples[..., None] * grad_b for grad_a, grad_b in gradients]
+        if self.neural is not None:
+            X, U = chunks.state.transpose(1, 0, 2), chunks.control.transpose(1, 0, 2)
+            real = np.concatenate([affine_features(X, U, J, offset, self.feature_layout)
+                                   for J, offset in zip(Js, offsets)], -1)
+            leaves = [torch.from_numpy(zp).requires_grad_() for zp in z]
+            try:
+                neural_loss = self._neural_loss(torch.from_numpy(real).transpose(0, 1),
+                                                torch.cat(leaves, -1).transpose(0, 1))
+            except FloatingPointError as exc:
+                return self.reject_step(str(exc))
+            loss += float(neural_loss.detach())
+            grad_z = [g + leaf_grad.numpy() for g, leaf_grad in zip(grad_z, torch.autograd.grad(neural_loss, leaves))]
+        grad_states, grad_commands = np.zeros(states.shape), np.zeros(commands.shape)
+        for g, J in zip(grad_z, Js):
+            add_affine_features_adjoint(g, J, self.feature_layout, grad_states, grad_commands)
+        return self.descend(loss, list(self.policy.parameters()), self.config.grad_clip,
+                            backward=lambda: torch.autograd.backward(
+                                (states, commands), (torch.from_numpy(grad_states), torch.from_numpy(grad_commands))))

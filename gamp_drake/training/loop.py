@@ -101,16 +101,18 @@ class TrainingLoop:
         return self.history
 
     # Guarded optimizer steps -------------------------------------------------------------
-    def descend(self, loss, parameters, grad_clip: float) -> float:
+    def descend(self, loss, parameters, grad_clip: float, backward=None) -> float:
         """Backpropagate `loss` and take the optimizer step on `parameters`, unless the loss or a
         gradient is not finite or the step makes a parameter non-finite: then the parameters go
         back to the last good ones (the optimizer's moments restart), the step counts as
-        rejected, and `max_rejected_steps` rejections in a row raise. Returns the loss."""
-        value = float(loss.detach())
+        rejected, and `max_rejected_steps` rejections in a row raise. Returns the loss.
+        backward: a callable that fills the parameters' gradients in place of loss.backward()
+        (for a loss computed outside autograd: then `loss` is its value)."""
+        value = float(loss.detach()) if isinstance(loss, torch.Tensor) else float(loss)
         self.optimizer.zero_grad(set_to_none=True)
         if not np.isfinite(value):
             return self.reject_step(f"the loss is {value}")
-        loss.backward()
+        (backward or loss.backward)()
         grads = [p.grad for p in parameters if p.grad is not None]
         norm = _total_norm(grads)  # NaN or inf if any gradient entry is
         if not np.isfinite(norm):
