@@ -126,3 +126,46 @@ def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monk
     gmm.log_prob(compiled).sum().backward()
     gmm.log_prob(graph, compiled=False).sum().backward()
     np.testing.assert_allclose(compiled.grad.numpy(), graph.grad.numpy(), rtol=1e-9, atol=1e-11)
+
+
+def m_step_reference(stats, reg):
+    """Weights, means and covariances from (Σr, Σr x, Σr x xᵀ) per point, in numpy."""
+    s0, s1, s2 = stats
+    means = s1 / s0[..., None]
+    covs = s2 / s0[..., None, None] - means[..., :, None] * means[..., None, :] + np.diag(reg)
+    return np.log(s0 / s0.sum(-1, keepdims=True)), means, covs
+
+
+@pytest.mark.parametrize("portable", [False, True], ids=["found routines", "portable routines"])
+def test_compiled_em_steps_match_statistics_blended_and_maximized_in_numpy(monkeypatch, portable):
+    """Each mixture's EM steps run in one compiled call (E-step, blend with the kept statistics,
+    M-step, precisions): against the statistics of each step blended and maximized in numpy, for
+    two batched 4-D mixtures, plain EM and stochastic EM with memory, with either exp and BLAS."""
+    from gamp_drake.dynamics import native
+    if portable:
+        monkeypatch.setattr(native, "ROUTINES", native.Routines.portable())
+    rng = np.random.default_rng(5)
+    reg = np.array([1e-3, 2e-3, 1e-3, 5e-3])
+    points = [rng.standard_normal((2, 300, 4)) * np.array([1.0, 0.5, 2.0, 0.3]) + shift for shift in (0.0, 0.4, -0.2)]
+    model = BatchedGMM.fit(points[0], 4, iterations=2, reg=reg, generator=torch.Generator().manual_seed(0))
+    reference = BatchedGMM(model.log_weights, model.means, model.covs, reg=reg)
+    model.em_step(points[0])
+    reference = BatchedGMM(*m_step_reference(reference.statistics(points[0])[0], reg), reg=reg)
+    np.testing.assert_allclose(model.means, reference.means, rtol=1e-12, atol=1e-12)
+    kept = None
+    model.stochastic_update(points[1], memory=0.3).stochastic_update(points[2], memory=0.3, iterations=3)
+    for x in [points[1]] + 3 * [points[2]]:
+        stats, _ = reference.statistics(x)
+        kept = stats if kept is None else tuple(0.3 * old + 0.7 * new for old, new in zip(kept, stats))
+        reference = BatchedGMM(*m_step_reference(kept, reg), reg=reg)
+    for got, expected in ((model.log_weights, reference.log_weights), (model.means, reference.means),
+                          (model.covs, reference.covs)):
+        np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(model.log_prob(torch.tensor(points[2])).numpy(),
+                               reference.log_prob(torch.tensor(points[2])).numpy(), rtol=0, atol=1e-9)
+    # A step whose covariance degenerates raises and leaves the model as it was.
+    before = [a.copy() for a in (model.log_weights, model.means, model.covs, model._stats[0])]
+    with pytest.raises(np.linalg.LinAlgError):
+        model.stochastic_update(np.concatenate([points[2], np.full((2, 1, 4), 1e200)], 1), memory=0.3)
+    for a, b in zip(before, (model.log_weights, model.means, model.covs, model._stats[0])):
+        assert np.array_equal(a, b)

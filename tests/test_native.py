@@ -53,6 +53,23 @@ def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
 
 
 @pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+def test_exp_in_place_is_numpys_to_rounding_with_its_limits(routines):
+    rng = np.random.default_rng(2)
+    y = np.concatenate([30 * rng.standard_normal((7, 40)), np.array([[0.0, -np.inf, np.inf, np.nan, 710.0, -750.0]
+                                                                      + [1.0] * 34])])
+    with np.errstate(over="ignore"):
+        expected = np.exp(y)
+    native.exp_in_place(routines.exp64, y)
+    finite = np.isfinite(expected)
+    np.testing.assert_allclose(y[finite], expected[finite], rtol=4e-16, atol=0)
+    assert y[-1, 0] == 1.0 and y[-1, 1] == 0.0 and y[-1, 2] == np.inf and np.isnan(y[-1, 3])
+    assert y[-1, 4] == np.inf and y[-1, 5] == 0.0
+    strided = np.zeros((4, 6))[:, ::2]  # rows not packed: the compiled loop
+    native.exp_in_place(routines.exp64, strided)
+    assert np.array_equal(strided, np.ones((4, 3)))
+
+
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
 def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
     rng = np.random.default_rng(1)
     y, bias = 4 * rng.standard_normal((64, 150)), rng.standard_normal(150)
@@ -72,9 +89,9 @@ def test_mkl_is_used_where_torch_exports_it():
         lib = ctypes.CDLL(str(library))
         exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_", "vmdTanh"))
     assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    assert (native.ROUTINES.tanh64 != 0) == exported
+    assert (native.ROUTINES.tanh64 != 0) == (native.ROUTINES.exp64 != 0) == exported
     portable = native.Routines.portable()
-    assert portable.provider == "scipy" and portable.tanh64 == 0 and 0 not in portable.gemms
+    assert portable.provider == "scipy" and portable.tanh64 == portable.exp64 == 0 and 0 not in portable.gemms
 
 
 @pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())

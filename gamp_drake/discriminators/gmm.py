@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ..dynamics import native
-from ..dynamics.native import gemm
+from ..dynamics.native import exp_in_place, gemm
 from ..gaussian import LOG_2PI
 from .time_gaussian import _precision_kernel
 
@@ -83,16 +83,23 @@ def _drop_far_components(r, total):
             total[n] += r[k, n]
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _responsibilities_kernel(gemm_addresses, exp_address, phi, log_w, precision, precision_mean, const, r, top, total):
+    """Unnormalized responsibilities r (K, N) = exp(log w_k p_k(x) − top), top (N) and Σ_k r (N) of
+    one mixture for points of monomials phi (F, N). The exponentials are VML's where found
+    (native.exp_in_place: numba's exp is scalar and cost most of an E-step)."""
+    _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean, const, r, top)
+    exp_in_place(exp_address, r)
+    _drop_far_components(r, total)
+
+
 def _responsibilities(model, b: int, phi):
-    """Unnormalized responsibilities r (K, N) = exp(log w_k p_k(x) − top), top (N) and Σ_k r (N)
-    of mixture b for points of monomials phi (F, N). The exponentials are numpy's (vectorized; numba's exp is
-    scalar and cost most of an E-step)."""
+    """_responsibilities_kernel for mixture b of model: (r, top, total)."""
     K, N = model.log_weights.shape[1], phi.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    _shifted_log_densities(native.ROUTINES.gemms, phi, model.log_weights[b], model._precision[b],
-                           model._precision_mean[b], model._const[b], r, top)
-    np.exp(r, out=r)
-    _drop_far_components(r, total)
+    routines = native.ROUTINES
+    _responsibilities_kernel(routines.gemms, routines.exp64, phi, model.log_weights[b], model._precision[b],
+                             model._precision_mean[b], model._const[b], r, top, total)
     return r, top, total
 
 
@@ -188,6 +195,41 @@ def _density_terms_kernel(precision, means, half_logdet, precision_mean, const):
             const[b, k] = -0.5 * quad - half_logdet[b, k] - 0.5 * D * LOG_2PI
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _em_kernel(gemm_addresses, exp_address, phi, iterations, memory, previous, s0, s1, s2, reg, log_w, means, covs,
+               precision, precision_mean, const, log_likelihood):
+    """`iterations` EM steps of one mixture on points of monomials phi, in place on its parameters
+    (log_w (K,), means (K, D), covs (K, D, D)) and the terms its densities read (precision,
+    precision_mean, const). Stochastic EM once `previous`: a step's statistics are blended as
+    memory · (s0, s1, s2) + (1 − memory) · (new) and kept in s0, s1, s2 for the next. The mean
+    log-likelihood before the last step goes into log_likelihood[0]. False (the parameters half
+    updated) if a covariance was not positive definite."""
+    K, D = means.shape
+    N = phi.shape[1]
+    r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
+    n0, n1, n2 = np.empty(K), np.empty((K, D)), np.empty((K, D, D))
+    half_logdet = np.empty(K)
+    for _ in range(iterations):
+        _responsibilities_kernel(gemm_addresses, exp_address, phi, log_w, precision, precision_mean, const, r, top,
+                                 total)
+        log_likelihood[0] = _statistics_kernel(gemm_addresses, phi, r, top, total, n0, n1, n2)
+        keep = memory if previous else 0.0
+        if keep > 0.0:
+            s0[:] = keep * s0 + (1.0 - keep) * n0
+            s1[:] = keep * s1 + (1.0 - keep) * n1
+            s2[:] = keep * s2 + (1.0 - keep) * n2
+        else:
+            s0[:], s1[:], s2[:] = n0, n1, n2
+        previous = True
+        _m_step_kernel(s0.reshape(1, K), s1.reshape(1, K, D), s2.reshape(1, K, D, D), reg, log_w.reshape(1, K),
+                       means.reshape(1, K, D), covs.reshape(1, K, D, D))
+        if not _precision_kernel(covs, precision, half_logdet):
+            return False
+        _density_terms_kernel(precision.reshape(1, K, D, D), means.reshape(1, K, D), half_logdet.reshape(1, K),
+                              precision_mean.reshape(1, K, D), const.reshape(1, K))
+    return True
+
+
 class _CompiledLogProb(torch.autograd.Function):
     """log q(x) (B, N) in one compiled pass; its gradient in x comes out of the same pass."""
 
@@ -240,9 +282,7 @@ class BatchedGMM:
         model = cls.__new__(cls)
         model.reg = np.asarray(reg, float)
         model._init_by_kmeans(x, int(n_components), generator)
-        monomials = point_monomials(x)
-        for _ in range(iterations):
-            model._em_step(monomials)
+        model._run_em(point_monomials(x), iterations)
         return model
 
     def reinitialize(self, x, generator: torch.Generator | None = None) -> "BatchedGMM":
@@ -277,11 +317,29 @@ class BatchedGMM:
 
     def em_step(self, x) -> np.ndarray:
         """One EM step on x (B, N, D); returns the mean log-likelihood before the step (B,)."""
-        return self._em_step(point_monomials(_batched(x)))
+        return self._run_em(point_monomials(_batched(x)), 1)
 
-    def _em_step(self, monomials) -> np.ndarray:
-        stats, ll = self._statistics(monomials)
-        self._set(*self._from_statistics(*stats))
+    def _run_em(self, monomials, iterations: int, memory: float = 0.0, stochastic: bool = False) -> np.ndarray:
+        """`iterations` EM steps of every mixture on its points' monomials, each mixture's in one
+        compiled call (_em_kernel); stochastic: blended with and kept in the model's statistics.
+        Returns the mean log-likelihood before the last step (B,); the model is unchanged if a
+        covariance comes out not positive definite (LinAlgError)."""
+        B, K, D = self.means.shape
+        reg = np.ascontiguousarray(np.broadcast_to(self.reg, (D,)), dtype=float)
+        params = [a.copy() for a in (self.log_weights, self.means, self.covs, self._precision, self._precision_mean,
+                                     self._const)]
+        previous = stochastic and self._stats is not None
+        stats = ([np.array(a, dtype=float) for a in self._stats] if previous
+                 else [np.empty((B, K)), np.empty((B, K, D)), np.empty((B, K, D, D))])
+        ll = np.empty(B)
+        routines = native.ROUTINES
+        for b, phi in enumerate(monomials):
+            if not _em_kernel(routines.gemms, routines.exp64, phi, int(iterations), float(memory), previous, stats[0][b],
+                              stats[1][b], stats[2][b], reg, *(a[b] for a in params), ll[b:b + 1]):
+                raise np.linalg.LinAlgError("covs: a component covariance is not positive definite; raise reg")
+        self.log_weights, self.means, self.covs, self._precision, self._precision_mean, self._const = params
+        if stochastic:
+            self._stats = tuple(stats)
         return ll
 
     def stochastic_update(self, x, memory: float, iterations: int = 1) -> "BatchedGMM":
@@ -289,13 +347,7 @@ class BatchedGMM:
         blended as memory · (previous) + (1 − memory) · (new)."""
         if not 0.0 <= memory < 1.0:
             raise ValueError(f"memory: expected 0 ≤ memory < 1, got {memory}")
-        monomials = point_monomials(_batched(x))  # checked and laid out once for all the steps
-        for _ in range(iterations):
-            stats, _ = self._statistics(monomials)
-            if self._stats is not None and memory > 0:
-                stats = tuple(memory * old + (1 - memory) * new for old, new in zip(self._stats, stats))
-            self._stats = stats
-            self._set(*self._from_statistics(*stats))
+        self._run_em(point_monomials(_batched(x)), iterations, memory, stochastic=True)
         return self
 
     def _from_statistics(self, s0, s1, s2):

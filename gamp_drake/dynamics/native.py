@@ -2,8 +2,8 @@
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
-scipy's BLAS, which has the same Fortran interface. float64 tanh goes through MKL's VML where it
-is exported, else through a compiled loop; float32 tanh is a compiled rational approximation
+scipy's BLAS, which has the same Fortran interface. float64 tanh and exp go through MKL's VML where
+they are exported, else through compiled loops; float32 tanh is a compiled rational approximation
 (within 5 ulp, vectorized). The addresses travel as integer arguments, not globals, so numba's
 on-disk cache stays valid across processes.
 
@@ -24,7 +24,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh
+VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh and numpy's exp
 # Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
 # a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
 FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
@@ -32,12 +32,13 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 @dataclass(frozen=True)
 class Routines:
-    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, and float64 tanh
-    (VML's vmdTanh; 0: the compiled loop). provider names where they came from."""
+    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, float64 tanh and exp
+    (VML's vmdTanh and vmdExp; 0: the compiled loops). provider names where they came from."""
 
     sgemm: int
     dgemm: int
     tanh64: int
+    exp64: int
     provider: str
 
     @property
@@ -47,14 +48,14 @@ class Routines:
 
     @staticmethod
     def portable() -> "Routines":
-        """scipy's BLAS and the compiled tanh: available wherever scipy is."""
+        """scipy's BLAS and the compiled tanh and exp: available wherever scipy is."""
         from scipy.linalg import cython_blas
         return Routines(_capsule_address(cython_blas.__pyx_capi__["sgemm"]),
-                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, "scipy")
+                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, "scipy")
 
     @staticmethod
     def find() -> "Routines":
-        """torch's MKL when its library exports gemm and VML's tanh, else portable()."""
+        """torch's MKL when its library exports gemm and VML's tanh and exp, else portable()."""
         import torch
         if torch.backends.mkl.is_available():
             for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
@@ -64,7 +65,7 @@ class Routines:
                 try:
                     lib = ctypes.CDLL(str(path))
                     addresses = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value
-                                 for symbol in ("sgemm_", "dgemm_", "vmdTanh")]
+                                 for symbol in ("sgemm_", "dgemm_", "vmdTanh", "vmdExp")]
                 except (OSError, AttributeError):
                     continue
                 return Routines(*addresses, "mkl")
@@ -120,7 +121,7 @@ def _call_gemm(typingctx, address, trans_a, trans_b, m, n, k, alpha, a, lda, b, 
 
 @intrinsic
 def _call_vml(typingctx, address, n, source, target, mode):
-    """VML's v?Tanh-style call at address: (int32 n, const T* a, T* r, int64 mode), on arrays."""
+    """VML's vm?Tanh-style call at address: (int32 n, const T* a, T* r, int64 mode), on arrays."""
     if not (isinstance(source, types.Array) and isinstance(target, types.Array)):
         return None
     signature = types.void(address, n, source, target, mode)
@@ -231,3 +232,20 @@ def bias_tanh(tanh64_address, y, b):
         _call_vml(tanh64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
     else:
         _bias_tanh64(y, b)
+
+
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
+def _exp_loop(y):
+    for i in range(y.shape[0]):
+        for j in range(y.shape[1]):
+            y[i, j] = np.exp(y[i, j])
+
+
+@numba.njit(cache=True)
+def exp_in_place(exp64_address, y):
+    """y = exp(y) in place for a 2-D float64 array: through VML at exp64_address where its rows
+    are packed (0: the compiled loop, scalar: numba's exp does not vectorize)."""
+    if exp64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
+        _call_vml(exp64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
+    else:
+        _exp_loop(y)
