@@ -82,6 +82,18 @@ def test_kmeans_and_reinitialization():
     order = np.argsort(c[0, :, 0].numpy() + 10 * c[0, :, 1].numpy())
     np.testing.assert_allclose(c[0, order].numpy(), centres, atol=0.1)
     assert onehot.sum() == len(x)
+    # Lloyd's fixed point: every point at its nearest centre, every centre its points' mean.
+    from scipy.spatial.distance import cdist
+    assign = onehot[0].numpy().argmax(1)
+    np.testing.assert_array_equal(assign, cdist(x, c[0].numpy()).argmin(1))
+    np.testing.assert_allclose(c[0].numpy(), np.stack([x[assign == j].mean(0) for j in range(3)]), atol=1e-12)
+    # k-means++ never seeds on a point that is already a centre (its weight is zero): with as
+    # many components as distinct points, the centres are the points; identical points seed too.
+    points = np.random.default_rng(5).standard_normal((1, 6, 3))
+    seeded, _ = kmeans(points, 6, iterations=0, generator=torch.Generator().manual_seed(2))
+    assert sorted(map(tuple, seeded[0].numpy())) == sorted(map(tuple, points[0]))
+    same, same_onehot = kmeans(np.ones((2, 10, 2)), 3, generator=torch.Generator().manual_seed(0))
+    assert np.array_equal(same.numpy(), np.ones((2, 3, 2))) and float(same_onehot.sum()) == 20
     collapsed = BatchedGMM(np.log(np.full((1, 3), 1 / 3)), np.zeros((1, 3, 2)),
                            np.tile(np.eye(2), (1, 3, 1, 1)))
     collapsed.reinitialize(x, generator=torch.Generator().manual_seed(0))

@@ -399,29 +399,77 @@ class BatchedGMM:
 
 
 def kmeans(x, k: int, iterations: int = 50, generator: torch.Generator | None = None):
-    """Batched Lloyd's k-means with k-means++ seeding on x (B, N, D): centres (B, K, D) and
-    one-hot assignments (B, N, K); Lloyd iterations stop when no assignment changes."""
+    """Batched Lloyd's k-means with k-means++ seeding on x (B, N, D) (torch or numpy): centres
+    (B, K, D) and one-hot assignments (B, N, K), torch float64; Lloyd iterations stop when no
+    assignment changes. Each batch runs in one compiled call (_kmeans_kernel) on k uniform
+    draws from `generator`."""
+    x = np.ascontiguousarray(x.detach().numpy() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
     B, N, D = x.shape
     if N < k:
         raise ValueError(f"x: need at least {k} points for {k} components, got {N}")
-    idx = torch.randint(N, (B,), generator=generator)
-    centres = [x[torch.arange(B), idx]]
-    for _ in range(1, k):
-        d2 = torch.cdist(x, torch.stack(centres, 1)).min(-1).values ** 2  # (B, N)
-        probs = d2 / d2.sum(-1, keepdim=True).clamp_min(1e-300)
-        idx = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
-        centres.append(x[torch.arange(B), idx])
-    centres = torch.stack(centres, 1)
-    assign = None
+    uniforms = torch.rand((B, k), generator=generator, dtype=torch.float64).numpy()
+    centres, assign = np.empty((B, k, D)), np.empty((B, N), dtype=np.int64)
+    for b in range(B):
+        _kmeans_kernel(x[b], uniforms[b], int(iterations), centres[b], assign[b])
+    onehot = np.zeros((B, N, k))
+    np.put_along_axis(onehot, assign[..., None], 1.0, axis=-1)
+    return torch.from_numpy(centres), torch.from_numpy(onehot)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _nearest(x, centres, n_centres, assign, distance):
+    """assign (N) ← the nearest of the first n_centres centres, distance (N) ← its squared distance."""
+    N, D = x.shape
+    for n in range(N):
+        best, arg = np.inf, 0
+        for c in range(n_centres):
+            d2 = 0.0
+            for i in range(D):
+                diff = x[n, i] - centres[c, i]
+                d2 += diff * diff
+            if d2 < best:
+                best, arg = d2, c
+        assign[n], distance[n] = arg, best
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _kmeans_kernel(x, uniforms, iterations, centres, assign):
+    """k-means++ seeding of centres (K, D) on points x (N, D), the c-th centre drawn with
+    probability ∝ squared distance to the nearest earlier one by inverse CDF at uniforms[c]
+    (uniformly where every point sits on a centre), then Lloyd iterations until no assignment
+    changes (an emptied cluster keeps its centre); assign (N) ← the last assignment."""
+    N, D = x.shape
+    K = centres.shape[0]
+    distance, cumulative = np.empty(N), np.empty(N)
+    centres[0] = x[min(int(uniforms[0] * N), N - 1)]
+    for c in range(1, K):
+        _nearest(x, centres, c, assign, distance)
+        total = 0.0
+        for n in range(N):
+            total += distance[n]
+            cumulative[n] = total
+        pick = min(int(uniforms[c] * N), N - 1)
+        if total > 0.0:
+            pick = min(np.searchsorted(cumulative, uniforms[c] * total, side="right"), N - 1)
+        centres[c] = x[pick]
+    previous = np.full(N, -1, dtype=np.int64)
+    sums, counts = np.empty((K, D)), np.empty(K)
+    if iterations == 0:
+        _nearest(x, centres, K, assign, distance)
     for _ in range(iterations):
-        previous, assign = assign, torch.cdist(x, centres).argmin(-1)
-        onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype)
-        if previous is not None and torch.equal(previous, assign):
+        _nearest(x, centres, K, assign, distance)
+        if np.array_equal(previous, assign):
             break
-        counts = onehot.sum(1)
-        sums = onehot.transpose(1, 2) @ x
-        centres = torch.where(counts.unsqueeze(-1) > 0, sums / counts.clamp_min(1).unsqueeze(-1), centres)
-    return centres, onehot
+        previous[:] = assign
+        sums[:], counts[:] = 0.0, 0.0
+        for n in range(N):
+            counts[assign[n]] += 1.0
+            for i in range(D):
+                sums[assign[n], i] += x[n, i]
+        for c in range(K):
+            if counts[c] > 0:
+                for i in range(D):
+                    centres[c, i] = sums[c, i] / counts[c]
 
 
 def point_monomials(x) -> list[np.ndarray]:

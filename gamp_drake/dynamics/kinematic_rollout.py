@@ -661,7 +661,7 @@ class _MapArrays:
         pose_chain = None
         for j, m in enumerate(policy.task_maps):
             if self.kinds[j] == AFFINE:
-                (J,), (offset,) = affine_terms([m], ctx, N, n)
+                (J,), (offset,) = affine_terms([m], ctx, N)
                 self.JA[j, :, :m.dim], self.off[j, :, :m.dim] = J, offset
                 continue
             pose_chain = m.chain

@@ -845,29 +845,31 @@ class _PolicyArrays:
         self.context_dim = policy.context_dim
 
     def layers(self):
-        """Every layer's weights (out, in) and bias, per expert in order, packed in two flat arrays of
-        network_dtype (a layer's weights row-major), and their table: per layer [offset of its
-        weights, out, in, offset of its bias]. Flat arrays keep the kernels' signatures independent
-        of the networks' shapes (one compilation per dtype, not one per architecture)."""
+        """Every layer's weights (out, in), their transposes (in, out) and biases, per expert in
+        order, packed in flat arrays of network_dtype (row-major), and their table: per layer
+        [offset of its weights, out, in, offset of its bias]. Flat arrays keep the kernels'
+        signatures independent of the networks' shapes (one compilation per dtype, not one per
+        architecture); the transposes make the forward's products untransposed, which BLAS runs
+        faster at these shapes."""
         linears = [layer for expert in self._linears for layer in expert]
-        table = np.zeros((len(linears), 4), dtype=np.int64)
-        for k, layer in enumerate(linears):
+        rows, w_offset, b_offset = [], 0, 0
+        for layer in linears:  # Python integers: numpy's scalar indexing costs a microsecond a step
             out, inp = layer.weight.shape
-            if k:
-                table[k, 0] = table[k - 1, 0] + table[k - 1, 1] * table[k - 1, 2]
-                table[k, 3] = table[k - 1, 3] + table[k - 1, 1]
-            table[k, 1:3] = out, inp
-        weights = np.concatenate([layer.weight.detach().numpy().ravel() for layer in linears])
-        weights = weights.astype(self.network_dtype)
+            rows.append((w_offset, out, inp, b_offset))
+            w_offset, b_offset = w_offset + out * inp, b_offset + out
+        table = np.array(rows, dtype=np.int64)
+        matrices = [layer.weight.detach().numpy() for layer in linears]
+        weights = np.concatenate([w.ravel() for w in matrices]).astype(self.network_dtype)
+        transposed = np.concatenate([w.T.ravel() for w in matrices]).astype(self.network_dtype)
         biases = np.concatenate([layer.bias.detach().numpy() for layer in linears]).astype(self.network_dtype)
-        return weights, biases, table
+        return weights, transposed, biases, table
 
-    def affine_maps(self, context, N: int, d: int):
+    def affine_maps(self, context, N: int):
         """Per-sample (J_p (N, d_p, d), offset_p (N, d_p)) of the product's affine maps."""
         if self.kind == 0:
             return (np.zeros((N, 1, 1)),), (np.zeros((N, 1)),)
         from ..taskspaces.affine import affine_terms
-        return affine_terms(self.maps, context, N, d)
+        return affine_terms(self.maps, context, N)
 
 
 @numba.njit(cache=True, inline="always")
@@ -883,15 +885,15 @@ def _steps_block(flat, offset, T, N, width):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, biases, table, hidden_offsets, Js, offsets,
-                     context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
+def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, transposed, biases, table, hidden_offsets, Js,
+                     offsets, context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
                      prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
     the head's output in float64 into Outs[p][t]) and the step's algebra (_step_forward).
-    weights, biases, table: _PolicyArrays.layers(); hiddens: a (T, N, out) slot for every layer's
-    output in order, packed, the k-th at hidden_offsets[k]: the hidden layers' tanh outputs and the
-    heads' products before their bias (the adjoint's deltas share the layout). False if a precision was
-    not positive definite (the later steps are not run)."""
+    transposed (the weights' transposes), biases, table: _PolicyArrays.layers(); hiddens: a
+    (T, N, out) slot for every layer's output in order, packed, the k-th at hidden_offsets[k]: the
+    hidden layers' tanh outputs and the heads' products before their bias (the adjoint's deltas
+    share the layout). False if a precision was not positive definite (the later steps are not run)."""
     T, N, _ = eps.shape
     for t in range(T):
         _inputs_all(kind, t, X, Js, offsets, context, dims, in_mean, in_scale, Zins)
@@ -901,13 +903,13 @@ def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, bias
             for _ in range(n_layers[p] - 1):
                 w_offset, width, inputs, b_offset = table[layer]
                 out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
-                gemm(gemm_addresses, below, _block(weights, w_offset, width, inputs), out, False, True, 0.0)
+                gemm(gemm_addresses, below, _block(transposed, w_offset, inputs, width), out, False, False, 0.0)
                 bias_tanh(tanh_address, out, biases[b_offset:b_offset + width])
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
             head = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]  # the head's slot, before its bias
-            gemm(gemm_addresses, below, _block(weights, w_offset, width, inputs), head, False, True, 0.0)
+            gemm(gemm_addresses, below, _block(transposed, w_offset, inputs, width), head, False, False, 0.0)
             out = Outs[p][t]
             for i in range(N):
                 for k in range(width):
@@ -921,11 +923,12 @@ def _rollout_forward(gemm_addresses, tanh_address, kind, n_layers, weights, bias
 
 @numba.njit(cache=True, fastmath=FAST, error_model="numpy")
 def _times_tanh_derivative(delta, h):
-    """delta *= 1 − h² (tanh' at the layer's output h), in place."""
+    """delta *= 1 − h² (tanh' at the layer's output h), in place, in the arrays' dtype (a float
+    literal would widen float32 to float64)."""
     N, M = delta.shape
     for i in range(N):
         for j in range(M):
-            delta[i, j] *= 1.0 - h[i, j] * h[i, j]
+            delta[i, j] -= delta[i, j] * h[i, j] * h[i, j]
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -967,7 +970,13 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
                 below = Zins[p].reshape(T * N, inputs)
             else:
                 below = _block(hiddens, hidden_offsets[layer - 1], T * N, inputs)
-            gemm(gemm_addresses, delta, below, _block(grad_weights, w_offset, width, inputs), True, False, 0.0)
+            grad = _block(grad_weights, w_offset, width, inputs)
+            if width > inputs:  # as its transpose: BLAS runs a wide result several times faster here
+                grad_t = np.empty((inputs, width), grad_weights.dtype)
+                gemm(gemm_addresses, below, delta, grad_t, True, False, 0.0)
+                grad[:] = grad_t.T
+            else:
+                gemm(gemm_addresses, delta, below, grad, True, False, 0.0)
             grad_b = np.zeros(width)  # summed in float64 over T·N rows, whatever the layers' dtype
             for r in range(T * N):
                 for k in range(width):
@@ -988,8 +997,8 @@ class _CompiledRollout(torch.autograd.Function):
         n = dynamics.A.shape[0]
         A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
         dtype = arrays.network_dtype
-        weights, biases, table = arrays.layers()
-        Js, offsets = arrays.affine_maps(context, N, n if arrays.kind == 2 else n // 2)
+        weights, transposed, biases, table = arrays.layers()
+        Js, offsets = arrays.affine_maps(context, N)
         JsT = tuple(np.ascontiguousarray(J.transpose(1, 2, 0)) for J in Js)  # samples last, for the algebra
         c = (np.ascontiguousarray(np.broadcast_to(np.asarray(context, float), (N, arrays.context_dim)))
              if arrays.kind == 0 and context is not None else np.zeros((N, 0)))
@@ -1006,7 +1015,7 @@ class _CompiledRollout(torch.autograd.Function):
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, weights, biases,
+        ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, transposed, biases,
                               table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
                               arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
                               arrays.prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors)
@@ -1037,10 +1046,11 @@ class _CompiledRollout(torch.autograd.Function):
                           arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
                           arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
                           factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
+        grad_weights, grad_biases = grad_weights.astype(np.float64, copy=False), grad_biases.astype(np.float64, copy=False)
         flat = []  # the parameters' order: per expert, per layer, weight then bias
-        for w_offset, out, inp, b_offset in table:
-            flat += [torch.from_numpy(grad_weights[w_offset:w_offset + out * inp].reshape(out, inp)).to(torch.float64),
-                     torch.from_numpy(grad_biases[b_offset:b_offset + out]).to(torch.float64)]
+        for w_offset, out, inp, b_offset in table.tolist():
+            flat += [torch.from_numpy(grad_weights[w_offset:w_offset + out * inp].reshape(out, inp)),
+                     torch.from_numpy(grad_biases[b_offset:b_offset + out])]
         return (None,) * 7 + tuple(flat)
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-import torch
 
 from .maps import FixedFrameMap, IdentityMap, ObjectFrameMap
 
@@ -22,14 +21,16 @@ def is_affine(task_map) -> bool:
     return type(task_map) in AFFINE_MAP_TYPES
 
 
-def affine_terms(task_maps, context, n_samples: int, dim: int):
-    """Per-sample numpy (J_p (N, d_p, d), offset_p (N, d_p)) of affine maps over positions of
-    dimension d, for a context (c,) shared by the N samples, one per sample (N, c), or None."""
-    ctx = None if context is None else torch.as_tensor(context, dtype=torch.float64).expand(n_samples, -1)
-    zero = torch.zeros((n_samples, dim), dtype=torch.float64)
-    Js = tuple(np.ascontiguousarray(m.jacobian(zero, ctx).numpy()) for m in task_maps)
-    offsets = tuple(np.ascontiguousarray(m(zero, ctx).numpy()) for m in task_maps)
-    return Js, offsets
+def affine_terms(task_maps, context, n_samples: int):
+    """Per-sample numpy (J_p (N, d_p, d), offset_p (N, d_p)) of affine maps, for a context (c,)
+    shared by the N samples, one per sample (N, c), or None."""
+    Js, offsets = [], []
+    for task_map in task_maps:
+        J, offset = task_map.affine(context)
+        # Copies: one layout (C, writable) for the kernels whether or not the map varied per sample.
+        Js.append(np.broadcast_to(np.asarray(J, np.float64), (n_samples,) + J.shape[-2:]).copy())
+        offsets.append(np.broadcast_to(np.asarray(offset, np.float64), (n_samples,) + offset.shape[-1:]).copy())
+    return tuple(Js), tuple(offsets)
 
 
 def feature_dim(layout: str, space_dim: int) -> int:

@@ -24,7 +24,8 @@ class TaskMap:
 
     def affine(self, context=None):
         """Numpy (J (d_p, d), offset (d_p,)) with y = J x + offset, for maps affine in x (all
-        maps here), evaluated once per context (Drake snapshots)."""
+        maps here), for a context (c,) (Drake snapshots); for contexts (N, c), one per sample:
+        (J (N, d_p, d), offset (N, d_p)) where they depend on it."""
         raise NotImplementedError
 
     def jacobian_dot_velocity(self, x, xdot, context=None):
@@ -115,7 +116,8 @@ class ObjectFrameMap(TaskMap):
 
     def affine(self, context=None):
         p, R = (a.numpy() for a in self.split(context))
-        return R.T.copy(), -R.T @ p
+        J = np.ascontiguousarray(np.swapaxes(R, -1, -2))
+        return J, -(J @ p[..., None])[..., 0]
 
     def config(self) -> dict:
         return {"kind": "ObjectFrameMap", "dim": self.dim}

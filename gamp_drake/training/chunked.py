@@ -236,7 +236,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         if not torch.isfinite(states).all():
             return self.reject_step("the rollouts diverged to non-finite states")
         if self.compiled_features:
-            Js, offsets = affine_terms(self.maps, chunks.context, cfg.n_chunks, self.dynamics.dim)
+            Js, offsets = affine_terms(self.maps, chunks.context, cfg.n_chunks)
             X, U = states.detach().numpy(), commands.detach().numpy()
             z = [affine_features(X, U, J, offset, self.feature_layout) for J, offset in zip(Js, offsets)]
         else:
