@@ -14,6 +14,7 @@ tests run both).
 from __future__ import annotations
 
 import ctypes
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -249,3 +250,38 @@ def exp_in_place(exp64_address, y):
         _call_vml(exp64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
     else:
         _exp_loop(y)
+
+
+class BufferPool:
+    """Flat scratch arrays kept for reuse between calls of the kernels. A fresh multi-megabyte
+    array costs a page fault per 4 KiB page when first written (about a millisecond per array
+    on a virtual machine), and glibc hands such memory back to the system once freed, so a
+    trainer allocating its rollout's layer outputs every step pays it every step. take() hands
+    out an array that nobody else holds; give() returns it once its user is done with it (an
+    array never given back is simply garbage-collected). Per thread, `keep` arrays per size."""
+
+    def __init__(self, keep: int = 2):
+        self.keep = keep
+        self._local = threading.local()
+
+    def _free(self) -> dict:
+        if not hasattr(self._local, "free"):
+            self._local.free = {}
+        return self._local.free
+
+    def take(self, size: int, dtype) -> np.ndarray:
+        """An uninitialized 1-D array of `size` elements of dtype."""
+        stack = self._free().get((int(size), np.dtype(dtype).str))
+        return stack.pop() if stack else np.empty(int(size), dtype)
+
+    def give(self, *arrays) -> None:
+        """Return arrays from take() for later calls; the caller must hold no views of them."""
+        free = self._free()
+        for array in arrays:
+            stack = free.setdefault((array.size, array.dtype.str), [])
+            if len(stack) < self.keep:
+                stack.append(array)
+
+
+#: The pool of the rollouts' layer buffers.
+SCRATCH = BufferPool()

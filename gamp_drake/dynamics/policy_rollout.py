@@ -1010,7 +1010,8 @@ class _CompiledRollout(torch.autograd.Function):
         Zins = tuple(np.empty((T, N, table[f, 2]), dtype) for f in first)
         Outs = tuple(np.empty((T, N, table[h, 1])) for h in heads)
         layer_offsets = np.cumsum(np.r_[0, T * N * table[:-1, 1]])
-        hiddens = np.empty(T * N * int(table[:, 1].sum()), dtype)
+        # From the pool (their pages already mapped); given back by the backward pass.
+        hiddens = native.SCRATCH.take(T * N * int(table[:, 1].sum()), dtype)
         X, U = np.empty((T, N, n)), np.empty((T, N, du))
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
@@ -1027,7 +1028,11 @@ class _CompiledRollout(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_states, grad_commands):
+        if ctx.saved is None:
+            raise RuntimeError("the compiled rollout's backward runs once per forward (its buffers are reused): "
+                               "retain_graph is not supported")
         arrays, weights, table, layer_offsets, heads, A, B, Js, JsT, eps, hiddens, Outs, Zins, factors = ctx.saved
+        ctx.saved = None
         if not ctx.ok:  # the forward stopped: its later steps hold no factorization to run back through
             return (None,) * 7 + tuple(torch.full_like(p, float("nan")) for p in arrays.parameters)
         T, N, du = eps.shape
@@ -1037,7 +1042,7 @@ class _CompiledRollout(torch.autograd.Function):
         dtype = arrays.network_dtype
         # dL/d(pre-activation) of every layer at every step, kept for one weight-gradient product
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
-        deltas = np.empty_like(hiddens)
+        deltas = native.SCRATCH.take(hiddens.size, dtype)
         head_deltas = tuple(deltas[layer_offsets[h]:layer_offsets[h] + T * N * table[h, 1]].reshape(T, N, table[h, 1])
                             for h in heads)
         zbars = tuple(np.empty((N, z.shape[2]), dtype) for z in Zins)
@@ -1046,6 +1051,7 @@ class _CompiledRollout(torch.autograd.Function):
                           arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
                           arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
                           factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
+        native.SCRATCH.give(hiddens, deltas)  # no views of them survive this call
         grad_weights, grad_biases = grad_weights.astype(np.float64, copy=False), grad_biases.astype(np.float64, copy=False)
         flat = []  # the parameters' order: per expert, per layer, weight then bias
         for w_offset, out, inp, b_offset in table.tolist():
