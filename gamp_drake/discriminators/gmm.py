@@ -104,17 +104,20 @@ def _responsibilities(model, b: int, phi):
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _statistics_kernel(gemm_addresses, phi, r, top, total, s0, s1, s2):
+def _statistics_kernel(gemm_addresses, phi, r, top, total, s0, s1, s2, with_log_likelihood=True):
     """From the unnormalized responsibilities r (K, N) of points of monomials phi (F, N): s0 = Σ r / N,
     s1 = Σ r x / N, s2 = Σ r x xᵀ / N (r normalized per point, in place), all three as one product
-    of r with phi; returns the mean log-likelihood."""
+    of r with phi; returns the mean log-likelihood (nan unless with_log_likelihood: EM's inner
+    steps skip its N logarithms)."""
     K, N = r.shape
     D = s1.shape[1]
-    acc = 0.0
+    acc = 0.0 if with_log_likelihood else np.nan
     scale = np.empty(N)
     for n in range(N):
-        acc += top[n] + np.log(total[n])
         scale[n] = 1.0 / (total[n] * N)
+    if with_log_likelihood:
+        for n in range(N):
+            acc += top[n] + np.log(total[n])
     for k in range(K):
         for n in range(N):
             r[k, n] *= scale[n]  # now r_nk / N
@@ -209,10 +212,10 @@ def _em_kernel(gemm_addresses, exp_address, phi, iterations, memory, previous, s
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
     n0, n1, n2 = np.empty(K), np.empty((K, D)), np.empty((K, D, D))
     half_logdet = np.empty(K)
-    for _ in range(iterations):
+    for step in range(iterations):
         _responsibilities_kernel(gemm_addresses, exp_address, phi, log_w, precision, precision_mean, const, r, top,
                                  total)
-        log_likelihood[0] = _statistics_kernel(gemm_addresses, phi, r, top, total, n0, n1, n2)
+        log_likelihood[0] = _statistics_kernel(gemm_addresses, phi, r, top, total, n0, n1, n2, step == iterations - 1)
         keep = memory if previous else 0.0
         if keep > 0.0:
             s0[:] = keep * s0 + (1.0 - keep) * n0

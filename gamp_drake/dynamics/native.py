@@ -2,9 +2,9 @@
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
-scipy's BLAS, which has the same Fortran interface. float64 tanh and exp go through MKL's VML where
-they are exported, else through compiled loops; float32 tanh is a compiled rational approximation
-(within 5 ulp, vectorized). The addresses travel as integer arguments, not globals, so numba's
+scipy's BLAS, which has the same Fortran interface. tanh and float64 exp go through MKL's VML where
+they are exported, else through compiled loops (float32 tanh: a rational approximation within
+5 ulp, vectorized). The addresses travel as integer arguments, not globals, so numba's
 on-disk cache stays valid across processes.
 
 `ROUTINES` holds what this process found; `Routines.portable()` is the fallback everywhere (the
@@ -33,11 +33,13 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 @dataclass(frozen=True)
 class Routines:
-    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, float64 tanh and exp
-    (VML's vmdTanh and vmdExp; 0: the compiled loops). provider names where they came from."""
+    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, tanh and float64 exp
+    (VML's vmsTanh, vmdTanh and vmdExp; 0: the compiled loops). provider names where they came
+    from."""
 
     sgemm: int
     dgemm: int
+    tanh32: int
     tanh64: int
     exp64: int
     provider: str
@@ -47,12 +49,17 @@ class Routines:
         """(sgemm, dgemm): what gemm takes, choosing by its arrays' dtype."""
         return self.sgemm, self.dgemm
 
+    @property
+    def tanhs(self) -> tuple[int, int]:
+        """(float32 tanh, float64 tanh): what bias_tanh takes."""
+        return self.tanh32, self.tanh64
+
     @staticmethod
     def portable() -> "Routines":
         """scipy's BLAS and the compiled tanh and exp: available wherever scipy is."""
         from scipy.linalg import cython_blas
         return Routines(_capsule_address(cython_blas.__pyx_capi__["sgemm"]),
-                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, "scipy")
+                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, 0, "scipy")
 
     @staticmethod
     def find() -> "Routines":
@@ -66,7 +73,7 @@ class Routines:
                 try:
                     lib = ctypes.CDLL(str(path))
                     addresses = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value
-                                 for symbol in ("sgemm_", "dgemm_", "vmdTanh", "vmdExp")]
+                                 for symbol in ("sgemm_", "dgemm_", "vmsTanh", "vmdTanh", "vmdExp")]
                 except (OSError, AttributeError):
                     continue
                 return Routines(*addresses, "mkl")
@@ -223,14 +230,16 @@ def _add_bias(y, b):
 
 
 @numba.njit(cache=True)
-def bias_tanh(tanh64_address, y, b):
-    """y = tanh(y + b) in place, for a row-major (N, M) array y and a bias b (M,): float32 by the
-    rational approximation, float64 through VML at tanh64_address (0: the compiled loop)."""
-    if y.itemsize == 4:
-        _bias_tanh32(y, b)
-    elif tanh64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
+def bias_tanh(tanh_addresses, y, b):
+    """y = tanh(y + b) in place, for a row-major (N, M) array y and a bias b (M,), through VML at
+    the address for y's dtype in tanh_addresses = (float32, float64) (Routines.tanhs), or where it
+    is 0 the compiled loop (float32: the rational approximation)."""
+    address = tanh_addresses[0] if y.itemsize == 4 else tanh_addresses[1]
+    if address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
         _add_bias(y, b)
-        _call_vml(tanh64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
+        _call_vml(address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
+    elif y.itemsize == 4:
+        _bias_tanh32(y, b)
     else:
         _bias_tanh64(y, b)
 

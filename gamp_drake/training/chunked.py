@@ -103,7 +103,9 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     N = np.shape(initial_state)[0]
     du = dynamics.control_dim
     eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
-    eta = torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
+    # The force noise is drawn only where it acts: torch's float64 normals are slow.
+    eta = (torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64) if force_noise_std > 0
+           else torch.zeros((n_steps, N, du), dtype=torch.float64))
     sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
     # A copy: contexts often arrive as read-only broadcast views.
     ctx = _as_tensor(context)
