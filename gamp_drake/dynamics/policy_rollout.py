@@ -931,6 +931,15 @@ def _times_tanh_derivative(delta, h):
             delta[i, j] -= delta[i, j] * h[i, j] * h[i, j]
 
 
+@numba.njit(cache=True, fastmath=FAST, error_model="numpy")
+def _add_column_sums(delta, out):
+    """out (float64) += the column sums of delta (N, M), whatever delta's dtype."""
+    N, M = delta.shape
+    for i in range(N):
+        for j in range(M):
+            out[j] += delta[i, j]
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_offsets, out_scale, dims, expm_flags, rows,
                       cols, Js, JsT, in_scale, control_scale, prior_precision, A, B, eps, GX, GU, Outs, factors, Zins,
@@ -938,19 +947,22 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
     """The adjoint of _rollout_forward: per step backwards, the algebra's adjoint (into each
     expert's head_deltas[p][t], views of deltas), then dL/d(pre-activation) of every layer below
     (deltas: (T, N, out) per layer, packed at hidden_offsets' positions), dL/d(input) (zbars[p]) and
-    the costate; then each layer's weight and bias gradients over all steps and samples in one
-    product, into grad_weights and grad_biases (laid out as weights and biases)."""
+    the costate, and the biases' gradients (float64 grad_biases, summed while each step's deltas
+    are in cache); then each layer's weight gradient over all steps and samples in one product,
+    into grad_weights (laid out as weights)."""
     T, N, _ = eps.shape
     n = A.shape[0]
     lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
+    grad_biases[:] = 0.0
     for t in range(T - 1, -1, -1):
         _step_backward(t, kind, out_scale, dims, expm_flags, rows, cols, JsT, control_scale, prior_precision,
                        A, B, eps, GX, GU, lam_next, Outs, factors, head_deltas, lam_t)
         first = 0
         for p in range(len(Zins)):
             for layer in range(first + n_layers[p] - 1, first - 1, -1):
-                w_offset, width, inputs, _ = table[layer]
+                w_offset, width, inputs, b_offset = table[layer]
                 delta = _steps_block(deltas, hidden_offsets[layer], T, N, width)[t]
+                _add_column_sums(delta, grad_biases[b_offset:b_offset + width])
                 W = _block(weights, w_offset, width, inputs)
                 if layer == first:
                     gemm(gemm_addresses, delta, W, zbars[p], False, False, 0.0)
@@ -977,12 +989,6 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
                 grad[:] = grad_t.T
             else:
                 gemm(gemm_addresses, delta, below, grad, True, False, 0.0)
-            grad_b = np.zeros(width)  # summed in float64 over T·N rows, whatever the layers' dtype
-            for r in range(T * N):
-                for k in range(width):
-                    grad_b[k] += delta[r, k]
-            for k in range(width):
-                grad_biases[b_offset + k] = grad_b[k]
         first += n_layers[p]
 
 
@@ -1046,13 +1052,13 @@ class _CompiledRollout(torch.autograd.Function):
         head_deltas = tuple(deltas[layer_offsets[h]:layer_offsets[h] + T * N * table[h, 1]].reshape(T, N, table[h, 1])
                             for h in heads)
         zbars = tuple(np.empty((N, z.shape[2]), dtype) for z in Zins)
-        grad_weights, grad_biases = np.empty_like(weights), np.empty(int(table[:, 1].sum()), dtype)
+        grad_weights, grad_biases = np.empty_like(weights), np.empty(int(table[:, 1].sum()))
         _rollout_backward(native.ROUTINES.gemms, arrays.kind, arrays.n_layers, weights, table, layer_offsets,
                           arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
                           arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
                           factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
         native.SCRATCH.give(hiddens, deltas)  # no views of them survive this call
-        grad_weights, grad_biases = grad_weights.astype(np.float64, copy=False), grad_biases.astype(np.float64, copy=False)
+        grad_weights = grad_weights.astype(np.float64, copy=False)
         flat = []  # the parameters' order: per expert, per layer, weight then bias
         for w_offset, out, inp, b_offset in table.tolist():
             flat += [torch.from_numpy(grad_weights[w_offset:w_offset + out * inp].reshape(out, inp)),

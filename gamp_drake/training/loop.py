@@ -109,7 +109,7 @@ class TrainingLoop:
         backward: a callable that fills the parameters' gradients in place of loss.backward()
         (for a loss computed outside autograd: then `loss` is its value)."""
         value = float(loss.detach()) if isinstance(loss, torch.Tensor) else float(loss)
-        self.optimizer.zero_grad(set_to_none=True)
+        _clear_gradients(self.optimizer)
         if not np.isfinite(value):
             return self.reject_step(f"the loss is {value}")
         (backward or loss.backward)()
@@ -135,7 +135,7 @@ class TrainingLoop:
         max_rejected_steps in a row, naming the iteration and the likely cause."""
         self.rejected_in_a_row = getattr(self, "rejected_in_a_row", 0) + 1
         self.history.setdefault("rejected_steps", []).append([self.iteration, reason])
-        self.optimizer.zero_grad(set_to_none=True)
+        _clear_gradients(self.optimizer)
         self.optimizer.state.clear()  # Adam's moments may carry the divergence
         if self.rejected_in_a_row >= self.max_rejected_steps:
             raise FloatingPointError(
@@ -143,6 +143,14 @@ class TrainingLoop:
                 f"({reason}); the parameters are the last good ones. Likely cause: a learning rate too large "
                 f"for these demonstrations (lower learning_rate), or dynamics that amplify the policy's noise")
         return float("nan")
+
+
+def _clear_gradients(optimizer) -> None:
+    """optimizer.zero_grad(set_to_none=True) without its profiler scope, which costs more than the
+    assignments."""
+    for group in optimizer.param_groups:
+        for parameter in group["params"]:
+            parameter.grad = None
 
 
 def _total_norm(tensors) -> float:
