@@ -32,8 +32,9 @@ def attractor_demos(n=8, T=60, dt=0.02, seed=0):
 
 
 def test_gamp_on_chunks_moves_rollouts_towards_the_demos():
-    """From an untrained MLP (mean ≈ 0: the point mass drifts), 80 GAMP iterations raise the
-    demos' density q_data of the rollouts by a wide margin (seeded)."""
+    """From an untrained MLP (mean ≈ 0: the point mass drifts), 200 GAMP iterations raise the
+    demos' density q_data of the rollouts by a wide margin (seeded; 80 iterations are too few for
+    a margin that holds across seeds)."""
     demos = attractor_demos()
     dyn = DoubleIntegrator(2, demos.dt)
     torch.manual_seed(0)
@@ -51,10 +52,10 @@ def test_gamp_on_chunks_moves_rollouts_towards_the_demos():
             return float(trainer.log_densities(z, trainer.q_data).mean())
 
     before = score()
-    trainer.train(iterations=80, progress=False)
+    trainer.train(iterations=200, progress=False)
     after = score()
-    assert len(trainer.history["loss"]) == 80 and np.isfinite(trainer.history["loss"]).all()
-    assert after > before + 3.0, (before, after)
+    assert len(trainer.history["loss"]) == 200 and np.isfinite(trainer.history["loss"]).all()
+    assert after > before + 6.0, (before, after)
     # Seeded: the same config gives the same first losses.
     torch.manual_seed(0)
     again = MLPGaussianPolicy(4, 2, hidden=(32, 32), covariance="cholesky", init_log_std=-1.0)

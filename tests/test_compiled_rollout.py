@@ -258,3 +258,53 @@ def test_network_precision_is_checked():
     from gamp_drake.training import ChunkedConfig
     with pytest.raises(ValueError, match="network_precision"):
         ChunkedConfig(network_precision="half")
+
+
+def test_a_second_backward_through_one_rollout_is_refused():
+    """The adjoint gives the forward's buffers back to a pool: a second pass would read reused memory."""
+    torch.manual_seed(0)
+    policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), IdentityMap(2)], 2, hidden=(8,))
+    X, U = rollout_compiled(policy, DoubleIntegrator(2, 0.05), np.zeros((3, 4)), torch.randn(4, 3, 2),
+                            torch.zeros(3), torch.zeros(4, 3, 2))
+    X.sum().backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="once per forward"):
+        X.sum().backward()
+
+
+@pytest.mark.parametrize("setting", ["state_control", "velocity", "neural"])
+def test_the_compiled_trainer_step_matches_the_torch_graph_in_every_layout(data_dir, setting):
+    """The chunked trainer's compiled step (the rollout and its adjoint called directly, the
+    features, densities and loss outside autograd) against the torch graph of every part: under
+    force control with the commands in the features, under velocity control, and with the neural
+    discriminator's factor."""
+    from dataclasses import replace
+    import gamp_drake as gd
+    from gamp_drake.data import build_moving_object_dataset, load_letters
+    from gamp_drake.primitives.fit import discriminator_maps
+    from gamp_drake.training import ChunkedAdversarialTrainer, ChunkedConfig
+    letters = load_letters(data_dir, "S,J")
+    train, _ = build_moving_object_dataset(letters["S"], letters["J"], seed=0)
+    control, dynamics = "force", gd.DoubleIntegrator(2, train.dt, mass=2.0)
+    if setting == "velocity":
+        train, control, dynamics = train.velocity_control(), "velocity", gd.SimpleIntegrator(2, train.dt)
+    config = ChunkedConfig(n_chunks=16, chunk_length=10, n_components=4, q_samples_points=100, memory=0.3,
+                           features="state_control" if setting == "state_control" else "state",
+                           network_precision="float64", position_noise_std=0.02)
+    losses, weights = [], []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        policy = ProductOfPolicies.with_mlp_experts(discriminator_maps(train), 2, context_dim=6, hidden=(16, 16),
+                                                    control=control, mass=2.0).normalize_to_demonstrations(train)
+        trainer = ChunkedAdversarialTrainer(policy, dynamics, train, discriminator_maps(train),
+                                            replace(config, compiled=compiled))
+        assert trainer.compiled_features == compiled
+        initial = torch.cat([p.detach().reshape(-1) for p in trainer.policy.parameters()])
+        if setting == "neural":
+            trainer.train(iterations=2, progress=False)
+            trainer.enable_neural_discriminator()
+        trainer.train(iterations=3, progress=False)
+        losses.append(trainer.history["loss"])
+        weights.append(torch.cat([p.detach().reshape(-1) for p in trainer.policy.parameters()]))
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-9)
+    assert float((weights[1] - weights[0]).abs().max()) < 1e-8
+    assert float((weights[1] - initial).abs().max()) > 1e-5  # the steps moved the weights

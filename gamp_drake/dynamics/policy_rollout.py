@@ -992,16 +992,31 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
         first += n_layers[p]
 
 
-class _CompiledRollout(torch.autograd.Function):
-    """One compiled call for the whole rollout, forwards (_rollout_forward) and backwards
-    (_rollout_backward): the layers' products through BLAS's gemm called from inside the kernels
-    (native.ROUTINES), the Gaussian algebra of all samples in loops over them."""
+NETWORK_PRECISIONS = ("float64", "float32")
 
-    @staticmethod
-    def forward(ctx, arrays, dynamics, xi0, eps, eta, sigma, context, *parameters):
+
+class CompiledRolloutPass:
+    """One compiled rollout of a policy (_rollout_forward) and, once, its adjoint
+    (_rollout_backward), on numpy arrays and outside autograd: the layers' products through
+    BLAS's gemm called from inside the kernels (native.ROUTINES), the Gaussian algebra of all
+    samples in loops over them. The autograd function of rollout_compiled wraps it; a trainer
+    that computes its loss's gradient in the states itself calls it directly."""
+
+    def __init__(self, policy, dynamics, network_precision: str = "float64"):
+        if network_precision not in NETWORK_PRECISIONS:
+            raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {network_precision!r}")
+        self.arrays = _PolicyArrays(policy, network_precision)
+        self.parameters = self.arrays.parameters  # the order of backward()'s gradients
+        self.A, self.B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
+        self._saved = None
+
+    def forward(self, xi0, eps, eta, sigma, context):
+        """States (T, N, n) and commands (T, N, d_u) from xi0 (N, n), noise eps and eta (T, N, d_u),
+        force noise std sigma (N,), context (N, c), (c,) or None (float64 numpy arrays); NaN
+        everywhere if the network is not finite."""
+        arrays, A = self.arrays, self.A
         T, N, du = eps.shape
-        n = dynamics.A.shape[0]
-        A, B = np.ascontiguousarray(dynamics.A, float), np.ascontiguousarray(dynamics.B, float)
+        n = A.shape[0]
         dtype = arrays.network_dtype
         weights, transposed, biases, table = arrays.layers()
         Js, offsets = arrays.affine_maps(context, N)
@@ -1022,29 +1037,32 @@ class _CompiledRollout(torch.autograd.Function):
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        ok = _rollout_forward(routines.gemms, routines.tanhs, arrays.kind, arrays.n_layers, transposed, biases,
-                              table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
-                              arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
-                              arrays.prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors)
-        if not ok:  # a non-finite network: the trainer rejects the step
+        self.ok = _rollout_forward(routines.gemms, routines.tanhs, arrays.kind, arrays.n_layers, transposed, biases,
+                                   table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
+                                   arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
+                                   arrays.prior_precision, A, self.B, eps, eta, sigma, X, U, Zins, hiddens, Outs,
+                                   factors)
+        if not self.ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
-        ctx.ok = ok
-        ctx.saved = (arrays, weights, table, layer_offsets, heads, A, B, Js, JsT, eps, hiddens, Outs, Zins, factors)
-        return torch.from_numpy(X), torch.from_numpy(U)
+        self._saved = (weights, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors)
+        return X, U
 
-    @staticmethod
-    def backward(ctx, grad_states, grad_commands):
-        if ctx.saved is None:
+    def backward(self, grad_states, grad_commands) -> list:
+        """The gradients (float64 numpy, shaped as `parameters`) of Σ grad_states · X + Σ
+        grad_commands · U (either None: zero) after forward(); NaN if the forward stopped. Once
+        per forward: it gives the forward's buffers back to the pool."""
+        if self._saved is None:
             raise RuntimeError("the compiled rollout's backward runs once per forward (its buffers are reused): "
                                "retain_graph is not supported")
-        arrays, weights, table, layer_offsets, heads, A, B, Js, JsT, eps, hiddens, Outs, Zins, factors = ctx.saved
-        ctx.saved = None
-        if not ctx.ok:  # the forward stopped: its later steps hold no factorization to run back through
-            return (None,) * 7 + tuple(torch.full_like(p, float("nan")) for p in arrays.parameters)
+        weights, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors = self._saved
+        self._saved = None
+        arrays, A, B = self.arrays, self.A, self.B
+        if not self.ok:  # the forward stopped: its later steps hold no factorization to run back through
+            return [np.full(tuple(p.shape), np.nan) for p in self.parameters]
         T, N, du = eps.shape
         n = A.shape[0]
-        GX = np.ascontiguousarray(grad_states.numpy()) if grad_states is not None else np.zeros((T, N, n))
-        GU = np.ascontiguousarray(grad_commands.numpy()) if grad_commands is not None else np.zeros((T, N, du))
+        GX = np.ascontiguousarray(grad_states, float) if grad_states is not None else np.zeros((T, N, n))
+        GU = np.ascontiguousarray(grad_commands, float) if grad_commands is not None else np.zeros((T, N, du))
         dtype = arrays.network_dtype
         # dL/d(pre-activation) of every layer at every step, kept for one weight-gradient product
         # per layer over all steps and samples at the end (one large GEMM instead of T small ones).
@@ -1061,12 +1079,24 @@ class _CompiledRollout(torch.autograd.Function):
         grad_weights = grad_weights.astype(np.float64, copy=False)
         flat = []  # the parameters' order: per expert, per layer, weight then bias
         for w_offset, out, inp, b_offset in table.tolist():
-            flat += [torch.from_numpy(grad_weights[w_offset:w_offset + out * inp].reshape(out, inp)),
-                     torch.from_numpy(grad_biases[b_offset:b_offset + out])]
-        return (None,) * 7 + tuple(flat)
+            flat += [grad_weights[w_offset:w_offset + out * inp].reshape(out, inp), grad_biases[b_offset:b_offset + out]]
+        return flat
 
 
-NETWORK_PRECISIONS = ("float64", "float32")
+class _CompiledRollout(torch.autograd.Function):
+    """CompiledRolloutPass as an autograd function of the policy's parameters."""
+
+    @staticmethod
+    def forward(ctx, rollout, xi0, eps, eta, sigma, context, *parameters):
+        X, U = rollout.forward(xi0, eps, eta, sigma, context)
+        ctx.rollout = rollout
+        return torch.from_numpy(X), torch.from_numpy(U)
+
+    @staticmethod
+    def backward(ctx, grad_states, grad_commands):
+        grads = ctx.rollout.backward(None if grad_states is None else grad_states.numpy(),
+                                     None if grad_commands is None else grad_commands.numpy())
+        return (None,) * 6 + tuple(torch.from_numpy(g) for g in grads)
 
 
 def rollout_compiled(policy, dynamics, xi0, policy_noise, force_noise_std, force_noise, context=None,
@@ -1078,10 +1108,8 @@ def rollout_compiled(policy, dynamics, xi0, policy_noise, force_noise_std, force
     ("float32" halves the cost of their matrix products and tanh, the weights' and biases'
     gradients included, which are cast to float64 at the end; the Gaussian algebra, the dynamics
     and the costates stay float64)."""
-    if network_precision not in NETWORK_PRECISIONS:
-        raise ValueError(f"network_precision: expected one of {NETWORK_PRECISIONS}, got {network_precision!r}")
-    arrays = _PolicyArrays(policy, network_precision)
+    rollout = CompiledRolloutPass(policy, dynamics, network_precision)
     to_numpy = lambda x: np.ascontiguousarray(torch.as_tensor(x, dtype=torch.float64).detach().numpy())
     ctx = None if context is None else to_numpy(context)
-    return _CompiledRollout.apply(arrays, dynamics, to_numpy(xi0), to_numpy(policy_noise), to_numpy(force_noise),
-                                  to_numpy(force_noise_std), ctx, *arrays.parameters)
+    return _CompiledRollout.apply(rollout, to_numpy(xi0), to_numpy(policy_noise), to_numpy(force_noise),
+                                  to_numpy(force_noise_std), ctx, *rollout.parameters)

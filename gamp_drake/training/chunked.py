@@ -19,7 +19,8 @@ from ..data.chunks import sample_chunks
 from ..discriminators import BatchedGMM, NeuralDiscriminator, NeuralDiscriminatorConfig, generator_loss
 from ..discriminators.gmm import point_monomials
 from ..discriminators.loss import generator_loss_and_step_weights
-from ..dynamics.policy_rollout import NETWORK_PRECISIONS, compiled_rollout_supports, rollout_compiled
+from ..dynamics.policy_rollout import (NETWORK_PRECISIONS, CompiledRolloutPass, compiled_rollout_supports,
+                                      rollout_compiled)
 from ..dynamics.rollout import rollout_policy
 from ..taskspaces.affine import add_affine_features_adjoint, affine_features, affine_terms, is_affine
 from ..taskspaces.maps import IdentityMap, task_space_states
@@ -90,6 +91,18 @@ def _as_tensor(x):
     return None if x is None else torch.tensor(np.asarray(x), dtype=torch.float64)
 
 
+def rollout_noise(n_steps: int, n_samples: int, control_dim: int, noise_scale: float = 1.0,
+                  generator: torch.Generator | None = None, force_noise_std: float = 0.0):
+    """The reparametrized rollouts' noise: the policy's eps (T, N, d_u) (times noise_scale), the
+    force noise's eta (T, N, d_u) and its std per sample sigma (N,), torch float64."""
+    shape = (n_steps, n_samples, control_dim)
+    eps = noise_scale * torch.randn(shape, generator=generator, dtype=torch.float64)
+    # The force noise is drawn only where it acts: torch's float64 normals are slow.
+    eta = (torch.randn(shape, generator=generator, dtype=torch.float64) if force_noise_std > 0
+           else torch.zeros(shape, dtype=torch.float64))
+    return eps, eta, torch.full((n_samples,), float(force_noise_std), dtype=torch.float64)
+
+
 def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, context=None,
                              noise_scale: float = 1.0, generator: torch.Generator | None = None,
                              force_noise_std: float = 0.0, compiled: bool = True,
@@ -101,12 +114,7 @@ def rollout_time_independent(policy, dynamics, initial_state, n_steps: int, cont
     and gradients as the per-step torch graph, to rounding), else the torch graph;
     network_precision: the compiled rollout's layers (rollout_compiled)."""
     N = np.shape(initial_state)[0]
-    du = dynamics.control_dim
-    eps = noise_scale * torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64)
-    # The force noise is drawn only where it acts: torch's float64 normals are slow.
-    eta = (torch.randn((n_steps, N, du), generator=generator, dtype=torch.float64) if force_noise_std > 0
-           else torch.zeros((n_steps, N, du), dtype=torch.float64))
-    sigma = torch.full((N,), float(force_noise_std), dtype=torch.float64)
+    eps, eta, sigma = rollout_noise(n_steps, N, dynamics.control_dim, noise_scale, generator, force_noise_std)
     # A copy: contexts often arrive as read-only broadcast views.
     ctx = _as_tensor(context)
     if compiled and compiled_rollout_supports(policy, dynamics):
@@ -234,14 +242,16 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         cfg = self.config
         chunks = sample_chunks(self.demos, cfg.n_chunks, cfg.chunk_length, self.rng,
                                self.initial_noise_std())
-        states, commands = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
-        if not torch.isfinite(states).all():
-            return self.reject_step("the rollouts diverged to non-finite states")
         if self.compiled_features:
+            X, U, pull_back = self._rollout_numpy(chunks)
+            if not np.isfinite(X).all():
+                return self.reject_step("the rollouts diverged to non-finite states")
             Js, offsets = affine_terms(self.maps, chunks.context, cfg.n_chunks)
-            X, U = states.detach().numpy(), commands.detach().numpy()
             z = [affine_features(X, U, J, offset, self.feature_layout) for J, offset in zip(Js, offsets)]
         else:
+            states, commands = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
+            if not torch.isfinite(states).all():
+                return self.reject_step("the rollouts diverged to non-finite states")
             context = None if chunks.context is None else torch.as_tensor(chunks.context).expand(
                 (cfg.chunk_length,) + chunks.context.shape)
             z = self.features(states, context, commands)  # each (T, N, D_p)
@@ -251,7 +261,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
             self.q_samples = None
             return self.reject_step("the samples' covariance is degenerate (the rollouts blew up or collapsed)")
         if self.compiled_features:
-            return self._descend_compiled(chunks, states, commands, z, Js, offsets)
+            return self._descend_compiled(chunks, X, U, pull_back, z, Js, offsets)
         loss = generator_loss(self.log_densities(z, self.q_data), self.log_densities(z, self.q_samples),
                               "mean", time_axis=0)
         if self.neural is not None:
@@ -270,13 +280,36 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.neural.train_step(real, samples)
         return -self.neural.log_d(samples).mean()
 
-    def _descend_compiled(self, chunks, states, commands, z, Js, offsets) -> float:
+    def _rollout_numpy(self, chunks):
+        """The chunks' rollouts as numpy states and commands, and pull_back(dL/dstates,
+        dL/dcommands), which sets the policy's gradients from them: the compiled rollout and its
+        adjoint called directly where they run this policy, else through the torch graph."""
+        cfg = self.config
+        if compiled_rollout_supports(self.policy, self.dynamics):
+            eps, eta, sigma = rollout_noise(cfg.chunk_length, cfg.n_chunks, self.dynamics.control_dim, 1.0,
+                                            self.noise_rng, cfg.force_noise_std)
+            rollout = CompiledRolloutPass(self.policy, self.dynamics, cfg.network_precision)
+            context = None if chunks.context is None else np.ascontiguousarray(chunks.context, float)
+            X, U = rollout.forward(np.ascontiguousarray(chunks.initial_state, float), eps.numpy(), eta.numpy(),
+                                   sigma.numpy(), context)
+
+            def pull_back(grad_states, grad_commands):
+                for parameter, grad in zip(rollout.parameters, rollout.backward(grad_states, grad_commands)):
+                    grad = torch.from_numpy(grad)
+                    parameter.grad = grad if parameter.grad is None else parameter.grad + grad
+            return X, U, pull_back
+        states, commands = self.rollout(chunks.initial_state, cfg.chunk_length, chunks.context)
+        return (states.detach().numpy(), commands.detach().numpy(),
+                lambda grad_states, grad_commands: torch.autograd.backward(
+                    (states, commands), (torch.from_numpy(grad_states), torch.from_numpy(grad_commands))))
+
+    def _descend_compiled(self, chunks, X, U, pull_back, z, Js, offsets) -> float:
         """The rest of step() with the discriminator's side outside autograd: the mixtures'
         log-densities with their gradients (one compiled pass per space and mixture, the points'
-        monomials shared), the loss's closed form, the features' adjoint; then one backward call
-        from dloss/d(states, commands) into the rollout. The same loss and gradient as the torch
-        graph of the other branch, to rounding."""
-        T, N = states.shape[:2]
+        monomials shared), the loss's closed form, the features' adjoint; then pull_back from
+        dloss/d(states, commands) into the policy. The same loss and gradient as the torch graph
+        of the other branch, to rounding."""
+        T, N = X.shape[:2]
         log_data, log_samples, gradients = np.zeros((T, N)), np.zeros((T, N)), []
         for zp, data_model, samples_model in zip(z, self.q_data, self.q_samples):
             points = zp.reshape(1, T * N, zp.shape[-1])
@@ -300,9 +333,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
                 return self.reject_step(str(exc))
             loss += float(neural_loss.detach())
             grad_z = [g + leaf_grad.numpy() for g, leaf_grad in zip(grad_z, torch.autograd.grad(neural_loss, leaves))]
-        grad_states, grad_commands = np.zeros(states.shape), np.zeros(commands.shape)
+        grad_states, grad_commands = np.zeros(X.shape), np.zeros(U.shape)
         for g, J in zip(grad_z, Js):
             add_affine_features_adjoint(g, J, self.feature_layout, grad_states, grad_commands)
         return self.descend(loss, list(self.policy.parameters()), self.config.grad_clip,
-                            backward=lambda: torch.autograd.backward(
-                                (states, commands), (torch.from_numpy(grad_states), torch.from_numpy(grad_commands))))
+                            backward=lambda: pull_back(grad_states, grad_commands))
