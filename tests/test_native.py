@@ -146,3 +146,21 @@ def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision)
     assert float((X0 - X1).abs().max()) <= tolerance * float(X0.abs().max())
     assert float((g0 - g1).norm()) <= tolerance * float(g0.norm())
     assert float(g0.norm()) > 0
+
+
+def test_buffer_pool_hands_out_an_array_once_until_it_is_given_back():
+    import threading
+    pool = native.BufferPool(keep=1)
+    a = pool.take(1000, np.float32)
+    b = pool.take(1000, np.float32)
+    assert a.shape == (1000,) and a.dtype == np.float32 and not np.shares_memory(a, b)
+    pool.give(a, b)  # keep=1: b is dropped
+    again = pool.take(1000, np.float32)
+    assert again is a and pool.take(1000, np.float32) is not b
+    assert pool.take(1000, np.float64).dtype == np.float64  # sizes and dtypes are pooled apart
+    pool.give(again)
+    seen = []
+    thread = threading.Thread(target=lambda: seen.append(pool.take(1000, np.float32)))
+    thread.start()
+    thread.join()
+    assert seen[0] is not a and pool.take(1000, np.float32) is a  # per thread
