@@ -271,12 +271,16 @@ def test_a_second_backward_through_one_rollout_is_refused():
         X.sum().backward()
 
 
-@pytest.mark.parametrize("setting", ["state_control", "velocity", "neural"])
-def test_the_compiled_trainer_step_matches_the_torch_graph_in_every_layout(data_dir, setting):
+@pytest.mark.parametrize("setting", ["state_control", "velocity", "neural", "torch rollout"])
+def test_the_compiled_trainer_step_matches_the_torch_graph_in_every_layout(data_dir, setting, monkeypatch):
     """The chunked trainer's compiled step (the rollout and its adjoint called directly, the
     features, densities and loss outside autograd) against the torch graph of every part: under
-    force control with the commands in the features, under velocity control, and with the neural
-    discriminator's factor."""
+    force control with the commands in the features, under velocity control, with the neural
+    discriminator's factor, and with the rollout left to the torch graph (a policy the compiled
+    rollout does not run) under the compiled discriminator side."""
+    from gamp_drake.training import chunked
+    if setting == "torch rollout":
+        monkeypatch.setattr(chunked, "compiled_rollout_supports", lambda policy, dynamics: False)
     from dataclasses import replace
     import gamp_drake as gd
     from gamp_drake.data import build_moving_object_dataset, load_letters

@@ -81,17 +81,20 @@ def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
 
 
 def test_mkl_is_used_where_torch_exports_it():
-    """torch's MKL when its library exports Fortran gemm and VML's tanh and exp (x86-64 wheels), else
-    scipy's BLAS and the compiled loops; the portable set never carries a VML address."""
+    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), with each of VML's tanh and
+    exp it exports, else scipy's BLAS and the compiled loops; the portable set never carries a VML
+    address."""
     import ctypes
     from pathlib import Path
     library = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
     exported = False
     if torch.backends.mkl.is_available() and library.is_file():
         lib = ctypes.CDLL(str(library))
-        exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_", "vmsTanh", "vmdTanh", "vmdExp"))
+        exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_"))
     assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    assert all((address != 0) == exported for address in native.ROUTINES.tanhs + (native.ROUTINES.exp64,))
+    found = native.ROUTINES.tanhs + (native.ROUTINES.exp64,)
+    for symbol, address in zip(native.VML_SYMBOLS, found):  # each VML routine where it is exported
+        assert (address != 0) == (exported and hasattr(lib, symbol))
     portable = native.Routines.portable()
     assert portable.provider == "scipy" and portable.tanhs == (0, 0) and portable.exp64 == 0
     assert 0 not in portable.gemms

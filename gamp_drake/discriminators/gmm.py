@@ -65,8 +65,8 @@ def _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean
             top[n] = max(top[n], logp[k, n])
     for k in range(K):
         for n in range(N):
-            # Clamped where numpy's exp is fast (its underflow path costs 10× more); below the
-            # cut, _drop_far_components zeroes them.
+            # Clamped above the exponential's underflow (a slow path in numpy's and VML's alike);
+            # below the cut, _drop_far_components zeroes them.
             logp[k, n] = max(logp[k, n] - top[n], _FAR_GAP - 1.0)
 
 
@@ -238,9 +238,6 @@ class _CompiledLogProb(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, model):
-        B, _, D = model.means.shape
-        if x.ndim != 3 or x.shape[0] != B or x.shape[2] != D:
-            raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
         out, ctx.grad = model.log_prob_and_gradient(x.detach().numpy())
         return torch.from_numpy(out)
 
@@ -252,8 +249,8 @@ class _CompiledLogProb(torch.autograd.Function):
 class BatchedGMM:
     """B independent mixtures of K full-covariance Gaussians in D dimensions:
     log_weights (B, K), means (B, K, D), covs (B, K, D, D) (numpy). Covariances get reg · I
-    (scalar or (D,)) at every M-step. EM runs as one compiled pass per step; log_prob is torch
-    and differentiable in x (the generator's gradient)."""
+    (scalar or (D,)) at every M-step. A mixture's EM steps run as one compiled call; log_prob is
+    torch and differentiable in x (the generator's gradient)."""
 
     def __init__(self, log_weights, means, covs, reg=1e-6):
         self.reg = np.asarray(reg, float)
@@ -328,6 +325,8 @@ class BatchedGMM:
         Returns the mean log-likelihood before the last step (B,); the model is unchanged if a
         covariance comes out not positive definite (LinAlgError)."""
         B, K, D = self.means.shape
+        if iterations <= 0:  # nothing to do: no statistics to keep either
+            return np.full(B, np.nan)
         reg = np.ascontiguousarray(np.broadcast_to(self.reg, (D,)), dtype=float)
         params = [a.copy() for a in (self.log_weights, self.means, self.covs, self._precision, self._precision_mean,
                                      self._const)]
@@ -379,8 +378,14 @@ class BatchedGMM:
         compiled pass per mixture; monomials: x's, from point_monomials(x) (shared by the
         mixtures that score the same points)."""
         x = np.asarray(x, dtype=np.float64)
+        B, _, D = self.means.shape
+        if x.ndim != 3 or x.shape[0] != B or x.shape[2] != D:
+            raise ValueError(f"x: expected ({B}, N, {D}) points for this mixture, got {tuple(x.shape)}")
+        monomials = point_monomials(x) if monomials is None else monomials
+        if len(monomials) != B or any(phi.shape != (1 + D + D * (D + 1) // 2, x.shape[1]) for phi in monomials):
+            raise ValueError("monomials: expected point_monomials(x)")
         out, grad = np.empty(x.shape[:2]), np.empty(x.shape)
-        for b, phi in enumerate(point_monomials(x) if monomials is None else monomials):
+        for b, phi in enumerate(monomials):
             r, top, total = _responsibilities(self, b, phi)
             _log_prob_kernel(native.ROUTINES.gemms, phi, r, top, total, self._precision[b], self._precision_mean[b],
                              out[b], grad[b])

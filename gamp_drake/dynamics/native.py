@@ -1,4 +1,5 @@
-"""Matrix products and tanh for the compiled kernels, called by address from inside them.
+"""Matrix products, tanh and exp for the compiled kernels, called by address from inside them, and
+the pool of their scratch buffers.
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
@@ -26,6 +27,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh and numpy's exp
+VML_SYMBOLS = ("vmsTanh", "vmdTanh", "vmdExp")  # Routines' tanh32, tanh64, exp64
 # Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
 # a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
 FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
@@ -63,7 +65,8 @@ class Routines:
 
     @staticmethod
     def find() -> "Routines":
-        """torch's MKL when its library exports gemm and VML's tanh and exp, else portable()."""
+        """torch's MKL when its library exports Fortran gemm, else portable(); each VML routine
+        where it is exported too (0, the compiled loop, where not)."""
         import torch
         if torch.backends.mkl.is_available():
             for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
@@ -72,11 +75,12 @@ class Routines:
                     continue
                 try:
                     lib = ctypes.CDLL(str(path))
-                    addresses = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value
-                                 for symbol in ("sgemm_", "dgemm_", "vmsTanh", "vmdTanh", "vmdExp")]
+                    gemms = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value for symbol in ("sgemm_", "dgemm_")]
                 except (OSError, AttributeError):
                     continue
-                return Routines(*addresses, "mkl")
+                vml = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value if hasattr(lib, symbol) else 0
+                       for symbol in VML_SYMBOLS]
+                return Routines(*gemms, *vml, "mkl")
         return Routines.portable()
 
 
@@ -263,9 +267,9 @@ def exp_in_place(exp64_address, y):
 
 class BufferPool:
     """Flat scratch arrays kept for reuse between calls of the kernels. A fresh multi-megabyte
-    array costs a page fault per 4 KiB page when first written (about a millisecond per array
-    on a virtual machine), and glibc hands such memory back to the system once freed, so a
-    trainer allocating its rollout's layer outputs every step pays it every step. take() hands
+    array costs a page fault per 4 KiB page when first written, and glibc hands such memory back
+    to the system once freed, so a trainer allocating its rollout's layer outputs every step
+    would pay for it every step. take() hands
     out an array that nobody else holds; give() returns it once its user is done with it (an
     array never given back is simply garbage-collected). Per thread, `keep` arrays per size."""
 

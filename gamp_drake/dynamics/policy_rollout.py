@@ -853,7 +853,7 @@ class _PolicyArrays:
         faster at these shapes."""
         linears = [layer for expert in self._linears for layer in expert]
         rows, w_offset, b_offset = [], 0, 0
-        for layer in linears:  # Python integers: numpy's scalar indexing costs a microsecond a step
+        for layer in linears:  # Python integers: numpy's scalar indexing is slow
             out, inp = layer.weight.shape
             rows.append((w_offset, out, inp, b_offset))
             w_offset, b_offset = w_offset + out * inp, b_offset + out
@@ -983,7 +983,7 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
             else:
                 below = _block(hiddens, hidden_offsets[layer - 1], T * N, inputs)
             grad = _block(grad_weights, w_offset, width, inputs)
-            if width > inputs:  # as its transpose: BLAS runs a wide result several times faster here
+            if width > inputs:  # as its transpose: BLAS runs a wide result faster at these shapes
                 grad_t = np.empty((inputs, width), grad_weights.dtype)
                 gemm(gemm_addresses, below, delta, grad_t, True, False, 0.0)
                 grad[:] = grad_t.T

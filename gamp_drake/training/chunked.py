@@ -231,11 +231,12 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         return self.q_samples
 
     def log_densities(self, z, models) -> torch.Tensor:
-        """Σ_p log q_p(z_p) over the task spaces, for features z_p (..., D_p)."""
+        """Σ_p log q_p(z_p) over the task spaces, for features z_p (..., D_p); the mixtures'
+        torch graph with compiled=False (the reference of the compiled step)."""
         total = 0.0
         for zp, model in zip(z, models):
             flat = zp.reshape(1, -1, zp.shape[-1])
-            total = total + model.log_prob(flat)[0].reshape(zp.shape[:-1])
+            total = total + model.log_prob(flat, compiled=self.config.compiled)[0].reshape(zp.shape[:-1])
         return total
 
     def step(self) -> float:
@@ -322,8 +323,8 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         loss, w_data, w_samples = generator_loss_and_step_weights(log_data, log_samples, "mean", time_axis=0)
         grad_z = [w_data[..., None] * grad_a + w_samples[..., None] * grad_b for grad_a, grad_b in gradients]
         if self.neural is not None:
-            X, U = chunks.state.transpose(1, 0, 2), chunks.control.transpose(1, 0, 2)
-            real = np.concatenate([affine_features(X, U, J, offset, self.feature_layout)
+            demo_states, demo_commands = chunks.state.transpose(1, 0, 2), chunks.control.transpose(1, 0, 2)
+            real = np.concatenate([affine_features(demo_states, demo_commands, J, offset, self.feature_layout)
                                    for J, offset in zip(Js, offsets)], -1)
             leaves = [torch.from_numpy(zp).requires_grad_() for zp in z]
             try:

@@ -146,8 +146,8 @@ class TrainingLoop:
 
 
 def _clear_gradients(optimizer) -> None:
-    """optimizer.zero_grad(set_to_none=True) without its profiler scope, which costs more than the
-    assignments."""
+    """optimizer.zero_grad(set_to_none=True) without its profiler scope (the assignments are cheaper
+    than entering it)."""
     for group in optimizer.param_groups:
         for parameter in group["params"]:
             parameter.grad = None
