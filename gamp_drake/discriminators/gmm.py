@@ -15,7 +15,7 @@ from .time_gaussian import _precision_kernel
 
 # Reassociation (vectorized sums) but not the no-NaN/no-inf assumptions, and numpy's division (1/0 is
 # inf): an overflowing quadratic form must come out non-finite, for the trainers to reject the step.
-_FAST = {"contract", "reassoc", "arcp", "nsz"}
+_FAST = native.FINITE_SAFE
 _FAR_GAP = -36.0  # components this many nats below a point's best carry < 3e-16 of its mass: dropped
 
 

@@ -153,6 +153,7 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         self.optimizer = adam(policy.parameters(), self.config.learning_rate)
         self.rng = np.random.default_rng(self.config.seed)
         self.noise_rng = torch.Generator().manual_seed(self.config.seed)
+        self._rollout_pass = None  # (policy, its CompiledRolloutPass): built once, reused every step
         self.iteration = 0
         self.history: dict[str, list] = {"loss": [], "seconds": []}
         self.q_samples: list[BatchedGMM] | None = None
@@ -286,10 +287,10 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         dL/dcommands), which sets the policy's gradients from them: the compiled rollout and its
         adjoint called directly where they run this policy, else through the torch graph."""
         cfg = self.config
-        if compiled_rollout_supports(self.policy, self.dynamics):
+        rollout = self._compiled_rollout_pass()
+        if rollout is not None:
             eps, eta, sigma = rollout_noise(cfg.chunk_length, cfg.n_chunks, self.dynamics.control_dim, 1.0,
                                             self.noise_rng, cfg.force_noise_std)
-            rollout = CompiledRolloutPass(self.policy, self.dynamics, cfg.network_precision)
             context = None if chunks.context is None else np.ascontiguousarray(chunks.context, float)
             X, U = rollout.forward(np.ascontiguousarray(chunks.initial_state, float), eps.numpy(), eta.numpy(),
                                    sigma.numpy(), context)
@@ -303,6 +304,16 @@ class ChunkedAdversarialTrainer(TrainingLoop):
         return (states.detach().numpy(), commands.detach().numpy(),
                 lambda grad_states, grad_commands: torch.autograd.backward(
                     (states, commands), (torch.from_numpy(grad_states), torch.from_numpy(grad_commands))))
+
+    def _compiled_rollout_pass(self):
+        """The policy's CompiledRolloutPass (None where the compiled rollout does not run it), built
+        once per policy: its normalizations are views of the policy's buffers, and its weights
+        are read at every forward."""
+        if self._rollout_pass is None or self._rollout_pass[0] is not self.policy:
+            rollout = (CompiledRolloutPass(self.policy, self.dynamics, self.config.network_precision)
+                       if compiled_rollout_supports(self.policy, self.dynamics) else None)
+            self._rollout_pass = (self.policy, rollout)
+        return self._rollout_pass[1]
 
     def _descend_compiled(self, chunks, X, U, pull_back, z, Js, offsets) -> float:
         """The rest of step() with the discriminator's side outside autograd: the mixtures'
