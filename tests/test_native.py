@@ -40,13 +40,12 @@ def test_gemm_refuses_what_it_cannot_multiply():
     assert np.array_equal(c, untouched)
 
 
-@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
-def test_float32_tanh_is_within_five_ulp_odd_and_bounded(routines):
-    """VML's float32 tanh where found, else the compiled rational approximation."""
+def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
+    """The compiled rational approximation (under either routine set: VML's float32 tanh is not used)."""
     x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32).reshape(1, -1)
     x[0, :6] = [0.0, 1e-30, -1e-8, 3e-4, 40.0, -1e4]
     y = x.copy()
-    native.bias_tanh(routines.tanhs, y, np.zeros(x.shape[1], np.float32))
+    native.bias_tanh(native.ROUTINES.tanh64, y, np.zeros(x.shape[1], np.float32))
     exact = np.tanh(x.astype(np.float64))
     ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
     assert float(np.max(np.abs(y - exact) / ulp)) <= 5.0
@@ -76,7 +75,7 @@ def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
     rng = np.random.default_rng(1)
     y, bias = 4 * rng.standard_normal((64, 150)), rng.standard_normal(150)
     expected = np.tanh(y + bias)
-    native.bias_tanh(routines.tanhs, y, bias)
+    native.bias_tanh(routines.tanh64, y, bias)
     assert np.abs(y - expected).max() <= 4e-16
 
 
@@ -92,11 +91,11 @@ def test_mkl_is_used_where_torch_exports_it():
         lib = ctypes.CDLL(str(library))
         exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_"))
     assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    found = native.ROUTINES.tanhs + (native.ROUTINES.exp64,)
+    found = (native.ROUTINES.tanh64, native.ROUTINES.exp64)
     for symbol, address in zip(native.VML_SYMBOLS, found):  # each VML routine where it is exported
         assert (address != 0) == (exported and hasattr(lib, symbol))
     portable = native.Routines.portable()
-    assert portable.provider == "scipy" and portable.tanhs == (0, 0) and portable.exp64 == 0
+    assert portable.provider == "scipy" and portable.tanh64 == 0 and portable.exp64 == 0
     assert 0 not in portable.gemms
 
 
@@ -105,7 +104,7 @@ def test_mkl_is_used_where_torch_exports_it():
 def test_tanh_passes_nan_and_infinities_through(routines, dtype):
     """A NaN weight must come out of the layers as NaN (the trainers reject the step on it)."""
     y = np.array([[np.nan, np.inf, -np.inf, 0.5]], dtype)
-    native.bias_tanh(routines.tanhs, y, np.zeros(4, dtype))
+    native.bias_tanh(routines.tanh64, y, np.zeros(4, dtype))
     assert np.isnan(y[0, 0]) and y[0, 1] == pytest.approx(1.0, abs=1e-6) and y[0, 2] == pytest.approx(-1.0, abs=1e-6)
     assert y[0, 3] == pytest.approx(np.tanh(0.5), rel=1e-6)
 

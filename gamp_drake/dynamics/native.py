@@ -27,7 +27,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh and numpy's exp
-VML_SYMBOLS = ("vmsTanh", "vmdTanh", "vmdExp")  # Routines' tanh32, tanh64, exp64
+VML_SYMBOLS = ("vmdTanh", "vmdExp")  # Routines' tanh64, exp64
 # Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
 # a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
 FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
@@ -35,13 +35,13 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 @dataclass(frozen=True)
 class Routines:
-    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, tanh and float64 exp
-    (VML's vmsTanh, vmdTanh and vmdExp; 0: the compiled loops). provider names where they came
-    from."""
+    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, float64 tanh and exp
+    (VML's vmdTanh and vmdExp; 0: the compiled loops). provider names where they came from.
+    float32 tanh is always the compiled rational approximation: vectorized, it ran 13× faster
+    than VML's vmsTanh in one thread (docs/design.md)."""
 
     sgemm: int
     dgemm: int
-    tanh32: int
     tanh64: int
     exp64: int
     provider: str
@@ -51,17 +51,12 @@ class Routines:
         """(sgemm, dgemm): what gemm takes, choosing by its arrays' dtype."""
         return self.sgemm, self.dgemm
 
-    @property
-    def tanhs(self) -> tuple[int, int]:
-        """(float32 tanh, float64 tanh): what bias_tanh takes."""
-        return self.tanh32, self.tanh64
-
     @staticmethod
     def portable() -> "Routines":
         """scipy's BLAS and the compiled tanh and exp: available wherever scipy is."""
         from scipy.linalg import cython_blas
         return Routines(_capsule_address(cython_blas.__pyx_capi__["sgemm"]),
-                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, 0, "scipy")
+                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, "scipy")
 
     @staticmethod
     def find() -> "Routines":
@@ -234,16 +229,15 @@ def _add_bias(y, b):
 
 
 @numba.njit(cache=True)
-def bias_tanh(tanh_addresses, y, b):
-    """y = tanh(y + b) in place, for a row-major (N, M) array y and a bias b (M,), through VML at
-    the address for y's dtype in tanh_addresses = (float32, float64) (Routines.tanhs), or where it
-    is 0 the compiled loop (float32: the rational approximation)."""
-    address = tanh_addresses[0] if y.itemsize == 4 else tanh_addresses[1]
-    if address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
-        _add_bias(y, b)
-        _call_vml(address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
-    elif y.itemsize == 4:
+def bias_tanh(tanh64_address, y, b):
+    """y = tanh(y + b) in place, for a row-major (N, M) array y and a bias b (M,): float32 through
+    the rational approximation; float64 through VML at tanh64_address (Routines.tanh64) where
+    the rows are packed, else (0) the compiled loop."""
+    if y.itemsize == 4:
         _bias_tanh32(y, b)
+    elif tanh64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
+        _add_bias(y, b)
+        _call_vml(tanh64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
     else:
         _bias_tanh64(y, b)
 

@@ -885,7 +885,7 @@ def _steps_block(flat, offset, T, N, width):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_forward(gemm_addresses, tanh_addresses, kind, n_layers, transposed, biases, table, hidden_offsets, Js,
+def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, transposed, biases, table, hidden_offsets, Js,
                      offsets, context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
                      prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
@@ -904,7 +904,7 @@ def _rollout_forward(gemm_addresses, tanh_addresses, kind, n_layers, transposed,
                 w_offset, width, inputs, b_offset = table[layer]
                 out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
                 gemm(gemm_addresses, below, _block(transposed, w_offset, inputs, width), out, False, False, 0.0)
-                bias_tanh(tanh_addresses, out, biases[b_offset:b_offset + width])
+                bias_tanh(tanh64_address, out, biases[b_offset:b_offset + width])
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
@@ -1037,7 +1037,7 @@ class CompiledRolloutPass:
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        self.ok = _rollout_forward(routines.gemms, routines.tanhs, arrays.kind, arrays.n_layers, transposed, biases,
+        self.ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, transposed, biases,
                                    table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
                                    arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
                                    arrays.prior_precision, A, self.B, eps, eta, sigma, X, U, Zins, hiddens, Outs,
