@@ -53,21 +53,31 @@ def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
     assert np.all(np.abs(y) <= 1.0) and y[0, 4] == -y[0, 5] >= 1.0 - 5 * np.spacing(np.float32(0.5))
 
 
-@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
-def test_exp_in_place_is_numpys_to_rounding_with_its_limits(routines):
+def test_exp_in_place_is_within_one_ulp_of_numpys_with_its_limits():
+    """Over the whole range, subnormal results included, and through every block boundary."""
     rng = np.random.default_rng(2)
-    y = np.concatenate([30 * rng.standard_normal((7, 40)), np.array([[0.0, -np.inf, np.inf, np.nan, 710.0, -750.0]
-                                                                      + [1.0] * 34])])
-    with np.errstate(over="ignore"):
+    x = np.concatenate([rng.uniform(-750.0, 712.0, 200_000), rng.uniform(-2.0, 2.0, 200_000),
+                        30 * rng.standard_normal(1_001)])
+    specials = np.array([0.0, -np.inf, np.inf, np.nan, 710.0, -750.0, -745.2, -745.1, 709.78, 709.79, 1e-300,
+                         -1e-300, np.log(2.0), -708.4, 1.0])
+    y = np.concatenate([x, specials])
+    with np.errstate(over="ignore", under="ignore"):
         expected = np.exp(y)
-    native.exp_in_place(routines.exp64, y)
+    native.exp_in_place(y.reshape(1, -1))
     finite = np.isfinite(expected)
-    np.testing.assert_allclose(y[finite], expected[finite], rtol=4e-16, atol=0)
-    assert y[-1, 0] == 1.0 and y[-1, 1] == 0.0 and y[-1, 2] == np.inf and np.isnan(y[-1, 3])
-    assert y[-1, 4] == np.inf and y[-1, 5] == 0.0
-    strided = np.zeros((4, 6))[:, ::2]  # rows not packed: the compiled loop
-    native.exp_in_place(routines.exp64, strided)
+    ulp = np.spacing(expected[finite])
+    assert float(np.max(np.abs(y[finite] - expected[finite]) / ulp)) <= 1.0
+    tail = y[-len(specials):]
+    assert tail[0] == 1.0 and tail[1] == 0.0 and tail[2] == np.inf and np.isnan(tail[3])
+    assert tail[4] == np.inf and tail[5] == 0.0 and tail[6] == 0.0 and tail[7] == 5e-324 and tail[9] == np.inf
+    assert tail[10] == tail[11] == 1.0 and tail[-1] == np.e
+    strided = np.zeros((4, 6))[:, ::2]  # rows not packed
+    native.exp_in_place(strided)
     assert np.array_equal(strided, np.ones((4, 3)))
+    rows = 3 * rng.standard_normal((7, 600))  # row by row, two full blocks and a part in each
+    expected = np.exp(rows)
+    native.exp_in_place(rows)
+    np.testing.assert_allclose(rows, expected, rtol=2.3e-16, atol=0)
 
 
 @pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
@@ -80,8 +90,8 @@ def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
 
 
 def test_mkl_is_used_where_torch_exports_it():
-    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), with each of VML's tanh and
-    exp it exports, else scipy's BLAS and the compiled loops; the portable set never carries a VML
+    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), with VML's tanh where it
+    exports it, else scipy's BLAS and the compiled loops; the portable set never carries a VML
     address."""
     import ctypes
     from pathlib import Path
@@ -91,11 +101,11 @@ def test_mkl_is_used_where_torch_exports_it():
         lib = ctypes.CDLL(str(library))
         exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_"))
     assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    found = (native.ROUTINES.tanh64, native.ROUTINES.exp64)
+    found = (native.ROUTINES.tanh64,)
     for symbol, address in zip(native.VML_SYMBOLS, found):  # each VML routine where it is exported
         assert (address != 0) == (exported and hasattr(lib, symbol))
     portable = native.Routines.portable()
-    assert portable.provider == "scipy" and portable.tanh64 == 0 and portable.exp64 == 0
+    assert portable.provider == "scipy" and portable.tanh64 == 0
     assert 0 not in portable.gemms
 
 

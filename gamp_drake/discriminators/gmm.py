@@ -65,7 +65,7 @@ def _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean
             top[n] = max(top[n], logp[k, n])
     for k in range(K):
         for n in range(N):
-            # Clamped above the exponential's underflow (a slow path in numpy's and VML's alike);
+            # Clamped above the exponential's underflow (subnormals are a slow path in numpy's);
             # below the cut, _drop_far_components zeroes them.
             logp[k, n] = max(logp[k, n] - top[n], _FAR_GAP - 1.0)
 
@@ -84,12 +84,12 @@ def _drop_far_components(r, total):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _responsibilities_kernel(gemm_addresses, exp_address, phi, log_w, precision, precision_mean, const, r, top, total):
+def _responsibilities_kernel(gemm_addresses, phi, log_w, precision, precision_mean, const, r, top, total):
     """Unnormalized responsibilities r (K, N) = exp(log w_k p_k(x) − top), top (N) and Σ_k r (N) of
-    one mixture for points of monomials phi (F, N). The exponentials are VML's where found
-    (native.exp_in_place: numba's exp is scalar and cost most of an E-step)."""
+    one mixture for points of monomials phi (F, N). The exponentials through native.exp_in_place
+    (numba's exp is scalar and cost most of an E-step)."""
     _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean, const, r, top)
-    exp_in_place(exp_address, r)
+    exp_in_place(r)
     _drop_far_components(r, total)
 
 
@@ -97,8 +97,7 @@ def _responsibilities(model, b: int, phi):
     """_responsibilities_kernel for mixture b of model: (r, top, total)."""
     K, N = model.log_weights.shape[1], phi.shape[1]
     r, top, total = np.empty((K, N)), np.empty(N), np.empty(N)
-    routines = native.ROUTINES
-    _responsibilities_kernel(routines.gemms, routines.exp64, phi, model.log_weights[b], model._precision[b],
+    _responsibilities_kernel(native.ROUTINES.gemms, phi, model.log_weights[b], model._precision[b],
                              model._precision_mean[b], model._const[b], r, top, total)
     return r, top, total
 
@@ -199,7 +198,7 @@ def _density_terms_kernel(precision, means, half_logdet, precision_mean, const):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _em_kernel(gemm_addresses, exp_address, phi, iterations, memory, previous, s0, s1, s2, reg, log_w, means, covs,
+def _em_kernel(gemm_addresses, phi, iterations, memory, previous, s0, s1, s2, reg, log_w, means, covs,
                precision, precision_mean, const, log_likelihood):
     """`iterations` EM steps of one mixture on points of monomials phi, in place on its parameters
     (log_w (K,), means (K, D), covs (K, D, D)) and the terms its densities read (precision,
@@ -213,7 +212,7 @@ def _em_kernel(gemm_addresses, exp_address, phi, iterations, memory, previous, s
     n0, n1, n2 = np.empty(K), np.empty((K, D)), np.empty((K, D, D))
     half_logdet = np.empty(K)
     for step in range(iterations):
-        _responsibilities_kernel(gemm_addresses, exp_address, phi, log_w, precision, precision_mean, const, r, top,
+        _responsibilities_kernel(gemm_addresses, phi, log_w, precision, precision_mean, const, r, top,
                                  total)
         log_likelihood[0] = _statistics_kernel(gemm_addresses, phi, r, top, total, n0, n1, n2, step == iterations - 1)
         keep = memory if previous else 0.0
@@ -336,7 +335,7 @@ class BatchedGMM:
         ll = np.empty(B)
         routines = native.ROUTINES
         for b, phi in enumerate(monomials):
-            if not _em_kernel(routines.gemms, routines.exp64, phi, int(iterations), float(memory), previous, stats[0][b],
+            if not _em_kernel(routines.gemms, phi, int(iterations), float(memory), previous, stats[0][b],
                               stats[1][b], stats[2][b], reg, *(a[b] for a in params), ll[b:b + 1]):
                 raise np.linalg.LinAlgError("covs: a component covariance is not positive definite; raise reg")
         self.log_weights, self.means, self.covs, self._precision, self._precision_mean, self._const = params

@@ -3,9 +3,10 @@ the pool of their scratch buffers.
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
-scipy's BLAS, which has the same Fortran interface. tanh and float64 exp go through MKL's VML where
-they are exported, else through compiled loops (float32 tanh: a rational approximation within
-5 ulp, vectorized). The addresses travel as integer arguments, not globals, so numba's
+scipy's BLAS, which has the same Fortran interface. float64 tanh goes through MKL's VML where it is
+exported, else through a compiled loop; float32 tanh (a rational approximation within 5 ulp) and
+float64 exp (to 1 ulp) are compiled loops that vectorize, faster than VML's in one thread. The
+addresses travel as integer arguments, not globals, so numba's
 on-disk cache stays valid across processes.
 
 `ROUTINES` holds what this process found; `Routines.portable()` is the fallback everywhere (the
@@ -27,7 +28,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh and numpy's exp
-VML_SYMBOLS = ("vmdTanh", "vmdExp")  # Routines' tanh64, exp64
+VML_SYMBOLS = ("vmdTanh",)  # Routines' tanh64
 # Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
 # a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
 FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
@@ -35,15 +36,14 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 @dataclass(frozen=True)
 class Routines:
-    """Addresses of the routines the kernels call: Fortran sgemm/dgemm, float64 tanh and exp
-    (VML's vmdTanh and vmdExp; 0: the compiled loops). provider names where they came from.
+    """Addresses of the routines the kernels call: Fortran sgemm/dgemm and float64 tanh (VML's
+    vmdTanh; 0: the compiled loop). provider names where they came from.
     float32 tanh is always the compiled rational approximation: vectorized, it ran 13× faster
     than VML's vmsTanh in one thread (docs/design.md)."""
 
     sgemm: int
     dgemm: int
     tanh64: int
-    exp64: int
     provider: str
 
     @property
@@ -56,12 +56,12 @@ class Routines:
         """scipy's BLAS and the compiled tanh and exp: available wherever scipy is."""
         from scipy.linalg import cython_blas
         return Routines(_capsule_address(cython_blas.__pyx_capi__["sgemm"]),
-                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, 0, "scipy")
+                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, "scipy")
 
     @staticmethod
     def find() -> "Routines":
-        """torch's MKL when its library exports Fortran gemm, else portable(); each VML routine
-        where it is exported too (0, the compiled loop, where not)."""
+        """torch's MKL when its library exports Fortran gemm, else portable(); VML's tanh where it
+        is exported too (0, the compiled loop, where not)."""
         import torch
         if torch.backends.mkl.is_available():
             for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
@@ -242,21 +242,55 @@ def bias_tanh(tanh64_address, y, b):
         _bias_tanh64(y, b)
 
 
-@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
-def _exp_loop(y):
-    for i in range(y.shape[0]):
-        for j in range(y.shape[1]):
-            y[i, j] = np.exp(y[i, j])
+EXP_BLOCK = 256  # entries per pass of _exp_block: its powers of two stay in L1
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")  # no reassoc: it would fold ln 2's two parts
+def _exp_block(y, powers):
+    """y = exp(y) in place for a 1-D y of at most powers.shape[1] entries, to 1 ulp: x = n ln 2 + r
+    (Cody–Waite, |r| ≤ ln 2 / 2), exp(r) by its Taylor polynomial of degree 13 (error < 5e-18),
+    times 2^n as two powers of two built from their bits in powers (int64, (2, block)), so that
+    results down to the smallest subnormal come out right. Both loops vectorize (numba's np.exp
+    is scalar: 2.9 ns an entry against 0.5 here). NaN stays NaN; ±inf and overflow go to inf and
+    0."""
+    n_entries = min(y.shape[0], powers.shape[1])
+    for j in range(n_entries):
+        x = y[j]
+        x = -746.0 if x < -746.0 else x  # (comparisons that keep NaN) exp(−746) underflows to 0 ...
+        x = 710.0 if x > 710.0 else x  # ... and exp(710) overflows to inf, as they should
+        n = np.floor(x * 1.4426950408889634 + 0.5)
+        r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10
+        p = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        y[j] = p * r + 1.0
+        k = np.int64(n)  # in [−1076, 1024]: each half's 2^(k/2) is a normal number
+        half = k >> 1
+        powers[0, j] = (half + 1023) << 52
+        powers[1, j] = (k - half + 1023) << 52
+    scales = powers.view(np.float64)
+    for j in range(n_entries):
+        y[j] = y[j] * scales[0, j] * scales[1, j]
 
 
 @numba.njit(cache=True)
-def exp_in_place(exp64_address, y):
-    """y = exp(y) in place for a 2-D float64 array: through VML at exp64_address where its rows
-    are packed (0: the compiled loop, scalar: numba's exp does not vectorize)."""
-    if exp64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
-        _call_vml(exp64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
-    else:
-        _exp_loop(y)
+def exp_in_place(y):
+    """y = exp(y) in place for a 2-D float64 array (_exp_block over each row, a block at a time:
+    long rows vectorize best)."""
+    powers = np.empty((2, EXP_BLOCK), np.int64)
+    for i in range(y.shape[0]):
+        row = y[i]
+        for start in range(0, row.shape[0], EXP_BLOCK):
+            _exp_block(row[start:start + EXP_BLOCK], powers)
 
 
 class BufferPool:
