@@ -849,8 +849,8 @@ class _PolicyArrays:
         order, packed in flat arrays of network_dtype (row-major), and their table: per layer
         [offset of its weights, out, in, offset of its bias]. Flat arrays keep the kernels'
         signatures independent of the networks' shapes (one compilation per dtype, not one per
-        architecture); the transposes make the forward's products untransposed, which BLAS runs
-        faster at these shapes."""
+        architecture); with both layouts every product runs in the one BLAS is faster at
+        (_times_weights_transposed, _times_weights)."""
         linears = [layer for expert in self._linears for layer in expert]
         rows, w_offset, b_offset = [], 0, 0
         for layer in linears:  # Python integers: numpy's scalar indexing is slow
@@ -884,13 +884,35 @@ def _steps_block(flat, offset, T, N, width):
     return flat[offset:offset + T * N * width].reshape(T, N, width)
 
 
+@numba.njit(cache=True, inline="always")
+def _times_weights_transposed(gemm_addresses, x, weights, transposed, w_offset, width, inputs, out):
+    """out = x Wᵀ for the layer's W (width, inputs), in whichever layout BLAS runs faster at these
+    shapes: a narrowing layer (the heads) as products with W's rows (MKL: 2.6 against 8.4 µs for
+    64 × 150 · 150 × 5), the others untransposed with Wᵀ (31 against 37 µs at 150 × 150)."""
+    if width < inputs:
+        gemm(gemm_addresses, x, _block(weights, w_offset, width, inputs), out, False, True, 0.0)
+    else:
+        gemm(gemm_addresses, x, _block(transposed, w_offset, inputs, width), out, False, False, 0.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _times_weights(gemm_addresses, delta, weights, transposed, w_offset, width, inputs, out):
+    """out = delta W for the layer's W (width, inputs), the adjoint's product, in whichever layout
+    BLAS runs faster: a widening layer (the inputs') as products with Wᵀ's rows (MKL: 1.5 against
+    6.8 µs for 64 × 150 · 150 × 2), the others untransposed."""
+    if inputs < width:
+        gemm(gemm_addresses, delta, _block(transposed, w_offset, inputs, width), out, False, True, 0.0)
+    else:
+        gemm(gemm_addresses, delta, _block(weights, w_offset, width, inputs), out, False, False, 0.0)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, transposed, biases, table, hidden_offsets, Js,
+def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, weights, transposed, biases, table, hidden_offsets, Js,
                      offsets, context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
                      prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
     the head's output in float64 into Outs[p][t]) and the step's algebra (_step_forward).
-    transposed (the weights' transposes), biases, table: _PolicyArrays.layers(); hiddens: a
+    weights, transposed (their transposes), biases, table: _PolicyArrays.layers(); hiddens: a
     (T, N, out) slot for every layer's output in order, packed, the k-th at hidden_offsets[k]: the
     hidden layers' tanh outputs and the heads' products before their bias (the adjoint's deltas
     share the layout). False if a precision was not positive definite (the later steps are not run)."""
@@ -903,13 +925,13 @@ def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, transposed,
             for _ in range(n_layers[p] - 1):
                 w_offset, width, inputs, b_offset = table[layer]
                 out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
-                gemm(gemm_addresses, below, _block(transposed, w_offset, inputs, width), out, False, False, 0.0)
+                _times_weights_transposed(gemm_addresses, below, weights, transposed, w_offset, width, inputs, out)
                 bias_tanh(tanh64_address, out, biases[b_offset:b_offset + width])
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
             head = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]  # the head's slot, before its bias
-            gemm(gemm_addresses, below, _block(transposed, w_offset, inputs, width), head, False, False, 0.0)
+            _times_weights_transposed(gemm_addresses, below, weights, transposed, w_offset, width, inputs, head)
             out = Outs[p][t]
             for i in range(N):
                 for k in range(width):
@@ -941,7 +963,7 @@ def _add_column_sums(delta, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_offsets, out_scale, dims, expm_flags, rows,
+def _rollout_backward(gemm_addresses, kind, n_layers, weights, transposed, table, hidden_offsets, out_scale, dims, expm_flags, rows,
                       cols, Js, JsT, in_scale, control_scale, prior_precision, A, B, eps, GX, GU, Outs, factors, Zins,
                       hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases):
     """The adjoint of _rollout_forward: per step backwards, the algebra's adjoint (into each
@@ -949,7 +971,7 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
     (deltas: (T, N, out) per layer, packed at hidden_offsets' positions), dL/d(input) (zbars[p]) and
     the costate, and the biases' gradients (float64 grad_biases, summed while each step's deltas
     are in cache); then each layer's weight gradient over all steps and samples in one product,
-    into grad_weights (laid out as weights)."""
+    into grad_weights (laid out as weights). weights, transposed, table: as the forward's."""
     T, N, _ = eps.shape
     n = A.shape[0]
     lam_next, lam_t = np.zeros((N, n)), np.empty((N, n))
@@ -963,12 +985,11 @@ def _rollout_backward(gemm_addresses, kind, n_layers, weights, table, hidden_off
                 w_offset, width, inputs, b_offset = table[layer]
                 delta = _steps_block(deltas, hidden_offsets[layer], T, N, width)[t]
                 _add_column_sums(delta, grad_biases[b_offset:b_offset + width])
-                W = _block(weights, w_offset, width, inputs)
                 if layer == first:
-                    gemm(gemm_addresses, delta, W, zbars[p], False, False, 0.0)
+                    _times_weights(gemm_addresses, delta, weights, transposed, w_offset, width, inputs, zbars[p])
                 else:  # into the layer below, times tanh' there
                     below = _steps_block(deltas, hidden_offsets[layer - 1], T, N, inputs)[t]
-                    gemm(gemm_addresses, delta, W, below, False, False, 0.0)
+                    _times_weights(gemm_addresses, delta, weights, transposed, w_offset, width, inputs, below)
                     _times_tanh_derivative(below, _steps_block(hiddens, hidden_offsets[layer - 1], T, N, inputs)[t])
             first += n_layers[p]
         _input_adjoints_all(kind, dims, in_scale, Js, zbars, lam_t)
@@ -1037,14 +1058,14 @@ class CompiledRolloutPass:
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        self.ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, transposed, biases,
+        self.ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, weights, transposed, biases,
                                    table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
                                    arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
                                    arrays.prior_precision, A, self.B, eps, eta, sigma, X, U, Zins, hiddens, Outs,
                                    factors)
         if not self.ok:  # a non-finite network: the trainer rejects the step
             X[:], U[:] = np.nan, np.nan
-        self._saved = (weights, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors)
+        self._saved = (weights, transposed, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors)
         return X, U
 
     def backward(self, grad_states, grad_commands) -> list:
@@ -1054,7 +1075,7 @@ class CompiledRolloutPass:
         if self._saved is None:
             raise RuntimeError("the compiled rollout's backward runs once per forward (its buffers are reused): "
                                "retain_graph is not supported")
-        weights, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors = self._saved
+        weights, transposed, table, layer_offsets, heads, Js, JsT, eps, hiddens, Outs, Zins, factors = self._saved
         self._saved = None
         arrays, A, B = self.arrays, self.A, self.B
         if not self.ok:  # the forward stopped: its later steps hold no factorization to run back through
@@ -1071,7 +1092,7 @@ class CompiledRolloutPass:
                             for h in heads)
         zbars = tuple(np.empty((N, z.shape[2]), dtype) for z in Zins)
         grad_weights, grad_biases = np.empty_like(weights), np.empty(int(table[:, 1].sum()))
-        _rollout_backward(native.ROUTINES.gemms, arrays.kind, arrays.n_layers, weights, table, layer_offsets,
+        _rollout_backward(native.ROUTINES.gemms, arrays.kind, arrays.n_layers, weights, transposed, table, layer_offsets,
                           arrays.out_scale, arrays.dims, arrays.expm, arrays.rows, arrays.cols, Js, JsT,
                           arrays.in_scale, arrays.control_scale, arrays.prior_precision, A, B, eps, GX, GU, Outs,
                           factors, Zins, hiddens, deltas, head_deltas, zbars, grad_weights, grad_biases)
