@@ -1,5 +1,5 @@
-"""The compiled kernels' matrix product and tanh (dynamics.native), under both routine sets: torch's
-MKL where this build exports it and the portable one (scipy's BLAS, compiled tanh)."""
+"""The compiled kernels' matrix product (dynamics.native) under both routine sets, torch's MKL where
+this build exports it and the portable one (scipy's BLAS); their tanh and exp; the buffer pool."""
 
 import numpy as np
 import pytest
@@ -41,11 +41,11 @@ def test_gemm_refuses_what_it_cannot_multiply():
 
 
 def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
-    """The compiled rational approximation (under either routine set: VML's float32 tanh is not used)."""
+    """The compiled rational approximation."""
     x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32).reshape(1, -1)
     x[0, :6] = [0.0, 1e-30, -1e-8, 3e-4, 40.0, -1e4]
     y = x.copy()
-    native.bias_tanh(native.ROUTINES.tanh64, y, np.zeros(x.shape[1], np.float32))
+    native.bias_tanh(y, np.zeros(x.shape[1], np.float32))
     exact = np.tanh(x.astype(np.float64))
     ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
     assert float(np.max(np.abs(y - exact) / ulp)) <= 5.0
@@ -80,19 +80,23 @@ def test_exp_in_place_is_within_one_ulp_of_numpys_with_its_limits():
     np.testing.assert_allclose(rows, expected, rtol=2.3e-16, atol=0)
 
 
-@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
-def test_float64_tanh_with_bias_is_exact_to_rounding(routines):
+@pytest.mark.parametrize("width", [150, 256, 600])  # within one block, one exactly, two and a part
+def test_float64_tanh_with_bias_is_exact_to_rounding(width):
     rng = np.random.default_rng(1)
-    y, bias = 4 * rng.standard_normal((64, 150)), rng.standard_normal(150)
+    y, bias = 4 * rng.standard_normal((64, width)), rng.standard_normal(width)
+    y[0, :4] = [1e-12, -1e-12, 30.0, -30.0]
+    bias[:4] = 0.0
     expected = np.tanh(y + bias)
-    native.bias_tanh(routines.tanh64, y, bias)
+    native.bias_tanh(y, bias)
     assert np.abs(y - expected).max() <= 4e-16
+    assert y[0, 0] > 0.0 > y[0, 1] and y[0, 2] == 1.0 == -y[0, 3]
+    strided = np.full((3, 8), 0.25)[:, ::2]  # rows not packed
+    native.bias_tanh(strided, np.zeros(4))
+    np.testing.assert_allclose(strided, np.tanh(0.25), rtol=0, atol=4e-16)
 
 
 def test_mkl_is_used_where_torch_exports_it():
-    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), with VML's tanh where it
-    exports it, else scipy's BLAS and the compiled loops; the portable set never carries a VML
-    address."""
+    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), else scipy's BLAS."""
     import ctypes
     from pathlib import Path
     library = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
@@ -101,20 +105,16 @@ def test_mkl_is_used_where_torch_exports_it():
         lib = ctypes.CDLL(str(library))
         exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_"))
     assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    found = (native.ROUTINES.tanh64,)
-    for symbol, address in zip(native.VML_SYMBOLS, found):  # each VML routine where it is exported
-        assert (address != 0) == (exported and hasattr(lib, symbol))
+    assert 0 not in native.ROUTINES.gemms
     portable = native.Routines.portable()
-    assert portable.provider == "scipy" and portable.tanh64 == 0
-    assert 0 not in portable.gemms
+    assert portable.provider == "scipy" and 0 not in portable.gemms
 
 
-@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_tanh_passes_nan_and_infinities_through(routines, dtype):
+def test_tanh_passes_nan_and_infinities_through(dtype):
     """A NaN weight must come out of the layers as NaN (the trainers reject the step on it)."""
     y = np.array([[np.nan, np.inf, -np.inf, 0.5]], dtype)
-    native.bias_tanh(routines.tanh64, y, np.zeros(4, dtype))
+    native.bias_tanh(y, np.zeros(4, dtype))
     assert np.isnan(y[0, 0]) and y[0, 1] == pytest.approx(1.0, abs=1e-6) and y[0, 2] == pytest.approx(-1.0, abs=1e-6)
     assert y[0, 3] == pytest.approx(np.tanh(0.5), rel=1e-6)
 
@@ -134,8 +134,8 @@ def test_a_nan_hidden_weight_gives_non_finite_states(precision):
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision):
-    """The compiled rollout's states and gradients do not depend on where gemm and tanh come from
-    (to rounding: the two BLAS sum in different orders)."""
+    """The compiled rollout's states and gradients do not depend on where gemm comes from (to
+    rounding: the two BLAS sum in different orders)."""
     torch.manual_seed(0)
     fixed = FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))
     policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2,

@@ -1,12 +1,11 @@
-"""Matrix products, tanh and exp for the compiled kernels, called by address from inside them, and
-the pool of their scratch buffers.
+"""Matrix products (BLAS's, called by address from inside the compiled kernels), tanh and exp for
+the kernels, and the pool of their scratch buffers.
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
-scipy's BLAS, which has the same Fortran interface. float64 tanh goes through MKL's VML where it is
-exported, else through a compiled loop; float32 tanh (a rational approximation within 5 ulp) and
-float64 exp (to 1 ulp) are compiled loops that vectorize, faster than VML's in one thread. The
-addresses travel as integer arguments, not globals, so numba's
+scipy's BLAS, which has the same Fortran interface. tanh (float32: a rational approximation
+within 5 ulp; float64: through exp) and float64 exp (within 1 ulp) are compiled loops that
+vectorize. The addresses travel as integer arguments, not globals, so numba's
 on-disk cache stays valid across processes.
 
 `ROUTINES` holds what this process found; `Routines.portable()` is the fallback everywhere (the
@@ -27,8 +26,6 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-VML_HIGH_ACCURACY = 2  # VML's mode flag: within 1 ulp, as torch's tanh and numpy's exp
-VML_SYMBOLS = ("vmdTanh",)  # Routines' tanh64
 # Reassociation and reciprocals (the loops vectorize), but not fastmath's no-NaN/no-inf assumptions:
 # a NaN weight must come out of the layers as NaN, for the trainers to reject the step.
 FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
@@ -36,14 +33,12 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 
 @dataclass(frozen=True)
 class Routines:
-    """Addresses of the routines the kernels call: Fortran sgemm/dgemm and float64 tanh (VML's
-    vmdTanh; 0: the compiled loop). provider names where they came from.
-    float32 tanh is always the compiled rational approximation: vectorized, it ran 13× faster
-    than VML's vmsTanh in one thread (docs/design.md)."""
+    """Addresses of the Fortran sgemm and dgemm the kernels call; provider names where they came
+    from. tanh and exp are compiled loops that vectorize: in one thread they ran 3–13× faster
+    than MKL's VML (docs/design.md)."""
 
     sgemm: int
     dgemm: int
-    tanh64: int
     provider: str
 
     @property
@@ -53,15 +48,14 @@ class Routines:
 
     @staticmethod
     def portable() -> "Routines":
-        """scipy's BLAS and the compiled tanh and exp: available wherever scipy is."""
+        """scipy's BLAS: available wherever scipy is."""
         from scipy.linalg import cython_blas
         return Routines(_capsule_address(cython_blas.__pyx_capi__["sgemm"]),
-                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), 0, "scipy")
+                        _capsule_address(cython_blas.__pyx_capi__["dgemm"]), "scipy")
 
     @staticmethod
     def find() -> "Routines":
-        """torch's MKL when its library exports Fortran gemm, else portable(); VML's tanh where it
-        is exported too (0, the compiled loop, where not)."""
+        """torch's MKL when its library exports Fortran gemm, else portable()."""
         import torch
         if torch.backends.mkl.is_available():
             for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
@@ -73,9 +67,7 @@ class Routines:
                     gemms = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value for symbol in ("sgemm_", "dgemm_")]
                 except (OSError, AttributeError):
                     continue
-                vml = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value if hasattr(lib, symbol) else 0
-                       for symbol in VML_SYMBOLS]
-                return Routines(*gemms, *vml, "mkl")
+                return Routines(*gemms, "mkl")
         return Routines.portable()
 
 
@@ -126,27 +118,6 @@ def _call_gemm(typingctx, address, trans_a, trans_b, m, n, k, alpha, a, lda, b, 
     return signature, codegen
 
 
-@intrinsic
-def _call_vml(typingctx, address, n, source, target, mode):
-    """VML's vm?Tanh-style call at address: (int32 n, const T* a, T* r, int64 mode), on arrays."""
-    if not (isinstance(source, types.Array) and isinstance(target, types.Array)):
-        return None
-    signature = types.void(address, n, source, target, mode)
-
-    def codegen(context, builder, sig, llargs):
-        t = sig.args
-        pointer = ir.IntType(8).as_pointer()
-        function = builder.inttoptr(llargs[0], ir.FunctionType(
-            ir.VoidType(), [ir.IntType(32), pointer, pointer, ir.IntType(64)]).as_pointer())
-        builder.call(function, [context.cast(builder, llargs[1], t[1], types.int32),
-                                _data_pointer(context, builder, llargs[2], t[2]),
-                                _data_pointer(context, builder, llargs[3], t[3]),
-                                context.cast(builder, llargs[4], t[4], types.int64)])
-        return context.get_dummy_value()
-
-    return signature, codegen
-
-
 @numba.njit(cache=True)
 def _is_rows(a):
     """Whether the 2-D array's rows are contiguous and packed (row-major, leading dimension = width)."""
@@ -179,7 +150,8 @@ def gemm(addresses, a, b, c, trans_a, trans_b, beta):
 
 @numba.njit(cache=True, fastmath=FINITE_SAFE, inline="always", error_model="numpy")
 def tanh64(v):
-    """tanh through one exp (exact to rounding in absolute terms): numba's np.tanh is ~4× slower."""
+    """tanh through one exp (exact to rounding in absolute terms), for scalar loops: numba's
+    np.tanh is ~4× slower. Rows of float64 layers go through bias_tanh, which vectorizes."""
     e = np.exp(-2.0 * abs(v))
     t = (1.0 - e) / (1.0 + e)
     return t if v >= 0.0 else -t
@@ -212,32 +184,12 @@ def _bias_tanh32(y, b):
             y[i, j] = tanh32(y[i, j] + b[j])
 
 
-@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
-def _bias_tanh64(y, b):
-    N, M = y.shape
-    for i in range(N):
-        for j in range(M):
-            y[i, j] = tanh64(y[i, j] + b[j])
-
-
-@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
-def _add_bias(y, b):
-    N, M = y.shape
-    for i in range(N):
-        for j in range(M):
-            y[i, j] += b[j]
-
-
 @numba.njit(cache=True)
-def bias_tanh(tanh64_address, y, b):
+def bias_tanh(y, b):
     """y = tanh(y + b) in place, for a row-major (N, M) array y and a bias b (M,): float32 through
-    the rational approximation; float64 through VML at tanh64_address (Routines.tanh64) where
-    the rows are packed, else (0) the compiled loop."""
+    the rational approximation, float64 through the vectorized exp (_bias_tanh64)."""
     if y.itemsize == 4:
         _bias_tanh32(y, b)
-    elif tanh64_address != 0 and _is_rows(y) and 0 < y.size <= INT32_MAX:
-        _add_bias(y, b)
-        _call_vml(tanh64_address, np.int32(y.size), y, y, np.int64(VML_HIGH_ACCURACY))
     else:
         _bias_tanh64(y, b)
 
@@ -291,6 +243,41 @@ def exp_in_place(y):
         row = y[i]
         for start in range(0, row.shape[0], EXP_BLOCK):
             _exp_block(row[start:start + EXP_BLOCK], powers)
+
+
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
+def _shift_and_fold(v, b, e):
+    """v += b, e = −2|v| (entry by entry: indices from 0 keep the loop free of negative-index
+    checks, so it vectorizes)."""
+    for j in range(v.shape[0]):
+        x = v[j] + b[j]
+        v[j] = x
+        e[j] = -2.0 * abs(x)
+
+
+@numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
+def _tanh_from_exp(v, e):
+    """v = sign(v) (1 − e) / (1 + e), e = exp(−2|v|) (NaN stays NaN)."""
+    for j in range(v.shape[0]):
+        t = (1.0 - e[j]) / (1.0 + e[j])
+        x = v[j]
+        v[j] = t if x >= 0.0 else (-t if x < 0.0 else x)
+
+
+@numba.njit(cache=True)
+def _bias_tanh64(y, b):
+    """float64 y = tanh(y + b) row by row, a block at a time, through _exp_block (exact to
+    rounding in absolute terms; 3× VML's vmdTanh in one thread)."""
+    powers = np.empty((2, EXP_BLOCK), np.int64)
+    e = np.empty(EXP_BLOCK)
+    for i in range(y.shape[0]):
+        row = y[i]
+        for start in range(0, row.shape[0], EXP_BLOCK):
+            stop = min(start + EXP_BLOCK, row.shape[0])
+            block, folded = row[start:stop], e[:stop - start]
+            _shift_and_fold(block, b[start:stop], folded)
+            _exp_block(folded, powers)
+            _tanh_from_exp(block, folded)
 
 
 class BufferPool:

@@ -907,7 +907,7 @@ def _times_weights(gemm_addresses, delta, weights, transposed, w_offset, width, 
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, weights, transposed, biases, table, hidden_offsets, Js,
+def _rollout_forward(gemm_addresses, kind, n_layers, weights, transposed, biases, table, hidden_offsets, Js,
                      offsets, context, dims, in_mean, in_scale, out_scale, expm_flags, rows, cols, JsT, control_scale,
                      prior_precision, A, B, eps, eta, sigma, X, U, Zins, hiddens, Outs, factors):
     """The whole rollout: per step every expert's input, its layers (gemm, then bias and tanh;
@@ -926,7 +926,7 @@ def _rollout_forward(gemm_addresses, tanh64_address, kind, n_layers, weights, tr
                 w_offset, width, inputs, b_offset = table[layer]
                 out = _steps_block(hiddens, hidden_offsets[layer], T, N, width)[t]
                 _times_weights_transposed(gemm_addresses, below, weights, transposed, w_offset, width, inputs, out)
-                bias_tanh(tanh64_address, out, biases[b_offset:b_offset + width])
+                bias_tanh(out, biases[b_offset:b_offset + width])
                 below = out
                 layer += 1
             w_offset, width, inputs, b_offset = table[layer]
@@ -1058,7 +1058,7 @@ class CompiledRolloutPass:
         X[0] = xi0
         factors = _sample_factors(T, N, arrays.dims, du)
         routines = native.ROUTINES
-        self.ok = _rollout_forward(routines.gemms, routines.tanh64, arrays.kind, arrays.n_layers, weights, transposed, biases,
+        self.ok = _rollout_forward(routines.gemms, arrays.kind, arrays.n_layers, weights, transposed, biases,
                                    table, layer_offsets, Js, offsets, c, arrays.dims, arrays.in_mean, arrays.in_scale,
                                    arrays.out_scale, arrays.expm, arrays.rows, arrays.cols, JsT, arrays.control_scale,
                                    arrays.prior_precision, A, self.B, eps, eta, sigma, X, U, Zins, hiddens, Outs,
