@@ -10,7 +10,9 @@ units per space; one GMM with K = 10 per space for q_data and q_samples): 64 chu
 (1,600 states) rolled out (the compiled rollout and adjoint), q_samples updated by stochastic EM,
 one Adam step through the rollout, the experts' layers in float32 (the default);
 pogp_iteration_ms_float64: the same with float64 layers; pogp_iteration_ms_torch: the same
-through the per-step torch graph. pogp_paper_iteration_ms: the paper's discriminator setting
+through the per-step torch graph. pogp_rollout_ms: the compiled rollout's forward and adjoint
+alone, for the same policy and batch (float32 layers): the part of an iteration that runs at
+BLAS's rate. pogp_paper_iteration_ms: the paper's discriminator setting
 (K = 20 per space, 10 EM steps on 1,000 of the samples' states before every policy step). Needs the letters data
 ($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
 
@@ -100,7 +102,8 @@ def alg1_trainer(iterations: int = 200):
 
 def pogp_steps() -> dict:
     """The step function of each pogp figure's trainer (None without the letters data)."""
-    keys = ("pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch", "pogp_paper_iteration_ms")
+    keys = ("pogp_iteration_ms", "pogp_iteration_ms_float64", "pogp_iteration_ms_torch", "pogp_paper_iteration_ms",
+            "pogp_rollout_ms")
     if data_dir() is None:
         return dict.fromkeys(keys)
     import gamp_drake as gd
@@ -116,13 +119,37 @@ def pogp_steps() -> dict:
                 "pogp_iteration_ms_torch": {"compiled": False},
                 "pogp_paper_iteration_ms": {"n_components": 20, "q_samples_em_steps": 10,
                                             "q_samples_points": 1000, "memory": 0.0}}
-    steps = {}
+    trainers = {}
     for key, changes in settings.items():
         torch.manual_seed(0)
-        trainer = ChunkedAdversarialTrainer(time_independent_policy(train, config), gd.DoubleIntegrator(2, train.dt),
-                                            train, discriminator_maps(train), replace(chunk_config(config), **changes))
-        steps[key] = trainer.step
-    return steps
+        trainers[key] = ChunkedAdversarialTrainer(time_independent_policy(train, config),
+                                                  gd.DoubleIntegrator(2, train.dt), train, discriminator_maps(train),
+                                                  replace(chunk_config(config), **changes))
+    return {**{key: trainer.step for key, trainer in trainers.items()},
+            "pogp_rollout_ms": rollout_step(trainers["pogp_iteration_ms"])}
+
+
+def rollout_step(trainer):
+    """The forward and adjoint of the trainer's compiled rollout on one batch of its chunks, with
+    unit gradients in the states and commands."""
+    from gamp_drake.data.chunks import sample_chunks
+    from gamp_drake.dynamics.policy_rollout import CompiledRolloutPass
+    from gamp_drake.training.chunked import rollout_noise
+    cfg = trainer.config
+    rollout = CompiledRolloutPass(trainer.policy, trainer.dynamics, cfg.network_precision)
+    chunks = sample_chunks(trainer.demos, cfg.n_chunks, cfg.chunk_length, np.random.default_rng(0),
+                           trainer.initial_noise_std())
+    eps, eta, sigma = (a.numpy() for a in rollout_noise(cfg.chunk_length, cfg.n_chunks, trainer.dynamics.control_dim,
+                                                        1.0, torch.Generator().manual_seed(0), cfg.force_noise_std))
+    context = None if chunks.context is None else np.ascontiguousarray(chunks.context, float)
+    initial = np.ascontiguousarray(chunks.initial_state, float)
+
+    def step():
+        X, U = rollout.forward(initial, eps, eta, sigma, context)
+        if not rollout.ok:  # a non-finite network would time the short path
+            raise RuntimeError("pogp_rollout_ms: the trainer's policy is no longer finite")
+        rollout.backward(np.ones_like(X), np.ones_like(U))
+    return step
 
 
 if __name__ == "__main__":

@@ -65,8 +65,7 @@ def _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean
             top[n] = max(top[n], logp[k, n])
     for k in range(K):
         for n in range(N):
-            # Clamped above the exponential's underflow (subnormals are a slow path in numpy's);
-            # below the cut, _drop_far_components zeroes them.
+            # Floored just below _drop_far_components' cut, which zeroes what falls under it.
             logp[k, n] = max(logp[k, n] - top[n], _FAR_GAP - 1.0)
 
 

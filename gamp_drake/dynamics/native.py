@@ -4,7 +4,7 @@ the kernels, and the pool of their scratch buffers.
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
 steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
 scipy's BLAS, which has the same Fortran interface. tanh (float32: a rational approximation
-within 5 ulp; float64: through exp) and float64 exp (within 1 ulp) are compiled loops that
+within 5 ulp; float64: through expm1) and float64 exp (within 1 ulp) are compiled loops that
 vectorize. The addresses travel as integer arguments, not globals, so numba's
 on-disk cache stays valid across processes.
 
@@ -34,8 +34,8 @@ FINITE_SAFE = {"nsz", "contract", "reassoc", "arcp"}
 @dataclass(frozen=True)
 class Routines:
     """Addresses of the Fortran sgemm and dgemm the kernels call; provider names where they came
-    from. tanh and exp are compiled loops that vectorize: in one thread they ran 3–13× faster
-    than MKL's VML (docs/design.md)."""
+    from. tanh and exp are compiled loops that vectorize: in one thread they ran 2.2–13× faster
+    than MKL's VML on this project's AVX-512 machine (docs/design.md)."""
 
     sgemm: int
     dgemm: int
@@ -194,44 +194,74 @@ def bias_tanh(y, b):
         _bias_tanh64(y, b)
 
 
-EXP_BLOCK = 256  # entries per pass of _exp_block: its powers of two stay in L1
+EXP_BLOCK = 256  # entries per pass of the exp blocks: their powers of two stay in L1
 
 
-@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")  # no reassoc: it would fold ln 2's two parts
+@numba.njit(cache=True, fastmath={"contract"}, inline="always", error_model="numpy")  # no reassoc: it
+def _exp_reduced(x):                                                                   # would fold ln 2's parts
+    """(p, r, k) with exp(x) = 2^k (1 + p r): x = k ln 2 + r (Cody–Waite, |r| ≤ ln 2 / 2) and p r
+    the Taylor polynomial of degree 13 of expm1(r) (error < 5e-18). x is clamped to
+    [−746, 710], where exp underflows to 0 and overflows to inf (comparisons that keep NaN);
+    k ∈ [−1076, 1024] through int32, which vectorizes on AVX2 as on AVX-512; NaN gives k = 0
+    (a NaN's integer conversion is undefined) and p = NaN."""
+    x = -746.0 if x < -746.0 else x
+    x = 710.0 if x > 710.0 else x
+    n = np.floor(x * 1.4426950408889634 + 0.5)
+    r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10
+    p = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    k = np.int32(n) if n == n else np.int32(0)
+    return p, r, k
+
+
+@numba.njit(cache=True, inline="always")
+def _store_power(powers, j, k):
+    """2^k as two powers of two 2^⌊k/2⌋ 2^⌈k/2⌉ from their bits (each normal for k ≥ −1076, so
+    that products down to the smallest subnormal round once)."""
+    half = np.int64(k >> 1)
+    powers[0, j] = (half + 1023) << 52
+    powers[1, j] = (np.int64(k) - half + 1023) << 52
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _exp_block(y, powers):
-    """y = exp(y) in place for a 1-D y of at most powers.shape[1] entries, to 1 ulp: x = n ln 2 + r
-    (Cody–Waite, |r| ≤ ln 2 / 2), exp(r) by its Taylor polynomial of degree 13 (error < 5e-18),
-    times 2^n as two powers of two built from their bits in powers (int64, (2, block)), so that
-    results down to the smallest subnormal come out right. Both loops vectorize (numba's np.exp
-    is scalar: 2.9 ns an entry against 0.5 here). NaN stays NaN; ±inf and overflow go to inf and
-    0."""
+    """y = exp(y) in place for a 1-D y of at most powers.shape[1] entries (int64 (2, block)
+    scratch), within 1 ulp (0.9 measured against x86's 80-bit exp), subnormal results included;
+    NaN stays NaN, +inf and overflow give inf, −inf and underflow 0. Both loops vectorize:
+    0.5 ns an entry on AVX-512 against 2.9 for numba's scalar np.exp."""
     n_entries = min(y.shape[0], powers.shape[1])
     for j in range(n_entries):
-        x = y[j]
-        x = -746.0 if x < -746.0 else x  # (comparisons that keep NaN) exp(−746) underflows to 0 ...
-        x = 710.0 if x > 710.0 else x  # ... and exp(710) overflows to inf, as they should
-        n = np.floor(x * 1.4426950408889634 + 0.5)
-        r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10
-        p = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0
-        p = p * r + 1.0 / 39916800.0
-        p = p * r + 1.0 / 3628800.0
-        p = p * r + 1.0 / 362880.0
-        p = p * r + 1.0 / 40320.0
-        p = p * r + 1.0 / 5040.0
-        p = p * r + 1.0 / 720.0
-        p = p * r + 1.0 / 120.0
-        p = p * r + 1.0 / 24.0
-        p = p * r + 1.0 / 6.0
-        p = p * r + 0.5
-        p = p * r + 1.0
+        p, r, k = _exp_reduced(y[j])
         y[j] = p * r + 1.0
-        k = np.int64(n)  # in [−1076, 1024]: each half's 2^(k/2) is a normal number
-        half = k >> 1
-        powers[0, j] = (half + 1023) << 52
-        powers[1, j] = (k - half + 1023) << 52
+        _store_power(powers, j, k)
     scales = powers.view(np.float64)
     for j in range(n_entries):
         y[j] = y[j] * scales[0, j] * scales[1, j]
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def _expm1_block(y, powers):
+    """y = exp(y) − 1 in place, as _exp_block: accurate relative to the result near 0 too (where
+    k = 0 it is p r itself, no 1 added and taken away)."""
+    n_entries = min(y.shape[0], powers.shape[1])
+    for j in range(n_entries):
+        p, r, k = _exp_reduced(y[j])
+        y[j] = p * r if k == 0 else p * r + 1.0
+        _store_power(powers, j, k)
+    scales = powers.view(np.float64)
+    for j in range(n_entries):
+        scale = scales[0, j] * scales[1, j]
+        y[j] = y[j] if scale == 1.0 else y[j] * scale - 1.0
 
 
 @numba.njit(cache=True)
@@ -246,38 +276,39 @@ def exp_in_place(y):
 
 
 @numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
-def _shift_and_fold(v, b, e):
-    """v += b, e = −2|v| (entry by entry: indices from 0 keep the loop free of negative-index
+def _shift_and_fold(v, b, m):
+    """v += b, m = −2|v| (entry by entry: indices from 0 keep the loop free of negative-index
     checks, so it vectorizes)."""
     for j in range(v.shape[0]):
         x = v[j] + b[j]
         v[j] = x
-        e[j] = -2.0 * abs(x)
+        m[j] = -2.0 * abs(x)
 
 
 @numba.njit(cache=True, fastmath=FINITE_SAFE, error_model="numpy")
-def _tanh_from_exp(v, e):
-    """v = sign(v) (1 − e) / (1 + e), e = exp(−2|v|) (NaN stays NaN)."""
+def _tanh_from_expm1(v, m):
+    """v = sign(v) · −m / (2 + m) = tanh(v), m = expm1(−2|v|) (NaN stays NaN; the sign of a zero
+    is not kept)."""
     for j in range(v.shape[0]):
-        t = (1.0 - e[j]) / (1.0 + e[j])
+        t = -m[j] / (2.0 + m[j])
         x = v[j]
         v[j] = t if x >= 0.0 else (-t if x < 0.0 else x)
 
 
 @numba.njit(cache=True)
 def _bias_tanh64(y, b):
-    """float64 y = tanh(y + b) row by row, a block at a time, through _exp_block (exact to
-    rounding in absolute terms; 3× VML's vmdTanh in one thread)."""
+    """float64 y = tanh(y + b) row by row, a block at a time, through _expm1_block: within a few
+    ulp, small arguments included; 2.2× MKL's VML vmdTanh in one thread."""
     powers = np.empty((2, EXP_BLOCK), np.int64)
-    e = np.empty(EXP_BLOCK)
+    m = np.empty(EXP_BLOCK)
     for i in range(y.shape[0]):
         row = y[i]
         for start in range(0, row.shape[0], EXP_BLOCK):
             stop = min(start + EXP_BLOCK, row.shape[0])
-            block, folded = row[start:stop], e[:stop - start]
+            block, folded = row[start:stop], m[:stop - start]
             _shift_and_fold(block, b[start:stop], folded)
-            _exp_block(folded, powers)
-            _tanh_from_exp(block, folded)
+            _expm1_block(folded, powers)
+            _tanh_from_expm1(block, folded)
 
 
 class BufferPool:
