@@ -53,6 +53,12 @@ def test_float32_tanh_is_within_five_ulp_odd_and_bounded():
     assert np.all(np.abs(y) <= 1.0) and y[0, 4] == -y[0, 5] >= 1.0 - 5 * np.spacing(np.float32(0.5))
 
 
+# An extended-precision reference where numpy's longdouble is one (x86's 80 bits, aarch64's 128);
+# where it is float64 (MSVC, macOS arm64) the reference is numpy's own, itself within 1 ulp.
+EXTENDED = np.finfo(np.longdouble).nmant >= 63
+REFERENCE_ULP = 0.0 if EXTENDED else 1.0
+
+
 def test_exp_in_place_is_within_one_ulp_with_its_limits():
     """Over the whole range, subnormal results included, and through every block boundary."""
     rng = np.random.default_rng(2)
@@ -62,11 +68,11 @@ def test_exp_in_place_is_within_one_ulp_with_its_limits():
                          -1e-300, np.log(2.0), -708.4, 1.0])
     y = np.concatenate([x, specials])
     with np.errstate(over="ignore", under="ignore"):
-        expected = np.exp(y.astype(np.longdouble))  # x86's 80-bit exp: a reference finer than numpy's
+        expected = np.exp(y.astype(np.longdouble))
         finite = np.isfinite(expected.astype(np.float64))
     native.exp_in_place(y.reshape(1, -1))
     ulp = np.spacing(expected[finite].astype(np.float64))
-    assert float(np.max(np.abs(y[finite] - expected[finite]) / ulp)) <= 1.0
+    assert float(np.max(np.abs(y[finite] - expected[finite]) / ulp)) <= 1.0 + REFERENCE_ULP
     tail = y[-len(specials):]
     assert tail[0] == 1.0 and tail[1] == 0.0 and tail[2] == np.inf and np.isnan(tail[3])
     assert tail[4] == np.inf and tail[5] == 0.0 and tail[6] == 0.0 and tail[7] == 5e-324 and tail[9] == np.inf
@@ -80,6 +86,19 @@ def test_exp_in_place_is_within_one_ulp_with_its_limits():
     np.testing.assert_allclose(rows, expected, rtol=4.5e-16, atol=0)
 
 
+def test_expm1_block_is_within_two_ulp_over_the_whole_range():
+    """float64 tanh's expm1, on both sides of the reduction's k = 0 and up to its overflow."""
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-40.0, 709.7, 200), rng.standard_normal(56) * 10.0 ** rng.uniform(-300, 0, 56)])
+    x[:4] = [709.78, -0.17, 0.17, -800.0]
+    y = x.copy()
+    native._expm1_block(y, np.empty((2, native.EXP_BLOCK), np.int64))
+    exact = np.expm1(x.astype(np.longdouble))
+    ulp = np.spacing(np.abs(exact).astype(np.float64))
+    assert float(np.max(np.abs(y - exact) / ulp)) <= 2.0 + REFERENCE_ULP
+    assert np.isfinite(y[0]) and y[3] == -1.0
+
+
 @pytest.mark.parametrize("width", [150, 256, 600])  # within one block, one exactly, two and a part
 def test_float64_tanh_with_bias_is_within_a_few_ulp_small_arguments_included(width):
     rng = np.random.default_rng(1)
@@ -87,10 +106,10 @@ def test_float64_tanh_with_bias_is_within_a_few_ulp_small_arguments_included(wid
     bias = np.zeros(width)
     bias[width // 2:] = rng.standard_normal(width - width // 2)
     y[0, :6] = [1e-300, -1e-12, 0.17, -0.18, 30.0, -30.0]  # the reduction's k = 0 on both sides of 0.1733
-    exact = np.tanh((y + bias).astype(np.longdouble))  # x86's 80-bit tanh: a reference finer than numpy's
+    exact = np.tanh((y + bias).astype(np.longdouble))
     native.bias_tanh(y, bias)
     ulp = np.spacing(np.abs(exact).astype(np.float64))
-    assert float(np.max(np.abs(y - exact) / ulp)) <= 4.0
+    assert float(np.max(np.abs(y - exact) / ulp)) <= 4.0 + REFERENCE_ULP
     assert y[0, 0] == 1e-300 and y[0, 4] == 1.0 == -y[0, 5]
     strided = np.full((3, 8), 0.25)[:, ::2]  # rows not packed
     native.bias_tanh(strided, np.zeros(4))

@@ -197,13 +197,15 @@ def bias_tanh(y, b):
 EXP_BLOCK = 256  # entries per pass of the exp blocks: their powers of two stay in L1
 
 
-@numba.njit(cache=True, fastmath={"contract"}, inline="always", error_model="numpy")  # no reassoc: it
-def _exp_reduced(x):                                                                   # would fold ln 2's parts
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _exp_reduced(x):
     """(p, r, k) with exp(x) = 2^k (1 + p r): x = k ln 2 + r (Cody–Waite, |r| ≤ ln 2 / 2) and p r
     the Taylor polynomial of degree 13 of expm1(r) (error < 5e-18). x is clamped to
     [−746, 710], where exp underflows to 0 and overflows to inf (comparisons that keep NaN);
-    k ∈ [−1076, 1024] through int32, which vectorizes on AVX2 as on AVX-512; NaN gives k = 0
-    (a NaN's integer conversion is undefined) and p = NaN."""
+    k ∈ [−1076, 1024] through int32 (AVX2 converts int32 in vectors too; int64 only AVX-512);
+    NaN gives k = 0 (a NaN's integer conversion is undefined) and p = NaN. Inlined, it compiles
+    under its callers' fastmath flags, which must not include reassoc: it would fold ln 2's two
+    parts."""
     x = -746.0 if x < -746.0 else x
     x = 710.0 if x > 710.0 else x
     n = np.floor(x * 1.4426950408889634 + 0.5)
@@ -233,7 +235,7 @@ def _store_power(powers, j, k):
     powers[1, j] = (np.int64(k) - half + 1023) << 52
 
 
-@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")  # no reassoc (_exp_reduced)
 def _exp_block(y, powers):
     """y = exp(y) in place for a 1-D y of at most powers.shape[1] entries (int64 (2, block)
     scratch), within 1 ulp (0.9 measured against x86's 80-bit exp), subnormal results included;
@@ -249,7 +251,7 @@ def _exp_block(y, powers):
         y[j] = y[j] * scales[0, j] * scales[1, j]
 
 
-@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")  # no reassoc (_exp_reduced)
 def _expm1_block(y, powers):
     """y = exp(y) − 1 in place, as _exp_block: accurate relative to the result near 0 too (where
     k = 0 it is p r itself, no 1 added and taken away)."""
@@ -259,9 +261,9 @@ def _expm1_block(y, powers):
         y[j] = p * r if k == 0 else p * r + 1.0
         _store_power(powers, j, k)
     scales = powers.view(np.float64)
-    for j in range(n_entries):
-        scale = scales[0, j] * scales[1, j]
-        y[j] = y[j] if scale == 1.0 else y[j] * scale - 1.0
+    for j in range(n_entries):  # k = 0 exactly where both halves are 2^0
+        if scales[0, j] != 1.0 or scales[1, j] != 1.0:
+            y[j] = y[j] * scales[0, j] * scales[1, j] - 1.0  # in this order: 2^1024 alone overflows
 
 
 @numba.njit(cache=True)
