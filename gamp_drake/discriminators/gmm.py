@@ -65,7 +65,8 @@ def _shifted_log_densities(gemm_addresses, phi, log_w, precision, precision_mean
             top[n] = max(top[n], logp[k, n])
     for k in range(K):
         for n in range(N):
-            # Floored just below _drop_far_components' cut, which zeroes what falls under it.
+            # Floored just below _drop_far_components' cut (zeroed anyway): the exponentials stay
+            # normal numbers, as subnormal results cost microcode assists on some CPUs.
             logp[k, n] = max(logp[k, n] - top[n], _FAR_GAP - 1.0)
 
 
