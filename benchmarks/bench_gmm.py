@@ -14,7 +14,9 @@ through the per-step torch graph. pogp_rollout_ms: the compiled rollout's forwar
 alone, for the same policy and batch (float32 layers): the part of an iteration that runs at
 BLAS's rate. pogp_paper_iteration_ms: the paper's discriminator setting
 (K = 20 per space, 10 EM steps on 1,000 of the samples' states before every policy step). Needs the letters data
-($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null.
+($GAMP_DATA_DIR or ../shared/data); without it the pogp figures are null. blas: the kernels'
+BLAS (dynamics.native.ROUTINES.provider: OpenBLAS with its kernels' name, mkl or scipy), with
+the environment variables that choose it and its kernels.
 
 Each figure's timings are interleaved with the reference's, in rounds (a block of alg1 steps, then a
 block of the figure's), so that both see the same machine: on this 2-core VM sequential blocks gave
@@ -82,8 +84,18 @@ def main() -> None:
     figures.update({"em10": {"points": 1000, "K": 20, "D": 2},
                     "pogp_batch": {"chunks": 64, "chunk_length": 25, "task_spaces": 2, "K": 10,
                                    "hidden": [150, 150], "covariance": "expm"},
-                    "torch_threads": torch.get_num_threads()})
+                    "torch_threads": torch.get_num_threads(), **blas_settings()})
     print(json.dumps(figures))
+
+
+def blas_settings():
+    """The BLAS the kernels called, and what of the environment chooses its kernels: the figures
+    depend on them (OpenBLAS's AVX-512 kernels ran the rollout's products twice as fast as its AVX2
+    ones on this project's AVX-512 machine, docs/design.md)."""
+    from gamp_drake.dynamics import native
+    return {"blas": native.ROUTINES.provider,
+            "blas_environment": {name: os.environ.get(name) for name in
+                                 (native.BLAS_ENVIRONMENT, "OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")}}
 
 
 def data_dir():

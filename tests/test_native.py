@@ -1,5 +1,10 @@
-"""The compiled kernels' matrix product (dynamics.native) under both routine sets, torch's MKL where
-this build exports it and the portable one (scipy's BLAS); their tanh and exp; the buffer pool."""
+"""The compiled kernels' matrix product (dynamics.native) under every routine set this process
+loads (the private OpenBLAS, torch's MKL where this build exports it, the portable one: scipy's
+BLAS); their choice; their tanh and exp; the buffer pool."""
+
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -10,7 +15,9 @@ from gamp_drake.dynamics.policy_rollout import rollout_compiled
 from gamp_drake.policies import ProductOfPolicies
 from gamp_drake.taskspaces.maps import FixedFrameMap, IdentityMap
 
-ROUTINE_SETS = {"found": native.ROUTINES, "portable": native.Routines.portable()}
+ROUTINE_SETS = {name: routines for name, routines in
+                (("openblas", native.Routines.openblas()), ("mkl", native.Routines.mkl()),
+                 ("portable", native.Routines.portable())) if routines is not None}
 
 
 @pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
@@ -116,8 +123,40 @@ def test_float64_tanh_with_bias_is_within_a_few_ulp_small_arguments_included(wid
     np.testing.assert_allclose(strided, np.tanh(0.25), rtol=1e-15, atol=0)
 
 
-def test_mkl_is_used_where_torch_exports_it():
-    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), else scipy's BLAS."""
+def test_the_private_openblas_is_found_first_in_one_thread_with_the_environment_untouched():
+    """OpenBLAS from the scipy-openblas32 wheel (a dependency) comes first; loading it leaves
+    OPENBLAS_NUM_THREADS as it was, and it runs one thread whatever that says."""
+    assert "openblas" in ROUTINE_SETS and 0 not in ROUTINE_SETS["openblas"].gemms
+    if not os.environ.get(native.BLAS_ENVIRONMENT):
+        assert native.ROUTINES.provider == ROUTINE_SETS["openblas"].provider
+    library = native.OpenBLAS.load()
+    assert native.OpenBLAS.load() is library  # loaded once
+    assert library._lib.scipy_openblas_get_num_threads() == 1
+    assert ROUTINE_SETS["openblas"].provider == f"openblas-{library.core}"
+    assert ROUTINE_SETS["portable"].provider == "scipy" and 0 not in ROUTINE_SETS["portable"].gemms
+
+
+def _provider_in_a_fresh_process(environment):
+    code = "import os; from gamp_drake.dynamics import native; print(native.ROUTINES.provider, os.environ.get('OPENBLAS_NUM_THREADS'))"
+    env = {key: value for key, value in os.environ.items() if key != native.BLAS_ENVIRONMENT}
+    env.update(environment)
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_openblas_runs_the_kernels_openblas_coretype_names_and_the_choice_can_be_overridden():
+    """OPENBLAS_CORETYPE is honoured (some machines set it because older builds fail on their CPU);
+    GAMP_DRAKE_BLAS picks a provider, and a value outside the list is refused, naming the list."""
+    result = _provider_in_a_fresh_process({"OPENBLAS_CORETYPE": "Nehalem", "OPENBLAS_NUM_THREADS": "3"})
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["openblas-Nehalem", "3"]
+    result = _provider_in_a_fresh_process({native.BLAS_ENVIRONMENT: "scipy"})
+    assert result.returncode == 0 and result.stdout.split()[0] == "scipy", result.stderr
+    result = _provider_in_a_fresh_process({native.BLAS_ENVIRONMENT: "atlas"})
+    assert result.returncode != 0 and "GAMP_DRAKE_BLAS='atlas': expected one of openblas, mkl, scipy" in result.stderr
+
+
+def test_mkl_is_found_where_torch_exports_it():
+    """torch's MKL when its library exports Fortran gemm (x86-64 wheels), else None."""
     import ctypes
     from pathlib import Path
     library = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
@@ -125,10 +164,7 @@ def test_mkl_is_used_where_torch_exports_it():
     if torch.backends.mkl.is_available() and library.is_file():
         lib = ctypes.CDLL(str(library))
         exported = all(hasattr(lib, name) for name in ("sgemm_", "dgemm_"))
-    assert native.ROUTINES.provider == ("mkl" if exported else "scipy")
-    assert 0 not in native.ROUTINES.gemms
-    portable = native.Routines.portable()
-    assert portable.provider == "scipy" and 0 not in portable.gemms
+    assert ("mkl" in ROUTINE_SETS) == exported
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -154,9 +190,9 @@ def test_a_nan_hidden_weight_gives_non_finite_states(precision):
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision):
+def test_the_rollout_is_the_same_under_every_routine_set(monkeypatch, precision):
     """The compiled rollout's states and gradients do not depend on where gemm comes from (to
-    rounding: the two BLAS sum in different orders)."""
+    rounding: the BLAS sum in different orders)."""
     torch.manual_seed(0)
     fixed = FixedFrameMap(np.array([[0.6, -0.8], [0.8, 0.6]]), np.array([0.3, -0.2]))
     policy = ProductOfPolicies.with_mlp_experts([IdentityMap(2), fixed], 2,
@@ -174,10 +210,12 @@ def test_the_rollout_is_the_same_under_both_routine_sets(monkeypatch, precision)
         X, U = rollout_compiled(policy, dynamics, xi0, eps, sigma, eta, network_precision=precision)
         ((X ** 2).sum() + U.sum()).backward()
         results.append((X.detach().clone(), torch.cat([p.grad.flatten() for p in policy.parameters()])))
-    (X0, g0), (X1, g1) = results
+    assert len(results) >= 2
+    (X0, g0) = results[0]
     tolerance = 1e-5 if precision == "float32" else 1e-12
-    assert float((X0 - X1).abs().max()) <= tolerance * float(X0.abs().max())
-    assert float((g0 - g1).norm()) <= tolerance * float(g0.norm())
+    for X1, g1 in results[1:]:
+        assert float((X0 - X1).abs().max()) <= tolerance * float(X0.abs().max())
+        assert float((g0 - g1).norm()) <= tolerance * float(g0.norm())
     assert float(g0.norm()) > 0
 
 

@@ -15,6 +15,7 @@ tests run both).
 from __future__ import annotations
 
 import ctypes
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,21 +55,104 @@ class Routines:
                         _capsule_address(cython_blas.__pyx_capi__["dgemm"]), "scipy")
 
     @staticmethod
-    def find() -> "Routines":
-        """torch's MKL when its library exports Fortran gemm, else portable()."""
+    def mkl() -> "Routines | None":
+        """torch's own MKL where its library exports Fortran gemm (x86-64 CPU wheels), else None."""
         import torch
-        if torch.backends.mkl.is_available():
-            for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
-                path = Path(torch.__file__).parent / "lib" / name
-                if not path.is_file():
-                    continue
-                try:
-                    lib = ctypes.CDLL(str(path))
-                    gemms = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value for symbol in ("sgemm_", "dgemm_")]
-                except (OSError, AttributeError):
-                    continue
-                return Routines(*gemms, "mkl")
-        return Routines.portable()
+        if not torch.backends.mkl.is_available():
+            return None
+        for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
+            path = Path(torch.__file__).parent / "lib" / name
+            if not path.is_file():
+                continue
+            try:
+                lib = ctypes.CDLL(str(path))
+                gemms = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value for symbol in ("sgemm_", "dgemm_")]
+            except (OSError, AttributeError):
+                continue
+            return Routines(*gemms, "mkl")
+        return None
+
+    @staticmethod
+    def openblas() -> "Routines | None":
+        """OpenBLAS from the scipy-openblas32 wheel (OpenBLAS.load()), else None where it is not
+        installed or does not load."""
+        library = OpenBLAS.load()
+        if library is None:
+            return None
+        return Routines(library.address("sgemm_"), library.address("dgemm_"), f"openblas-{library.core}")
+
+    @staticmethod
+    def find() -> "Routines":
+        """The provider BLAS_ENVIRONMENT names, else the first of OpenBLAS, torch's MKL and
+        portable() that loads. OpenBLAS comes first: in one thread it ran these kernels' products
+        faster than MKL, with its AVX2 kernels (by 10–20 %) and twice as fast with its AVX-512
+        ones, on this project's AMD machine, where MKL runs only AVX2 (docs/design.md)."""
+        choice = os.environ.get(BLAS_ENVIRONMENT, "").strip().lower()
+        if choice not in ("",) + BLAS_PROVIDERS:
+            raise ValueError(f"{BLAS_ENVIRONMENT}={os.environ[BLAS_ENVIRONMENT]!r}: expected one of "
+                             f"{', '.join(BLAS_PROVIDERS)} (or unset: the first that loads)")
+        loaders = {"openblas": Routines.openblas, "mkl": Routines.mkl, "scipy": Routines.portable}
+        for name in (choice,) if choice else BLAS_PROVIDERS:
+            routines = loaders[name]()
+            if routines is not None:
+                return routines
+        raise RuntimeError(f"{BLAS_ENVIRONMENT}={choice}: that BLAS did not load in this process")
+
+
+BLAS_ENVIRONMENT = "GAMP_DRAKE_BLAS"
+BLAS_PROVIDERS = ("openblas", "mkl", "scipy")
+
+
+class OpenBLAS:
+    """This process's private copy of OpenBLAS (the scipy-openblas32 wheel's library, not the ones
+    numpy and scipy loaded, whose settings stay untouched), loaded once, in one thread: the
+    kernels' products are small, and a BLAS thread pool would contend with torch's and with the
+    project's worker processes for the cores. Its kernels are the ones its runtime detection
+    picks, or OPENBLAS_CORETYPE names (core says which)."""
+
+    _lock = threading.Lock()
+    _loaded: "OpenBLAS | None | bool" = False  # False: not tried yet
+
+    def __init__(self, lib: ctypes.CDLL, core: str):
+        self._lib, self.core = lib, core
+
+    def address(self, fortran_name: str) -> int:
+        return ctypes.cast(getattr(self._lib, "scipy_" + fortran_name), ctypes.c_void_p).value
+
+    @classmethod
+    def load(cls) -> "OpenBLAS | None":
+        with cls._lock:
+            if cls._loaded is False:
+                cls._loaded = cls._load()
+            return cls._loaded
+
+    @staticmethod
+    def _load() -> "OpenBLAS | None":
+        try:
+            import scipy_openblas32
+            path = Path(scipy_openblas32.get_lib_dir()) / scipy_openblas32.get_library(fullname=True)
+        except (ImportError, OSError, IndexError):
+            return None
+        settings = {"OPENBLAS_NUM_THREADS": "1"}  # read once, as the library loads: no pool is started
+        saved = {name: os.environ.get(name) for name in settings}
+        os.environ.update(settings)
+        try:
+            lib = ctypes.CDLL(str(path))
+            corename = lib.scipy_openblas_get_corename
+            corename.restype = ctypes.c_char_p
+            core = corename().decode()
+            lib.scipy_openblas_set_num_threads(1)
+            for symbol in ("scipy_sgemm_", "scipy_dgemm_"):
+                getattr(lib, symbol)
+        except (OSError, AttributeError):
+            return None
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
+        return OpenBLAS(lib, core)
 
 
 def _capsule_address(capsule) -> int:
