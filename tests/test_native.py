@@ -123,36 +123,70 @@ def test_float64_tanh_with_bias_is_within_a_few_ulp_small_arguments_included(wid
     np.testing.assert_allclose(strided, np.tanh(0.25), rtol=1e-15, atol=0)
 
 
-def test_the_private_openblas_is_found_first_in_one_thread_with_the_environment_untouched():
-    """OpenBLAS from the scipy-openblas32 wheel (a dependency) comes first; loading it leaves
-    OPENBLAS_NUM_THREADS as it was, and it runs one thread whatever that says."""
+def test_the_private_openblas_is_found_first_and_runs_one_thread():
+    """OpenBLAS from the scipy-openblas32 wheel (a dependency) comes first, loaded once, and runs
+    one thread whatever OPENBLAS_NUM_THREADS says."""
     assert "openblas" in ROUTINE_SETS and 0 not in ROUTINE_SETS["openblas"].gemms
     if not os.environ.get(native.BLAS_ENVIRONMENT):
-        assert native.ROUTINES.provider == ROUTINE_SETS["openblas"].provider
+        assert native.ROUTINES.provider.startswith("openblas-")
     library = native.OpenBLAS.load()
-    assert native.OpenBLAS.load() is library  # loaded once
+    assert native.OpenBLAS.load() is library
     assert library._lib.scipy_openblas_get_num_threads() == 1
-    assert ROUTINE_SETS["openblas"].provider == f"openblas-{library.core}"
     assert ROUTINE_SETS["portable"].provider == "scipy" and 0 not in ROUTINE_SETS["portable"].gemms
+    assert ROUTINE_SETS["portable"].gemms != ROUTINE_SETS["openblas"].gemms
 
 
-def _provider_in_a_fresh_process(environment):
-    code = "import os; from gamp_drake.dynamics import native; print(native.ROUTINES.provider, os.environ.get('OPENBLAS_NUM_THREADS'))"
-    env = {key: value for key, value in os.environ.items() if key != native.BLAS_ENVIRONMENT}
+def _in_a_fresh_process(code, environment=(), drop=()):
+    env = {key: value for key, value in os.environ.items() if key != native.BLAS_ENVIRONMENT and key not in drop}
     env.update(environment)
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+PRINT_PROVIDER = ("import os; from gamp_drake.dynamics import native; "
+                  "print(native.ROUTINES.provider, os.environ.get('OPENBLAS_NUM_THREADS'))")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="counts threads in /proc/self/task")
+def test_loading_the_private_openblas_starts_no_thread_exports_nothing_and_restores_the_environment():
+    """Its symbols stay local (scipy's BLAS exports the same names and would bind to a global
+    copy), it starts no thread pool, and OPENBLAS_NUM_THREADS is as it was (here: unset)."""
+    code = ("import ctypes, os\n"
+            "from gamp_drake.dynamics import native\n"
+            "assert native.ROUTINES.provider != 'openblas' and native.OpenBLAS._loaded is None\n"
+            "before = len(os.listdir('/proc/self/task'))\n"
+            "library = native.OpenBLAS.load()\n"
+            "print(library is not None, len(os.listdir('/proc/self/task')) - before,\n"
+            "      os.environ.get('OPENBLAS_NUM_THREADS'), hasattr(ctypes.CDLL(None), 'scipy_sgemm_'))")
+    result = _in_a_fresh_process(code, {native.BLAS_ENVIRONMENT: "scipy"}, drop=("OPENBLAS_NUM_THREADS",))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["True", "0", "None", "False"]
 
 
 def test_openblas_runs_the_kernels_openblas_coretype_names_and_the_choice_can_be_overridden():
     """OPENBLAS_CORETYPE is honoured (some machines set it because older builds fail on their CPU);
     GAMP_DRAKE_BLAS picks a provider, and a value outside the list is refused, naming the list."""
-    result = _provider_in_a_fresh_process({"OPENBLAS_CORETYPE": "Nehalem", "OPENBLAS_NUM_THREADS": "3"})
+    result = _in_a_fresh_process(PRINT_PROVIDER, {"OPENBLAS_CORETYPE": "Nehalem", "OPENBLAS_NUM_THREADS": "3"})
     assert result.returncode == 0, result.stderr
     assert result.stdout.split() == ["openblas-Nehalem", "3"]
-    result = _provider_in_a_fresh_process({native.BLAS_ENVIRONMENT: "scipy"})
+    result = _in_a_fresh_process(PRINT_PROVIDER, {native.BLAS_ENVIRONMENT: "scipy"})
     assert result.returncode == 0 and result.stdout.split()[0] == "scipy", result.stderr
-    result = _provider_in_a_fresh_process({native.BLAS_ENVIRONMENT: "atlas"})
+    result = _in_a_fresh_process(PRINT_PROVIDER, {native.BLAS_ENVIRONMENT: " MKL "})
+    if "mkl" in ROUTINE_SETS:
+        assert result.returncode == 0 and result.stdout.split()[0] == "mkl", result.stderr
+    else:
+        assert result.returncode != 0 and "GAMP_DRAKE_BLAS=mkl: that BLAS did not load" in result.stderr
+    result = _in_a_fresh_process(PRINT_PROVIDER, {native.BLAS_ENVIRONMENT: "atlas"})
     assert result.returncode != 0 and "GAMP_DRAKE_BLAS='atlas': expected one of openblas, mkl, scipy" in result.stderr
+
+
+def test_without_the_wheel_the_next_provider_is_found_and_a_request_for_openblas_says_why_not():
+    hide = "import sys; sys.modules['scipy_openblas32'] = None\n"  # as if the wheel were not installed
+    result = _in_a_fresh_process(hide + PRINT_PROVIDER)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split()[0] == ("mkl" if "mkl" in ROUTINE_SETS else "scipy")
+    result = _in_a_fresh_process(hide + PRINT_PROVIDER, {native.BLAS_ENVIRONMENT: "openblas"})
+    assert result.returncode != 0
+    assert "GAMP_DRAKE_BLAS=openblas: that BLAS did not load in this process (ImportError: scipy-openblas32 is not installed)" in result.stderr
 
 
 def test_mkl_is_found_where_torch_exports_it():

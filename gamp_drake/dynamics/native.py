@@ -2,20 +2,22 @@
 the kernels, and the pool of their scratch buffers.
 
 A numba kernel that runs a whole rollout calls BLAS's gemm directly, with no Python between the
-steps: through torch's own MKL where its CPU build exports it (x86-64 wheels do), else through
-scipy's BLAS, which has the same Fortran interface. tanh (float32: a rational approximation
-within 5 ulp; float64: through expm1) and float64 exp (within 1 ulp) are compiled loops that
-vectorize. The addresses travel as integer arguments, not globals, so numba's
-on-disk cache stays valid across processes.
+steps, through the first of these that loads (Routines.find): a private OpenBLAS (the
+scipy-openblas32 wheel's library) in one thread, torch's own MKL where its CPU build exports it
+(x86-64 wheels do), scipy's BLAS; all have the Fortran interface. tanh (float32: a rational
+approximation within 5 ulp; float64: through expm1) and float64 exp (within 1 ulp) are compiled
+loops that vectorize. The addresses travel as integer arguments, not globals, so numba's on-disk
+cache stays valid across processes.
 
 `ROUTINES` holds what this process found; `Routines.portable()` is the fallback everywhere (the
-tests run both).
+tests run every set that loads).
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,9 +86,9 @@ class Routines:
     @staticmethod
     def find() -> "Routines":
         """The provider BLAS_ENVIRONMENT names, else the first of OpenBLAS, torch's MKL and
-        portable() that loads. OpenBLAS comes first: in one thread it ran these kernels' products
-        faster than MKL, with its AVX2 kernels (by 10–20 %) and twice as fast with its AVX-512
-        ones, on this project's AMD machine, where MKL runs only AVX2 (docs/design.md)."""
+        portable() that loads. OpenBLAS comes first: it ran the kernels' square products faster
+        than MKL in one thread, with its AVX2 kernels and, twice as fast, with its AVX-512 ones
+        (docs/design.md, "The kernels' BLAS")."""
         choice = os.environ.get(BLAS_ENVIRONMENT, "").strip().lower()
         if choice not in ("",) + BLAS_PROVIDERS:
             raise ValueError(f"{BLAS_ENVIRONMENT}={os.environ[BLAS_ENVIRONMENT]!r}: expected one of "
@@ -96,7 +98,8 @@ class Routines:
             routines = loaders[name]()
             if routines is not None:
                 return routines
-        raise RuntimeError(f"{BLAS_ENVIRONMENT}={choice}: that BLAS did not load in this process")
+        reason = f" ({OpenBLAS.failure})" if choice == "openblas" and OpenBLAS.failure else ""
+        raise RuntimeError(f"{BLAS_ENVIRONMENT}={choice}: that BLAS did not load in this process{reason}")
 
 
 BLAS_ENVIRONMENT = "GAMP_DRAKE_BLAS"
@@ -104,14 +107,18 @@ BLAS_PROVIDERS = ("openblas", "mkl", "scipy")
 
 
 class OpenBLAS:
-    """This process's private copy of OpenBLAS (the scipy-openblas32 wheel's library, not the ones
-    numpy and scipy loaded, whose settings stay untouched), loaded once, in one thread: the
-    kernels' products are small, and a BLAS thread pool would contend with torch's and with the
+    """This process's private copy of OpenBLAS (the scipy-openblas32 wheel's library), loaded once
+    by path with its symbols kept local: importing the wheel's package would load it into the
+    global namespace, where scipy's own BLAS, which exports the same names, would bind to it.
+    numpy's and scipy's OpenBLAS and their settings stay untouched. One thread, and no pool
+    started: the kernels' products are small, and a pool would contend with torch's and with the
     project's worker processes for the cores. Its kernels are the ones its runtime detection
     picks, or OPENBLAS_CORETYPE names (core says which)."""
 
     _lock = threading.Lock()
-    _loaded: "OpenBLAS | None | bool" = False  # False: not tried yet
+    _tried = False
+    _loaded: "OpenBLAS | None" = None
+    failure = ""  # why it did not load, for the error of a provider chosen by name
 
     def __init__(self, lib: ctypes.CDLL, core: str):
         self._lib, self.core = lib, core
@@ -122,37 +129,48 @@ class OpenBLAS:
     @classmethod
     def load(cls) -> "OpenBLAS | None":
         with cls._lock:
-            if cls._loaded is False:
-                cls._loaded = cls._load()
+            if not cls._tried:
+                cls._tried = True
+                try:
+                    cls._loaded = cls._load(cls._library_path())
+                except (ImportError, ValueError, OSError, AttributeError) as error:
+                    cls.failure = f"{type(error).__name__}: {error}"
             return cls._loaded
 
     @staticmethod
-    def _load() -> "OpenBLAS | None":
-        try:
-            import scipy_openblas32
-            path = Path(scipy_openblas32.get_lib_dir()) / scipy_openblas32.get_library(fullname=True)
-        except (ImportError, OSError, IndexError):
-            return None
+    def _library_path() -> Path:
+        """The wheel's shared library, found without importing its package."""
+        import importlib.util
+        spec = importlib.util.find_spec("scipy_openblas32")
+        if spec is None or not spec.submodule_search_locations:
+            raise ImportError("scipy-openblas32 is not installed")
+        folder = Path(list(spec.submodule_search_locations)[0]) / "lib"
+        suffixes = (".dll",) if sys.platform == "win32" else (".so", ".dylib")
+        found = sorted(path for path in folder.glob("*") if path.suffix in suffixes and
+                       (sys.platform == "win32" or path.name.startswith("libscipy_openblas")))
+        if not found:
+            raise OSError(f"no OpenBLAS library in {folder}")
+        return found[0]
+
+    @staticmethod
+    def _load(path: Path) -> "OpenBLAS":
         settings = {"OPENBLAS_NUM_THREADS": "1"}  # read once, as the library loads: no pool is started
         saved = {name: os.environ.get(name) for name in settings}
         os.environ.update(settings)
         try:
-            lib = ctypes.CDLL(str(path))
-            corename = lib.scipy_openblas_get_corename
-            corename.restype = ctypes.c_char_p
-            core = corename().decode()
-            lib.scipy_openblas_set_num_threads(1)
-            for symbol in ("scipy_sgemm_", "scipy_dgemm_"):
-                getattr(lib, symbol)
-        except (OSError, AttributeError):
-            return None
+            lib = ctypes.CDLL(str(path), mode=getattr(os, "RTLD_LOCAL", 0))
         finally:
             for name, value in saved.items():
                 if value is None:
                     os.environ.pop(name, None)
                 else:
                     os.environ[name] = value
-        return OpenBLAS(lib, core)
+        corename = lib.scipy_openblas_get_corename
+        corename.restype = ctypes.c_char_p
+        lib.scipy_openblas_set_num_threads(1)
+        for symbol in ("scipy_sgemm_", "scipy_dgemm_"):
+            getattr(lib, symbol)
+        return OpenBLAS(lib, corename().decode())
 
 
 def _capsule_address(capsule) -> int:
