@@ -90,8 +90,8 @@ def main() -> None:
 
 def blas_settings():
     """The BLAS the kernels called, and what of the environment chooses its kernels: the figures
-    depend on them (OpenBLAS's AVX-512 kernels ran the rollout's products twice as fast as its AVX2
-    ones on this project's AVX-512 machine, docs/design.md)."""
+    depend on them (OpenBLAS's AVX-512 kernels ran the rollout's square products 1.7× as fast as its
+    AVX2 ones and twice as fast as MKL on this project's AVX-512 machine, docs/design.md)."""
     from gamp_drake.dynamics import native
     return {"blas": native.ROUTINES.provider,
             "blas_environment": {name: os.environ.get(name) for name in

@@ -4,6 +4,9 @@ import torch
 from scipy.stats import multivariate_normal
 
 from gamp_drake.discriminators.gmm import BatchedGMM, kmeans
+from gamp_drake.dynamics import native
+
+ROUTINE_SETS = native.Routines.available()
 
 
 def clusters(seed=0, n=300):
@@ -114,14 +117,12 @@ def test_compiled_log_density_matches_the_torch_graph_with_its_gradient():
     assert float((ga - gb).abs().max()) <= 1e-8 * float(gb.abs().max())
 
 
-@pytest.mark.parametrize("portable", [False, True], ids=["found routines", "portable routines"])
-def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monkeypatch, portable):
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+def test_sufficient_statistics_and_densities_match_scipy_in_four_dimensions(monkeypatch, routines):
     """The E-step's densities and the statistics are products over the points' monomials (one
     gemm each), the log-density's gradient one product over the components: against scipy's
-    densities, numpy's weighted sums and the torch graph's gradient, with either BLAS."""
-    from gamp_drake.dynamics import native
-    if portable:
-        monkeypatch.setattr(native, "ROUTINES", native.Routines.portable())
+    densities, numpy's weighted sums and the torch graph's gradient, under every BLAS that loads."""
+    monkeypatch.setattr(native, "ROUTINES", routines)
     rng = np.random.default_rng(4)
     x = rng.standard_normal((400, 4)) @ np.diag([1.0, 0.5, 2.0, 0.1]) + np.array([0.0, 1.0, -2.0, 5.0])
     gmm = BatchedGMM.fit(x, 5, iterations=3, generator=torch.Generator().manual_seed(0))
@@ -148,14 +149,12 @@ def m_step_reference(stats, reg):
     return np.log(s0 / s0.sum(-1, keepdims=True)), means, covs
 
 
-@pytest.mark.parametrize("portable", [False, True], ids=["found routines", "portable routines"])
-def test_compiled_em_steps_match_statistics_blended_and_maximized_in_numpy(monkeypatch, portable):
+@pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
+def test_compiled_em_steps_match_statistics_blended_and_maximized_in_numpy(monkeypatch, routines):
     """Each mixture's EM steps run in one compiled call (E-step, blend with the kept statistics,
     M-step, precisions): against the statistics of each step blended and maximized in numpy, for
-    two batched 4-D mixtures, plain EM and stochastic EM with memory, with either exp and BLAS."""
-    from gamp_drake.dynamics import native
-    if portable:
-        monkeypatch.setattr(native, "ROUTINES", native.Routines.portable())
+    two batched 4-D mixtures, plain EM and stochastic EM with memory, under every BLAS that loads."""
+    monkeypatch.setattr(native, "ROUTINES", routines)
     rng = np.random.default_rng(5)
     reg = np.array([1e-3, 2e-3, 1e-3, 5e-3])
     points = [rng.standard_normal((2, 300, 4)) * np.array([1.0, 0.5, 2.0, 0.3]) + shift for shift in (0.0, 0.4, -0.2)]

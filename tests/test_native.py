@@ -15,9 +15,7 @@ from gamp_drake.dynamics.policy_rollout import rollout_compiled
 from gamp_drake.policies import ProductOfPolicies
 from gamp_drake.taskspaces.maps import FixedFrameMap, IdentityMap
 
-ROUTINE_SETS = {name: routines for name, routines in
-                (("openblas", native.Routines.openblas()), ("mkl", native.Routines.mkl()),
-                 ("portable", native.Routines.portable())) if routines is not None}
+ROUTINE_SETS = native.Routines.available()
 
 
 @pytest.mark.parametrize("routines", ROUTINE_SETS.values(), ids=ROUTINE_SETS.keys())
@@ -132,8 +130,7 @@ def test_the_private_openblas_is_found_first_and_runs_one_thread():
     library = native.OpenBLAS.load()
     assert native.OpenBLAS.load() is library
     assert library._lib.scipy_openblas_get_num_threads() == 1
-    assert ROUTINE_SETS["portable"].provider == "scipy" and 0 not in ROUTINE_SETS["portable"].gemms
-    assert ROUTINE_SETS["portable"].gemms != ROUTINE_SETS["openblas"].gemms
+    assert ROUTINE_SETS["scipy"].provider == "scipy" and 0 not in ROUTINE_SETS["scipy"].gemms
 
 
 def _in_a_fresh_process(code, environment=(), drop=()):
@@ -147,19 +144,22 @@ PRINT_PROVIDER = ("import os; from gamp_drake.dynamics import native; "
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="counts threads in /proc/self/task")
-def test_loading_the_private_openblas_starts_no_thread_exports_nothing_and_restores_the_environment():
+@pytest.mark.parametrize("threads", [None, "3"], ids=["OPENBLAS_NUM_THREADS unset", "OPENBLAS_NUM_THREADS=3"])
+def test_loading_the_private_openblas_starts_no_thread_exports_nothing_and_restores_the_environment(threads):
     """Its symbols stay local (scipy's BLAS exports the same names and would bind to a global
-    copy), it starts no thread pool, and OPENBLAS_NUM_THREADS is as it was (here: unset)."""
+    copy), it starts no thread pool whatever OPENBLAS_NUM_THREADS says, and that variable is as
+    it was."""
     code = ("import ctypes, os\n"
             "from gamp_drake.dynamics import native\n"
-            "assert native.ROUTINES.provider != 'openblas' and native.OpenBLAS._loaded is None\n"
+            "assert native.ROUTINES.provider == 'scipy' and native.OpenBLAS._loaded is None\n"
             "before = len(os.listdir('/proc/self/task'))\n"
             "library = native.OpenBLAS.load()\n"
             "print(library is not None, len(os.listdir('/proc/self/task')) - before,\n"
             "      os.environ.get('OPENBLAS_NUM_THREADS'), hasattr(ctypes.CDLL(None), 'scipy_sgemm_'))")
-    result = _in_a_fresh_process(code, {native.BLAS_ENVIRONMENT: "scipy"}, drop=("OPENBLAS_NUM_THREADS",))
+    environment = {native.BLAS_ENVIRONMENT: "scipy", **({"OPENBLAS_NUM_THREADS": threads} if threads else {})}
+    result = _in_a_fresh_process(code, environment, drop=("OPENBLAS_NUM_THREADS",))
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["True", "0", "None", "False"]
+    assert result.stdout.split() == ["True", "0", str(threads), "False"]
 
 
 def test_openblas_runs_the_kernels_openblas_coretype_names_and_the_choice_can_be_overridden():

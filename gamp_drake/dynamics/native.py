@@ -84,6 +84,12 @@ class Routines:
         return Routines(library.address("sgemm_"), library.address("dgemm_"), f"openblas-{library.core}")
 
     @staticmethod
+    def available() -> "dict[str, Routines]":
+        """Every provider that loads in this process, by its BLAS_ENVIRONMENT name, in find()'s order."""
+        return {name: routines for name, routines in ((name, _LOADERS[name]()) for name in BLAS_PROVIDERS)
+                if routines is not None}
+
+    @staticmethod
     def find() -> "Routines":
         """The provider BLAS_ENVIRONMENT names, else the first of OpenBLAS, torch's MKL and
         portable() that loads. OpenBLAS comes first: it ran the kernels' square products faster
@@ -93,9 +99,8 @@ class Routines:
         if choice not in ("",) + BLAS_PROVIDERS:
             raise ValueError(f"{BLAS_ENVIRONMENT}={os.environ[BLAS_ENVIRONMENT]!r}: expected one of "
                              f"{', '.join(BLAS_PROVIDERS)} (or unset: the first that loads)")
-        loaders = {"openblas": Routines.openblas, "mkl": Routines.mkl, "scipy": Routines.portable}
         for name in (choice,) if choice else BLAS_PROVIDERS:
-            routines = loaders[name]()
+            routines = _LOADERS[name]()
             if routines is not None:
                 return routines
         reason = f" ({OpenBLAS.failure})" if choice == "openblas" and OpenBLAS.failure else ""
@@ -104,6 +109,7 @@ class Routines:
 
 BLAS_ENVIRONMENT = "GAMP_DRAKE_BLAS"
 BLAS_PROVIDERS = ("openblas", "mkl", "scipy")
+_LOADERS = {"openblas": Routines.openblas, "mkl": Routines.mkl, "scipy": Routines.portable}
 
 
 class OpenBLAS:
@@ -113,7 +119,9 @@ class OpenBLAS:
     numpy's and scipy's OpenBLAS and their settings stay untouched. One thread, and no pool
     started: the kernels' products are small, and a pool would contend with torch's and with the
     project's worker processes for the cores. Its kernels are the ones its runtime detection
-    picks, or OPENBLAS_CORETYPE names (core says which)."""
+    picks, or OPENBLAS_CORETYPE names (core says which). Where something imported the wheel's
+    package before, its library is already loaded and this is that copy: it then runs one
+    thread for its other users too."""
 
     _lock = threading.Lock()
     _tried = False
