@@ -145,10 +145,11 @@ def rollout_step(trainer):
     """The forward and adjoint of the trainer's compiled rollout on one batch of its chunks, with
     unit gradients in the states and commands."""
     from gamp_drake.data.chunks import sample_chunks
-    from gamp_drake.dynamics.policy_rollout import CompiledRolloutPass
     from gamp_drake.training.chunked import rollout_noise
     cfg = trainer.config
-    rollout = CompiledRolloutPass(trainer.policy, trainer.dynamics, cfg.network_precision)
+    rollout = trainer._compiled_rollout_pass()  # the pass the trainer's own steps run
+    if rollout is None:
+        raise RuntimeError("pogp_rollout_ms: the compiled rollout does not run this trainer's policy")
     chunks = sample_chunks(trainer.demos, cfg.n_chunks, cfg.chunk_length, np.random.default_rng(0),
                            trainer.initial_noise_std())
     eps, eta, sigma = (a.numpy() for a in rollout_noise(cfg.chunk_length, cfg.n_chunks, trainer.dynamics.control_dim,

@@ -162,17 +162,15 @@ class OpenBLAS:
 
     @staticmethod
     def _load(path: Path) -> "OpenBLAS":
-        settings = {"OPENBLAS_NUM_THREADS": "1"}  # read once, as the library loads: no pool is started
-        saved = {name: os.environ.get(name) for name in settings}
-        os.environ.update(settings)
+        previous = os.environ.get("OPENBLAS_NUM_THREADS")
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read once, as the library loads: no pool is started
         try:
             lib = ctypes.CDLL(str(path), mode=getattr(os, "RTLD_LOCAL", 0))
         finally:
-            for name, value in saved.items():
-                if value is None:
-                    os.environ.pop(name, None)
-                else:
-                    os.environ[name] = value
+            if previous is None:
+                os.environ.pop("OPENBLAS_NUM_THREADS", None)
+            else:
+                os.environ["OPENBLAS_NUM_THREADS"] = previous
         corename = lib.scipy_openblas_get_corename
         corename.restype = ctypes.c_char_p
         lib.scipy_openblas_set_num_threads(1)
